@@ -1,0 +1,83 @@
+"""Benchmark: energy, gradient and Hessian–vector product of every model at a beam resolution.
+
+Usage: python experiments/bench_energy.py [--res r2] [--repeats 200] [--dtype float64]
+
+Prints one JSON object per model with compile time (first call, includes tracing) and the
+median steady-state wall time of energy / gradient / HVP (``time.perf_counter`` around
+``block_until_ready``).  Gradient = ``jax.grad(energy)`` (the public path); HVP =
+``jax.jvp(jax.grad(energy))``.  Issue #2 targets at r2 on the 2-core machine: gradient ≤ 1 ms
+and HVP ≤ 1.5 ms for the neo-Hookean and corotational models; springs gradient ≤ 0.5 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tissuejax as tj
+from tissuejax.models import fem, springs
+
+
+def _time(f, *args, repeats: int):
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    compile_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t)
+    return compile_s, float(np.median(ts)), float(np.percentile(ts, 10))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--res", default="r2")
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--models", default="all")
+    args = ap.parse_args()
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    mesh = tj.mesh.beam(args.res)
+    rng = np.random.default_rng(0)
+    h = 0.1 / tj.mesh.BEAM_RESOLUTIONS[args.res][0] if isinstance(args.res, str) else 1e-3
+    x = jnp.asarray(mesh.nodes + 0.02 * h * rng.standard_normal(mesh.nodes.shape), dtype)
+    v = jnp.asarray(rng.standard_normal(mesh.nodes.shape), dtype)
+    base = {
+        "res": args.res, "nodes": mesh.n_nodes, "tets": mesh.n_tets, "dtype": args.dtype,
+        "jax_version": jax.__version__, "cpu_count": os.cpu_count(), "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(), "backend": jax.default_backend(),
+    }
+    p = fem.make_params(mesh, 50e3, 0.45, 1000.0)
+    p = jax.tree_util.tree_map(lambda a: a.astype(dtype), p)
+    names = list(fem.LAWS) + ["springs/relative"] if args.models == "all" else args.models.split(",")
+    for name in names:
+        if name.startswith("springs"):
+            body = springs.edge_body(mesh, law=name.split("/")[1])
+            body = jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, body)
+            params = springs.make_params(body, k=50e3 * np.asarray(body.rest) ** 2)
+            efn, model = springs.energy, f"{name} (seed eq. 2, k=E l0^2), {body.n_springs} springs"
+        else:
+            body = fem.make_body(mesh, name, dtype=dtype)
+            params = p
+            efn, model = fem.energy, f"fem/{name}"
+        e = jax.jit(efn)
+        g = jax.jit(jax.grad(efn))
+        hv = jax.jit(lambda x, v, b, pp: jax.jvp(lambda y: jax.grad(efn)(y, b, pp), (x,), (v,))[1])
+        ce, te, _ = _time(e, x, body, params, repeats=args.repeats)
+        cg, tg, tg10 = _time(g, x, body, params, repeats=args.repeats)
+        ch, th, th10 = _time(hv, x, v, body, params, repeats=args.repeats)
+        print(json.dumps({**base, "model": model, "compile_s": {"energy": ce, "grad": cg, "hvp": ch},
+                          "energy_ms": 1e3 * te, "grad_ms": 1e3 * tg, "grad_p10_ms": 1e3 * tg10,
+                          "hvp_ms": 1e3 * th, "hvp_p10_ms": 1e3 * th10}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
