@@ -270,7 +270,7 @@ class Mesh:
             remap[kept] = np.arange(kept.size)
             for name, ids in node_sets.items():
                 ids = np.asarray(ids, dtype=np.int64)
-                ids = remap[ids[ids < remap.size]]
+                ids = remap[ids[(ids >= 0) & (ids < remap.size)]]
                 sets[name] = np.unique(ids[ids >= 0])
         return cls(
             nodes=nodes,
@@ -520,6 +520,9 @@ def layered_slab(
     """
     if len(layers) < 1:
         raise MeshError("layered_slab needs at least one layer (name, thickness, cells)")
+    names = [name for name, _, _ in layers]
+    if len(set(names)) != len(names):
+        raise MeshError(f"layered_slab: layer names must be unique, got {names}")
     zs = [float(origin[2])]
     tags = []
     for k, (name, t, n) in enumerate(layers):
