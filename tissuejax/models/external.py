@@ -19,10 +19,11 @@ GRAVITY = (0.0, 0.0, -9.81)
 
 
 def gravity_energy(x, mass, g=GRAVITY) -> jax.Array:
-    """Potential energy of nodal masses ``mass`` (N,) [kg] in a uniform field ``g`` (3,)
+    """Potential energy of nodal masses ``mass`` (N,) or scalar [kg] in a uniform field ``g`` (3,)
     [m/s²]: E = −Σ m_i g·x_i [J]; −∂E/∂x_i = m_i g."""
     g = jnp.asarray(g, x.dtype)
-    return -jnp.sum(jnp.asarray(mass, x.dtype)[:, None] * g[None, :] * x)
+    m = jnp.broadcast_to(jnp.asarray(mass, x.dtype), x.shape[:1])
+    return -jnp.sum(m[:, None] * g[None, :] * x)
 
 
 def nodal_force_energy(x, forces, rest=None) -> jax.Array:

@@ -235,18 +235,24 @@ def _T(A):
 _EYE = np.eye(3)
 
 
-def _sym_min_eigvec(H):
-    """Unit eigenvector of the smallest eigenvalue of symmetric 3×3 matrices H (batched),
-    from the trigonometric eigenvalue formula and the largest cross product of the rows of
-    H − λ_min I."""
+def _sym_eigvals(H):
+    """Eigenvalues l1 ≥ l2 ≥ l3 of symmetric 3×3 matrices (trigonometric formula, batched)."""
     p1 = H[..., 0, 1] ** 2 + H[..., 0, 2] ** 2 + H[..., 1, 2] ** 2
     q = _tr(H) / 3.0
     p2 = (H[..., 0, 0] - q) ** 2 + (H[..., 1, 1] - q) ** 2 + (H[..., 2, 2] - q) ** 2 + 2.0 * p1
-    p = jnp.sqrt(p2 / 6.0) + 1e-300
-    B = (H - q[..., None, None] * _EYE) / p[..., None, None]
+    p = jnp.sqrt(p2 / 6.0)
+    ps = jnp.where(p > 0, p, 1.0)
+    B = (H - q[..., None, None] * _EYE) / ps[..., None, None]
     r = jnp.clip(_det(B) / 2.0, -1.0, 1.0)
     phi = jnp.arccos(r) / 3.0
-    lam_min = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
+    l1 = q + 2.0 * p * jnp.cos(phi)
+    l3 = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
+    return l1, 3.0 * q - l1 - l3, l3
+
+
+def _sym_min_eigvec(H, lam_min):
+    """Unit eigenvector of symmetric 3×3 matrices H for their smallest eigenvalue
+    ``lam_min``: the largest cross product of two rows of H − λ_min I."""
     A = H - lam_min[..., None, None] * _EYE
     c01 = jnp.cross(A[..., 0, :], A[..., 1, :])
     c02 = jnp.cross(A[..., 0, :], A[..., 2, :])
@@ -259,24 +265,30 @@ def _sym_min_eigvec(H):
     return jnp.where(nv > 1e-150, v / jnp.maximum(nv, 1e-300), fallback)
 
 
-def _polar_rotation_primal(F, iters: int = 10):
-    # Higham's scaled Newton iteration for the orthogonal polar factor Q of F (det Q = sign det F)
-    X = F
-    for _ in range(iters):
-        C = _cof(X)
-        J = _det(X)
-        J = jnp.where(jnp.abs(J) < 1e-300, 1e-300, J)
-        g = jnp.abs(J) ** (-1.0 / 3.0)  # determinant scaling
-        X = 0.5 * (g[..., None, None] * X + C / (g * J)[..., None, None])
-    Q = X
-    # inverted elements: the rotation maximising tr(RᵀF) is Q(I − 2 v vᵀ), v the eigenvector of
-    # the smallest eigenvalue of H = QᵀF
-    H = _T(Q) @ F
-    H = 0.5 * (H + _T(H))
-    v = _sym_min_eigvec(H)
+def _polar_rotation_primal(F):
+    """Closed-form polar rotation, stable for nearly flat elements.
+
+    With C = FᵀF, stretches s₁ ≥ s₂ from √eig(C) and s₃ = |det F|/(s₁ s₂), invariants
+    i1, i2, i3 and U = √C = [−C² + (i1² − i2) C + i1 i3 I] / (i1 i2 − i3) (Hoger & Carlson
+    1984), the identity F ± cof F = Q (U + cof U), cof U = C − i1 U + i2 I, gives the
+    orthogonal polar factor Q = (F ± cof F)(U + cof U)⁻¹ without dividing by the smallest
+    stretch (det Q = sign det F).  Inverted elements get the rotation variant Q (I − 2 v vᵀ),
+    v the stretch direction of the smallest s_k."""
+    C = _T(F) @ F
+    c1, c2, c3 = _sym_eigvals(C)
+    s1, s2 = (jnp.sqrt(jnp.maximum(c, 0.0)) for c in (c1, c2))
+    J = _det(F)
+    s3 = jnp.abs(J) / jnp.maximum(s1 * s2, 1e-300)
+    i1 = s1 + s2 + s3
+    i2 = s1 * s2 + s2 * s3 + s3 * s1
+    i3 = s1 * s2 * s3
+    U = (-(C @ C) + (i1**2 - i2)[..., None, None] * C + (i1 * i3)[..., None, None] * _EYE) / (i1 * i2 - i3)[..., None, None]
+    M = C + (1.0 - i1)[..., None, None] * U + i2[..., None, None] * _EYE  # U + cof U
+    sgn = jnp.where(J < 0, -1.0, 1.0)[..., None, None]
+    Q = (F + sgn * _cof(F)) @ (_T(_cof(M)) / _det(M)[..., None, None])
+    v = _sym_min_eigvec(C, c3)
     refl = _EYE - 2.0 * v[..., :, None] * v[..., None, :]
-    inverted = (_det(Q) < 0)[..., None, None]
-    return jnp.where(inverted, Q @ refl, Q)
+    return jnp.where((J < 0)[..., None, None], Q @ refl, Q)
 
 
 @jax.custom_jvp
@@ -285,8 +297,8 @@ def polar_rotation(F):
 
     For det F > 0 this is the usual orthogonal polar factor; for inverted elements
     (det F ≤ 0) it is the rotation maximising tr(RᵀF) (the "rotation variant" of the SVD,
-    U diag(1,1,−1) Vᵀ with the smallest singular value flipped).  Computed by Higham's
-    scaled Newton iteration plus an analytic reflection fix; its JVP is exact:
+    U diag(1,1,−1) Vᵀ with the smallest singular value flipped).  Computed in closed form
+    (Hoger–Carlson, no iteration, no SVD) plus an analytic reflection fix; its JVP is exact:
     dR = R [w]×, (tr(S) I − S) w = axial(RᵀdF − dFᵀR), S = RᵀF.
     """
     return _polar_rotation_primal(F)

@@ -14,7 +14,7 @@ Spring ``s`` joins points ``pairs[s, 0]`` and ``pairs[s, 1]``; an index ≥ N re
   linearly with the slope it has there (finite, NaN-safe).  ``compression_only`` springs
   use k ΔL in tension.
 * ``exponential`` — SPEC §2.4 law B, symmetric Fung-like: t = sign(ΔL) (k/β)(e^{β|ΔL|} − 1),
-  β [1/m] > 0 (→ linear as β → 0).
+  β [1/m] ≥ 0 (β = 0 is the linear spring; a series keeps small β exact).
 * ``polynomial`` — SPEC §2.4 law C: t = k ΔL + k3 ΔL³, k3 [N/m³] ≥ 0.
 
 Pluggable laws: :func:`register_law` adds ``name -> (energy(ΔL, params), tension)``; energy is
@@ -79,9 +79,16 @@ def _hyperbolic_energy(dl, p):
 def _exponential_energy(dl, p):
     k, beta = p["k"], p["beta"]
     a = jnp.abs(dl)
-    b = jnp.maximum(beta, 1e-12)
-    # ∫₀^a (k/β)(e^{βt} − 1) dt = (k/β)((e^{βa} − 1)/β − a); series-safe for small β a
-    return (k / b) * (jnp.expm1(b * a) / b - a)
+    x = beta * a
+    # E = (k/β²)(e^x − 1 − x) = k a² φ(x), φ(x) = Σ x^n/(n+2)!: a series for small x avoids the
+    # cancellation of the closed form (exact linear limit as β → 0); the second where keeps the
+    # unused branch finite under autodiff
+    small = jnp.abs(x) < 1e-2
+    xs = jnp.where(small, 1.0, x)
+    bs = jnp.where(small, 1.0, beta)
+    closed = k * (jnp.expm1(xs) - xs) / bs**2
+    phi = 0.5 + x * (1 / 6 + x * (1 / 24 + x * (1 / 120 + x * (1 / 720 + x * (1 / 5040 + x / 40320)))))
+    return jnp.where(small, k * a**2 * phi, closed)
 
 
 def _polynomial_energy(dl, p):
@@ -168,7 +175,10 @@ def make_body(
 
 def make_params(body: SpringBody, k, c=0.0, **law_params) -> dict:
     """Per-spring parameter dict (a PyTree): ``k``, ``c`` and the law's extra parameters
-    (``dmax``, ``beta``, ``k3``, optional ``compression_only``), each scalar or (S,)."""
+    (``dmax``, ``beta``, ``k3``, optional ``compression_only``), each scalar or (S,).
+
+    Values are checked eagerly, so call it outside ``jit``; inside ``jit``/``vmap`` build the
+    dict of arrays directly."""
     S = body.n_springs
     required = SPRING_LAWS[body.law][1]
     out = {"k": k, "c": c, **law_params}
@@ -187,6 +197,8 @@ def make_params(body: SpringBody, k, c=0.0, **law_params) -> dict:
         raise ValueError("spring stiffness k must be >= 0")
     if body.law == "hyperbolic" and np.any(np.asarray(res["dmax"]) <= 0):
         raise ValueError("hyperbolic spring: dmax must be > 0 m")
+    if body.law == "exponential" and np.any(np.asarray(res["beta"]) < 0):
+        raise ValueError("exponential spring: beta must be >= 0 1/m (beta = 0 is the linear spring)")
     return res
 
 
