@@ -43,7 +43,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--models", default="all")
+    ap.add_argument("--pin-core", type=int, default=None,
+                    help="pin the process to one CPU core (os.sched_setaffinity); on the 2-core machine "
+                         "XLA's two-thread execution of these ms-sized kernels is slower than one core")
     args = ap.parse_args()
+    if args.pin_core is not None:
+        os.sched_setaffinity(0, {args.pin_core})
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     mesh = tj.mesh.beam(args.res)
     rng = np.random.default_rng(0)
@@ -54,6 +59,7 @@ def main() -> None:
         "res": args.res, "nodes": mesh.n_nodes, "tets": mesh.n_tets, "dtype": args.dtype,
         "jax_version": jax.__version__, "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(), "backend": jax.default_backend(),
+        "pinned_core": args.pin_core,
     }
     p = fem.make_params(mesh, 50e3, 0.45, 1000.0)
     p = jax.tree_util.tree_map(lambda a: a.astype(dtype), p)

@@ -317,7 +317,8 @@ def _polar_rotation_jvp(primals, tangents):
     # regularise the (rare) singular case s_i + s_j = 0 of strongly inverted elements
     eps = 1e-12 * (jnp.abs(_tr(S)) + 1.0)
     M = M + eps[..., None, None] * _EYE
-    w = jnp.linalg.solve(M, a[..., None])[..., 0]
+    # closed-form 3×3 solve (M⁻¹ = cof(M)ᵀ / det M; batched LAPACK solves are slow on CPU)
+    w = jnp.einsum("...ji,...j->...i", _cof(M), a) / _det(M)[..., None]
     W = jnp.stack(
         [
             jnp.stack([jnp.zeros_like(w[..., 0]), -w[..., 2], w[..., 1]], -1),
