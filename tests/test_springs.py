@@ -725,3 +725,27 @@ def test_vmap_over_stiffness():
     Fb = jax.jit(jax.vmap(lambda q: -jax.grad(springs.energy)(q, body, params)))(xs)
     for b in range(3):
         np.testing.assert_allclose(Fb[b], _force(xs[b], body, params), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize(
+    "law,kw",
+    [("relative", {}), ("linear", {}), ("hyperbolic", {"dmax": 0.5}), ("exponential", {"beta": 3.0}), ("polynomial", {"k3": 10.0})],
+)
+def test_fast_gradient_path_equals_autodiff_reference(law, kw):
+    """jax.grad(springs.energy) takes the hand-written (3, S) path; it must equal autodiff of
+    the plain energy, and so must its Hessian-vector product and the parameter gradient."""
+    m = tmesh.box(2, 2, 2)
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(m.nodes + 0.05 * rng.standard_normal(m.nodes.shape))
+    v = jnp.asarray(rng.standard_normal(m.nodes.shape))
+    b = springs.edge_body(m, law=law)
+    p = springs.make_params(b, 2.0, **kw)
+    g1 = jax.grad(springs.energy)(x, b, p)
+    g2 = jax.grad(springs.energy_reference)(x, b, p)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-12, atol=1e-14 * float(jnp.abs(g2).max()))
+    h1 = jax.jvp(lambda y: jax.grad(springs.energy)(y, b, p), (x,), (v,))[1]
+    h2 = jax.jvp(lambda y: jax.grad(springs.energy_reference)(y, b, p), (x,), (v,))[1]
+    np.testing.assert_allclose(np.asarray(h1), np.asarray(h2), rtol=1e-11, atol=1e-13 * float(jnp.abs(h2).max()))
+    k1 = jax.grad(springs.energy, argnums=2)(x, b, p)["k"]
+    k2 = jax.grad(springs.energy_reference, argnums=2)(x, b, p)["k"]
+    np.testing.assert_allclose(np.asarray(k1), np.asarray(k2), rtol=1e-12)

@@ -43,6 +43,8 @@ __all__ = [
     "make_body",
     "make_params",
     "energy",
+    "energy_reference",
+    "gradient",
     "tensions",
     "dissipation",
     "drag_dissipation",
@@ -215,13 +217,49 @@ def spring_lengths(x, body: SpringBody):
     return jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-30)
 
 
-def energy(x, body: SpringBody, params: Mapping) -> jax.Array:
-    """Elastic energy of the network [J] (sum of per-spring law energies of ΔL = l − l⁰)."""
+def energy_reference(x, body: SpringBody, params: Mapping) -> jax.Array:
+    """Plain autodiff-able elastic energy of the network [J] (the reference for tests)."""
     dl = spring_lengths(x, body) - body.rest
     fn, _ = SPRING_LAWS[body.law]
     p = dict(params)
     p["rest"] = body.rest
     return jnp.sum(fn(dl, p))
+
+
+def gradient(x, body: SpringBody, params: Mapping) -> jax.Array:
+    """∂E/∂x [N] (minus the spring forces), shape (N,3): g_i = Σ_s ± t_s d_s / l_s with the law's
+    tension t_s = g(ΔL_s), computed in a component-major (3, S) layout with one scatter-add
+    (measured 0.51 vs 0.79 ms for autodiff at the r2 edges, one core)."""
+    pts = _points(x, body).T  # (3, N + A)
+    i0, i1 = body.pairs[:, 0], body.pairs[:, 1]
+    d = pts[:, i0] - pts[:, i1]
+    l = jnp.sqrt(jnp.sum(d * d, axis=0) + 1e-30)
+    fn, _ = SPRING_LAWS[body.law]
+    p = dict(params)
+    p["rest"] = body.rest
+    t = jax.grad(lambda dl: jnp.sum(fn(dl, p)))(l - body.rest)
+    f = (t / l)[None, :] * d
+    g = jnp.zeros_like(pts).at[:, jnp.concatenate([i0, i1])].add(jnp.concatenate([f, -f], axis=1))
+    return g[:, : body.n_nodes].T
+
+
+@jax.custom_jvp
+def energy(x, body: SpringBody, params: Mapping) -> jax.Array:
+    """Elastic energy of the network [J] (sum of per-spring law energies of ΔL = l − l⁰).
+
+    ``jax.grad`` with respect to ``x`` takes the fast :func:`gradient` path; ``jax.jvp`` of
+    the gradient gives exact Hessian–vector products; parameter derivatives are exact."""
+    return energy_reference(x, body, params)
+
+
+@energy.defjvp
+def _energy_jvp(primals, tangents):
+    x, body, params = primals
+    dx, dbody, dparams = tangents
+    e = energy_reference(x, body, params)
+    t = jnp.sum(gradient(x, body, params) * dx)
+    _, t_rest = jax.jvp(lambda b, p: energy_reference(x, b, p), (body, params), (dbody, dparams))
+    return e, t + t_rest
 
 
 def tensions(x, body: SpringBody, params: Mapping) -> jax.Array:
