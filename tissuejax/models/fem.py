@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fastpath import with_fast_gradient
 from ..mesh import Mesh
 
 __all__ = [
@@ -442,8 +443,7 @@ def gradient(x, body: TetBody, params: FEMParams):
     return _assemble(ge, body)
 
 
-@jax.custom_jvp
-def energy(x, body: TetBody, params: FEMParams):
+def _energy(x, body: TetBody, params: FEMParams):
     """Elastic energy E(x) = Σ_e V_e Ψ(F_e) [J] of the body's ``law``.
 
     ``-jax.grad(energy)`` gives the nodal forces [N] through the hand-written stress path
@@ -453,13 +453,5 @@ def energy(x, body: TetBody, params: FEMParams):
     return energy_reference(x, body, params)
 
 
-@energy.defjvp
-def _energy_jvp(primals, tangents):
-    x, body, params = primals
-    dx, dbody, dparams = tangents
-    e = energy_reference(x, body, params)
-    g = gradient(x, body, params)
-    t = jnp.sum(g * dx)
-    # exact contribution of parameter / rest-geometry tangents (dead code when they are zero)
-    _, t_rest = jax.jvp(lambda b, p: energy_reference(x, b, p), (body, params), (dbody, dparams))
-    return e, t + t_rest
+energy = with_fast_gradient(_energy, gradient)
+energy.__doc__ = _energy.__doc__

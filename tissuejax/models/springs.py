@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fastpath import with_fast_gradient
 from ..mesh import Mesh, SurfaceMesh
 
 __all__ = [
@@ -243,8 +244,7 @@ def gradient(x, body: SpringBody, params: Mapping) -> jax.Array:
     return g[:, : body.n_nodes].T
 
 
-@jax.custom_jvp
-def energy(x, body: SpringBody, params: Mapping) -> jax.Array:
+def _energy(x, body: SpringBody, params: Mapping) -> jax.Array:
     """Elastic energy of the network [J] (sum of per-spring law energies of ΔL = l − l⁰).
 
     ``jax.grad`` with respect to ``x`` takes the fast :func:`gradient` path; ``jax.jvp`` of
@@ -252,14 +252,8 @@ def energy(x, body: SpringBody, params: Mapping) -> jax.Array:
     return energy_reference(x, body, params)
 
 
-@energy.defjvp
-def _energy_jvp(primals, tangents):
-    x, body, params = primals
-    dx, dbody, dparams = tangents
-    e = energy_reference(x, body, params)
-    t = jnp.sum(gradient(x, body, params) * dx)
-    _, t_rest = jax.jvp(lambda b, p: energy_reference(x, b, p), (body, params), (dbody, dparams))
-    return e, t + t_rest
+energy = with_fast_gradient(_energy, gradient)
+energy.__doc__ = _energy.__doc__
 
 
 def tensions(x, body: SpringBody, params: Mapping) -> jax.Array:
