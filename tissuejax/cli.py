@@ -1,4 +1,18 @@
-"""Command line: ``tissuejax demo`` (more commands arrive with the solvers issue)."""
+"""Command line.
+
+* ``tissuejax run SCENE [--out DIR] [--set key=value ...] [--no-progress] [--json]`` — run a
+  scene (a ``.toml`` path or a built-in name, see ``tissuejax scenes``) and write its outputs
+  (XDMF series, HDF5 results, PNG plot) into ``DIR`` (default ``./tissuejax-out/<name>``).
+* ``tissuejax scenes`` — list the built-in scenes.
+* ``tissuejax demo [--out DIR] [--res small|full] [--no-progress] [--json]`` — run the
+  built-in ``slab_indentation`` scene (at a small resolution by default, well under 30 s on
+  two cores) into ``./tissuejax-demo/`` and print a summary.  ``tissuejax demo --energies
+  [--res base|r2|r4]`` keeps the original model check: build the benchmark beam, evaluate
+  every energy model and print a table.
+
+Exit codes: 0 completed, 2 bad scene or arguments (message on stderr), 3 the solve
+diverged (last good state saved), 130 interrupted.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +20,20 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_BAD_SCENE, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
+
+#: overrides that make the demo scene small (slab_indentation, ~500 nodes, 10 steps)
+DEMO_SMALL = (
+    "body.0.mesh.n_xy=[8, 8]",
+    "body.0.mesh.layers.0.cells=3",
+    "solver.n_steps=10",
+)
 
 
-def _demo(args: argparse.Namespace) -> int:
+def _energies(args: argparse.Namespace) -> int:
     """Build the benchmark beam, evaluate every energy model and print a summary."""
     import jax
     import jax.numpy as jnp
@@ -17,7 +42,7 @@ def _demo(args: argparse.Namespace) -> int:
     import tissuejax as tj
     from tissuejax.models import external, fem, springs
 
-    mesh = tj.mesh.beam(args.res)
+    mesh = tj.mesh.beam(args.res or "base")
     print(mesh.summary())
     E, nu, rho = 50e3, 0.45, 1000.0
     params = fem.make_params(mesh, E, nu, rho)
@@ -47,22 +72,117 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"{r['model']:26s} {r['energy_J']:14.6e} {r['max_force_N']:14.6e}")
     if args.json:
         print(json.dumps(rows))
-    return 0
+    return EXIT_OK
+
+
+def _resolve(name_or_path: str, overrides: list[str]):
+    """A scene from a .toml path or a built-in name."""
+    from tissuejax import scene as sc
+
+    p = Path(name_or_path)
+    if name_or_path.endswith(".toml") or p.is_file():
+        return sc.load_scene(p, overrides)
+    return sc.builtin(name_or_path, overrides)
+
+
+def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(summary, default=str))
+        return
+    line = f"{summary['scene']}: {summary['status']}, {summary['frames']} frames in {summary['wall_s']:.1f} s"
+    if summary.get("peak_tool_force_N") is not None:
+        line += f"; peak tool force {summary['peak_tool_force_N']:.4g} N"
+    print(line)
+    for name, value in summary.get("probes", {}).items():
+        print(f"  {name} (last frame): {value}")
+    if summary["status"] != "completed":
+        print(f"  {summary['message']}")
+    print("files written:")
+    for kind, path in summary["files"].items():
+        print(f"  {kind:10s} {path}")
+
+
+def _exit_code(summary: dict[str, Any]) -> int:
+    status = summary["status"]
+    if status == "diverged":
+        print(f"tissuejax: the solve diverged: {summary['message']}", file=sys.stderr)
+        return EXIT_DIVERGED
+    if status == "interrupted":
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def _run(args: argparse.Namespace) -> int:
+    from tissuejax import scene as sc
+
+    scene = _resolve(args.scene, args.set or [])
+    out = Path(args.out) if args.out else Path("tissuejax-out") / scene.name
+    summary = sc.run_scene(scene, out, progress=not args.no_progress)
+    _print_summary(summary, args.json)
+    return _exit_code(summary)
+
+
+def _scenes(args: argparse.Namespace) -> int:
+    from tissuejax import scene as sc
+
+    for name in sc.list_builtin():
+        s = sc.builtin(name)
+        print(f"{name:18s} {s.kind:12s} {s.info.description}")
+    return EXIT_OK
+
+
+def _demo(args: argparse.Namespace) -> int:
+    if args.energies:
+        return _energies(args)
+    from tissuejax import scene as sc
+
+    res = args.res or "small"
+    if res not in ("small", "full"):
+        raise ValueError(f"demo --res must be 'small' or 'full' (the beam resolutions base/r2/r4 go with --energies), got {res!r}")
+    scene = sc.builtin("slab_indentation", list(DEMO_SMALL) if res == "small" else [])
+    summary = sc.run_scene(scene, Path(args.out), progress=not args.no_progress)
+    _print_summary(summary, args.json)
+    return _exit_code(summary)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tissuejax", description="Differentiable soft-tissue simulation in JAX")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run a scene (.toml file or built-in name) and write its outputs")
+    p.add_argument("scene", help="a scene .toml file or a built-in scene name (see `tissuejax scenes`)")
+    p.add_argument("--out", default=None, help="output directory (default ./tissuejax-out/<scene name>)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene value, e.g. --set body.0.mesh.res=base (repeatable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_run)
+
+    p = sub.add_parser("scenes", help="list the built-in scenes")
+    p.set_defaults(func=_scenes)
+
+    p = sub.add_parser("demo", help="run the built-in slab indentation scene (small) and print a summary")
+    p.add_argument("--out", default="tissuejax-demo", help="output directory (default ./tissuejax-demo)")
+    p.add_argument("--res", default=None, help="scene resolution: small (default) or full; with --energies the beam resolution base, r2 or r4")
+    p.add_argument("--energies", action="store_true", help="instead: evaluate every energy model on the benchmark beam and print a table")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="also print the summary (or the energy rows) as JSON")
+    p.set_defaults(func=_demo)
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="tissuejax", description="Differentiable soft-tissue simulation in JAX")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("demo", help="build a mesh, evaluate the energy models and print a summary")
-    p.add_argument("--res", default="base", help="beam resolution: base, r2 or r4 (default base)")
-    p.add_argument("--json", action="store_true", help="also print the rows as JSON")
-    p.set_defaults(func=_demo)
-    args = parser.parse_args(argv)
+    args = _parser().parse_args(argv)
+    from tissuejax.mesh import MeshError
+
     try:
         return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError) as exc:  # user errors: one clear line
-        print(f"tissuejax: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, KeyError, FileNotFoundError, MeshError) as exc:  # bad scene / user errors: one clear line
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"tissuejax: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_SCENE
+    except KeyboardInterrupt:
+        print("tissuejax: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -455,3 +455,394 @@ def _energy(x, body: TetBody, params: FEMParams):
 
 energy = with_fast_gradient(_energy, gradient)
 energy.__doc__ = _energy.__doc__
+
+
+# ----------------------------------------------------------------------------------------
+# Element Hessians: tangent moduli A = ∂P/∂F, their PSD projection, and the 12×12 blocks
+#
+# Index conventions.  vec F has entry 3i + j for F_ij (row-major), so A[..., 3i+j, 3k+l] =
+# ∂P_ij/∂F_kl = ∂²Ψ/∂F_ij∂F_kl (symmetric, [Pa]).  The element Hessian is
+# H_e = V_e Gᵀ A_e G with G the 9×12 map ∂ vec F/∂ x_e, G[(c,j),(a,d)] = δ_cd ∇N_aj, i.e.
+#     H_e[3a+c, 3b+d] = V_e Σ_{j,k} ∇N_aj A[(c,j),(d,k)] ∇N_bk      [N/m],
+# rows/columns 3a + c for local node a of ``body.tets[e]`` and component c.
+#
+# Performance notes (XLA CPU, measured at r2 = 15,360 tets, experiments/bench_hessian.py):
+# * small batched contractions are sums of broadcast products over element-major (T, …)
+#   arrays, not einsum/matmul: batched 3×3 / 9×9 dot_generals run several times slower
+#   (G-contraction 12.9 ms as einsum, ~2.5–4.5 ms as broadcast sums; a batched matmul with a
+#   transposed operand 17 ms against 2 ms);
+# * XLA fuses a cheap producer into every element of a consumer that reads it many times, so
+#   the (T,9,9) moduli and the contraction's intermediate are kept as buffers
+#   (:func:`_materialize`; without it 40 ms instead of ~6 ms); ``optimization_barrier`` does
+#   not prevent this on CPU;
+# * ``jnp.stack`` along a minor axis of many pieces is slow (a select chain per element), so
+#   per-element scalar code (Jacobi, SVD frame) runs on component-major (T,) arrays and is
+#   stacked once.
+
+_EPS3 = np.zeros((3, 3, 3))
+_EPS3[0, 1, 2] = _EPS3[1, 2, 0] = _EPS3[2, 0, 1] = 1.0
+_EPS3[0, 2, 1] = _EPS3[2, 1, 0] = _EPS3[1, 0, 2] = -1.0
+# ∂² det F/∂F_ia ∂F_jb = Σ_kc ε_ijk ε_abc F_kc, as a (9,9) table of (index into vec F, sign)
+_HJ = np.einsum("ijk,abc->iajbkc", _EPS3, _EPS3).reshape(9, 9, 9)
+_HJ_IDX = np.argmax(np.abs(_HJ), axis=-1)
+_HJ_SGN = np.take_along_axis(_HJ, _HJ_IDX[..., None], axis=-1)[..., 0]
+_I9 = np.eye(9)
+_IKJL = np.einsum("ik,jl->ijkl", _EYE, _EYE).reshape(9, 9)  # δ_ik δ_jl  (identity on vec F)
+_ILJK = np.einsum("il,jk->ijkl", _EYE, _EYE).reshape(9, 9)  # δ_il δ_jk  (transpose map)
+_IJKL = np.einsum("ij,kl->ijkl", _EYE, _EYE).reshape(9, 9)  # δ_ij δ_kl  (trace ⊗ trace)
+_P_SYM = 0.5 * (_IKJL + _ILJK)
+_P_VOL = _IJKL / 3.0
+_P_DEV = _P_SYM - _P_VOL
+
+
+def _bmm(A, B):
+    """Batched small matrix product (…,n,m)@(…,m,p) as a sum of broadcast products (fuses
+    into one elementwise loop on CPU)."""
+    out = A[..., :, 0, None] * B[..., None, 0, :]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k, None] * B[..., None, k, :]
+    return out
+
+
+def _outer9(a, b):
+    """(…,3,3) ⊗ (…,3,3) → (…,9,9): out[..., 3i+j, 3k+l] = a_ij b_kl."""
+    s = a.shape[:-2]
+    return a.reshape(s + (9, 1)) * b.reshape(s + (1, 9))
+
+
+def _t4(x):
+    """(…,3,3,3,3) → (…,9,9)."""
+    return x.reshape(x.shape[:-4] + (9, 9))
+
+
+def tangent_moduli(law: str, F, mu, lam):
+    """Tangent moduli A = ∂P/∂F = ∂²Ψ/∂F² [Pa] of ``law``, shape (…,9,9), written by hand
+    (index 3i+j for F_ij; batched over the leading axes of F (…,3,3), μ and λ (…)).
+
+    linear:   A = μ(δ_ik δ_jl + δ_il δ_jk) + λ δ_ij δ_kl.
+    stvk:     A = δ_ik S_lj + μ(F_il F_kj + (FFᵀ)_ik δ_jl) + λ F_ij F_kl,  S = 2μE + λ tr(E) I.
+    corotational (R the polar rotation, S = RᵀF, M = tr(S) I − S):
+              A = 2μ I + λ vec R ⊗ vec R + (λ(tr S − 3) − 2μ) Z M⁻¹ Zᵀ,
+              Z_{(k,l),q} = (R [e_q]×)_kl — from dR = R [w]×, w = M⁻¹ axial(RᵀdF − dFᵀR), with
+              the same ε regularisation of M as :func:`polar_rotation`'s JVP.
+    stable_neohookean: A = μ I + λ̂ cof F ⊗ cof F + (λ̂(J − 1) − μ) ∂²J/∂F²,
+              (∂²J/∂F²)_{(i,a),(j,b)} = Σ ε_ijk ε_abc F_kc.
+    neohookean (G = F⁻ᵀ): A = μ I + (μ − λ ln J) G_il G_kj + λ G_ij G_kl; raises (at run time)
+              for J ≤ 0 like :func:`psi`.
+    Checked against ``jax.jacfwd`` of :func:`first_piola` in the tests.
+    """
+    mu = jnp.asarray(mu, F.dtype)
+    lam = jnp.asarray(lam, F.dtype)
+    batch = F.shape[:-2]
+    m2 = mu[..., None, None]
+    l2 = lam[..., None, None]
+    I9 = jnp.asarray(_I9, F.dtype)
+    e = jnp.asarray(_EYE, F.dtype)  # typed constants: a NumPy float64 would promote float32 bodies
+    if law == "linear":
+        A = m2 * jnp.asarray(_IKJL + _ILJK, F.dtype) + l2 * jnp.asarray(_IJKL, F.dtype)
+        return jnp.broadcast_to(A, batch + (9, 9))
+    if law == "stvk":
+        E = 0.5 * (_T(F) @ F - e)
+        S = 2.0 * m2 * E + l2 * _tr(E)[..., None, None] * e
+        Ft = _T(F)
+        t1 = e[:, None, :, None] * _T(S)[..., None, :, None, :]  # δ_ik S_lj
+        t2 = F[..., :, None, None, :] * Ft[..., None, :, :, None]  # F_il F_kj
+        t3 = _bmm(F, Ft)[..., :, None, :, None] * e[None, :, None, :]  # (FFᵀ)_ik δ_jl
+        return _t4(t1 + m2[..., None, None] * (t2 + t3)) + l2 * _outer9(F, F)
+    if law == "corotational":
+        R = polar_rotation(F).astype(F.dtype)  # (polar_rotation itself promotes float32 to float64)
+        S = _T(R) @ F
+        S = 0.5 * (S + _T(S))
+        trS = _tr(S)
+        M = trS[..., None, None] * e - S
+        M = M + (1e-12 * (jnp.abs(trS) + 1.0))[..., None, None] * e
+        Minv = _cof(M) / _det(M)[..., None, None]  # M symmetric: M⁻¹ = cof(M)/det(M)
+        eps = jnp.asarray(_EPS3, F.dtype)
+        # Z[..., k, l, q] = Σ_m R_km ε_mql
+        Z = sum(R[..., :, m, None, None] * _T(eps[m])[None, :, :] for m in range(3))
+        Z = Z.reshape(batch + (9, 3))
+        ZMZ = _bmm(_bmm(Z, Minv), _T(Z))
+        k = (lam * (trS - 3.0) - 2.0 * mu)[..., None, None]
+        return 2.0 * m2 * I9 + l2 * _outer9(R, R) + k * ZMZ
+    if law == "stable_neohookean":
+        lh = lam + mu
+        J = _det(F)
+        Ff = F.reshape(batch + (9,))
+        HJ = jnp.asarray(_HJ_SGN, F.dtype) * Ff[..., _HJ_IDX]
+        g = _cof(F)
+        return m2 * I9 + lh[..., None, None] * _outer9(g, g) + (lh * (J - 1.0) - mu)[..., None, None] * HJ
+    if law == "neohookean":
+        J = _det(F)
+        J = eqx.error_if(
+            J,
+            jnp.any(J <= 0),
+            "classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where the "
+            "tangent is undefined; use law='stable_neohookean', smaller load steps or a smaller time step",
+        )
+        G = _cof(F) / J[..., None, None]
+        t = G[..., :, None, None, :] * _T(G)[..., None, :, :, None]  # G_il G_kj
+        return m2 * I9 + (mu - lam * jnp.log(J))[..., None, None] * _t4(t) + l2 * _outer9(G, G)
+    raise ValueError(f"unknown FEM law {law!r}; valid laws: {list(LAWS)}")
+
+
+def _materialize(a):
+    """Identity that makes XLA keep ``a`` as a buffer: ``a.at[0].set(a[0])``, a one-row
+    scatter (not fusible, updates in place).  XLA's CPU fusion otherwise inlines a producer
+    such as the (T,9,9) moduli into every element of a consumer that reads it many times
+    (the 12×12 contraction), recomputing it ~10× (measured 40 ms instead of 6 ms at r2);
+    ``lax.optimization_barrier`` is removed before fusion on CPU."""
+    return a.at[0].set(a[0])
+
+
+def _jacobi_rotate(A, V, p: int, q: int) -> None:
+    """One Jacobi rotation zeroing A[p][q] of a symmetric 3×3 matrix held as nested lists of
+    equally shaped arrays (in place); accumulates the rotation into the columns of V.
+
+    t = tan θ = 2 a_pq sgn(d) / (|d| + √(d² + 4 a_pq²)), d = a_qq − a_pp (the smaller root,
+    |θ| ≤ π/4; t = 0 when a_pq = 0, ±1 when d = 0), c = 1/√(1 + t²), s = t c."""
+    apq, app, aqq = A[p][q], A[p][p], A[q][q]
+    d = aqq - app
+    den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * apq * apq)
+    t = jnp.where(d >= 0, 2.0, -2.0) * apq / jnp.maximum(den, jnp.finfo(d.dtype).tiny)
+    c = jax.lax.rsqrt(1.0 + t * t)
+    s = t * c
+    r = 3 - p - q
+    arp, arq = A[r][p], A[r][q]
+    A[p][p] = app - t * apq
+    A[q][q] = aqq + t * apq
+    A[p][q] = A[q][p] = jnp.zeros_like(apq)
+    A[r][p] = A[p][r] = c * arp - s * arq
+    A[r][q] = A[q][r] = s * arp + c * arq
+    for k in range(3):
+        vkp, vkq = V[k][p], V[k][q]
+        V[k][p] = c * vkp - s * vkq
+        V[k][q] = s * vkp + c * vkq
+
+
+_SWEEP_LOOP = True  # a rolled lax.fori_loop over sweeps: same speed, ~3x faster compilation
+
+
+def _eigh3_lists(A, sweeps: int = 4):
+    """Cyclic Jacobi on a symmetric 3×3 matrix given as nested lists of arrays; returns
+    (eigenvalues [w0, w1, w2], V as nested lists, columns = eigenvectors)."""
+    one, zero = jnp.ones_like(A[0][0]), jnp.zeros_like(A[0][0])
+    V = [[one if i == j else zero for j in range(3)] for i in range(3)]
+
+    def sweep(_, carry):
+        a, v = carry
+        M = [[a[0], a[3], a[4]], [a[3], a[1], a[5]], [a[4], a[5], a[2]]]
+        W = [list(r) for r in (v[0:3], v[3:6], v[6:9])]
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            _jacobi_rotate(M, W, p, q)
+        return (M[0][0], M[1][1], M[2][2], M[0][1], M[0][2], M[1][2]), tuple(W[0] + W[1] + W[2])
+
+    carry = ((A[0][0], A[1][1], A[2][2], A[0][1], A[0][2], A[1][2]), tuple(V[0] + V[1] + V[2]))
+    if _SWEEP_LOOP:
+        a, v = jax.lax.fori_loop(0, sweeps, sweep, carry)
+    else:
+        for k in range(sweeps):
+            carry = sweep(k, carry)
+        a, v = carry
+    return [a[0], a[1], a[2]], [list(v[0:3]), list(v[3:6]), list(v[6:9])]
+
+
+def _components(M):
+    """(T,3,3) → nested lists of contiguous (T,) arrays (component-major: the per-element
+    scalar code below then vectorises over elements)."""
+    Mt = jnp.moveaxis(M, (-2, -1), (0, 1))
+    return [[Mt[i, j] for j in range(3)] for i in range(3)]
+
+
+def _from_components(L):
+    return jnp.moveaxis(jnp.stack([jnp.stack(r) for r in L]), (0, 1), (-2, -1))
+
+
+def _eigh3(M, sweeps: int = 4):
+    """Eigen-decomposition of symmetric 3×3 matrices (T,3,3) by cyclic Jacobi with a fixed
+    number of sweeps (branch-free, batched; 4 sweeps reach rounding level in float64 and
+    float32 on random, clustered and repeated spectra — quadratic convergence).  Returns
+    (w (T,3) unsorted, V (T,3,3) orthogonal with M ≈ V diag(w) Vᵀ)."""
+    w, V = _eigh3_lists(_components(M), sweeps)
+    return jnp.stack(w, -1), _from_components(V)
+
+
+def _svd_frame(F):
+    """Orthogonal U, V (T,3,3) (not necessarily rotations) with UᵀFV diagonal (to rounding).
+
+    V: Jacobi eigenvectors of C = FᵀF sorted by decreasing eigenvalue; b_i = F v_i;
+    u₁ = b₁/‖b₁‖, u₂ = Gram–Schmidt of b₂ against u₁ (any unit vector ⊥ u₁ when b₂ ≈ 0, flat
+    elements), u₃ = u₁ × u₂.  Backward stable: UᵀFV = Σ + O(ε‖F‖)."""
+    f = _components(F)
+    C = [[sum(f[k][i] * f[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    cs, Vl = _eigh3_lists(C)
+    vs = [[Vl[k][i] for k in range(3)] for i in range(3)]  # vs[i] = column i as 3 arrays
+    for i, j in ((0, 1), (1, 2), (0, 1)):  # sorting network, descending eigenvalues
+        sw = cs[i] < cs[j]
+        cs[i], cs[j] = jnp.where(sw, cs[j], cs[i]), jnp.where(sw, cs[i], cs[j])
+        vi, vj = vs[i], vs[j]
+        vs[i] = [jnp.where(sw, b, a) for a, b in zip(vi, vj)]
+        vs[j] = [jnp.where(sw, a, b) for a, b in zip(vi, vj)]
+    tiny = jnp.finfo(F.dtype).tiny
+
+    def mv(v):
+        return [sum(f[i][k] * v[k] for k in range(3)) for i in range(3)]
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    def cross(a, b):
+        return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+    b1, b2 = mv(vs[0]), mv(vs[1])
+    n1 = dot(b1, b1)
+    r1 = jax.lax.rsqrt(jnp.maximum(n1, tiny))
+    ok1 = n1 > tiny
+    u1 = [jnp.where(ok1, b1[k] * r1, float(k == 0)) for k in range(3)]
+    ub = dot(u1, b2)
+    w = [b2[k] - ub * u1[k] for k in range(3)]
+    nw = dot(w, w)
+    # fallback ⊥ u1: u1 × e_x or u1 × e_y, whichever is longer (one has ‖·‖² ≥ 1/2)
+    fa = [jnp.zeros_like(u1[0]), u1[2], -u1[1]]
+    fb = [-u1[2], jnp.zeros_like(u1[0]), u1[0]]
+    na, nb = dot(fa, fa), dot(fb, fb)
+    useb = nb > na
+    fc = [jnp.where(useb, b, a) for a, b in zip(fa, fb)]
+    rc = jax.lax.rsqrt(jnp.maximum(jnp.maximum(na, nb), tiny))
+    rw = jax.lax.rsqrt(jnp.maximum(nw, tiny))
+    okw = nw > tiny
+    u2 = [jnp.where(okw, w[k] * rw, fc[k] * rc) for k in range(3)]
+    u3 = cross(u1, u2)
+    U = [[u[k] for u in (u1, u2, u3)] for k in range(3)]
+    V = [[v[k] for v in vs] for k in range(3)]
+    return _from_components(U), _from_components(V)
+
+
+# K[(k,l), n] = Σ_ij U_ki V_lj W[i,j,n]: columns vec(u_i v_iᵀ) (scaling) then
+# vec(u_i v_jᵀ ± u_j v_iᵀ)/√2 for (i,j) = (0,1), (0,2), (1,2) (flip +, twist −)
+_MODE_W = np.zeros((3, 3, 9))
+for _i in range(3):
+    _MODE_W[_i, _i, _i] = 1.0
+for _n, (_i, _j) in enumerate(((0, 1), (0, 2), (1, 2))):
+    _MODE_W[_i, _j, 3 + 2 * _n] = _MODE_W[_j, _i, 3 + 2 * _n] = 1.0 / np.sqrt(2.0)
+    _MODE_W[_i, _j, 4 + 2 * _n], _MODE_W[_j, _i, 4 + 2 * _n] = 1.0 / np.sqrt(2.0), -1.0 / np.sqrt(2.0)
+
+
+def _mode_basis(U, V):
+    """Orthogonal (T,9,9) K whose columns are the invariant directions of isotropic moduli."""
+    T = U.shape[0]
+    W = jnp.asarray(_MODE_W, U.dtype)
+    UW = _materialize(sum(U[:, :, i, None, None] * W[i] for i in range(3)))  # t k j n
+    K = sum(UW[:, :, None, j, :] * V[:, None, :, j, None] for j in range(3))  # t k l n
+    return K.reshape(T, 9, 9)
+
+
+def _project_isotropic(A, F):
+    """PSD projection of the tangent moduli A (T,9,9) of an isotropic law at F (T,3,3).
+
+    For Ψ(Q₁FQ₂) = Ψ(F), Q_i ∈ SO(3), and F = UΣVᵀ (U, V orthogonal), the nine orthonormal
+    matrices vec(u_i v_iᵀ) (the *scaling* subspace, where A acts as a 3×3 block) and
+    vec(u_i v_jᵀ ± u_j v_iᵀ)/√2, i < j (the *flip* / *twist* modes, eigenvectors of A for
+    every isotropic law) split A into one 3×3 block and six eigenvalues (Teran, Sifakis,
+    Irving & Fedkiw 2005; Smith, de Goes & Kim 2019).  With K the (9,9) matrix of these
+    directions, Â = KᵀAK, Â_s = Ŵ diag(ŵ) Ŵᵀ its scaling block (Jacobi) and λ_m = Â_mm:
+        A⁺ = A − K D Kᵀ,   D = blockdiag(Ŵ diag(min(ŵ, 0)) Ŵᵀ, diag(min(λ_m, 0))),
+    the same matrix as clamping the eigenvalues of the 9×9 A, and A⁺ = A exactly wherever
+    A is already PSD."""
+    U, V = _svd_frame(F)
+    K = _materialize(_mode_basis(_materialize(U), _materialize(V)))
+    AK = _materialize(_bmm(A, K))  # batched jnp.matmul with a transposed operand is ~8x slower on CPU
+    # the 9 diagonal entries of KᵀAK and Â_01, Â_12, Â_02, as unrolled sums over p in two
+    # passes (XLA's CPU reduce of f64 slices, or one pass per entry, is several times slower)
+    dg = sum(K[:, p, :] * AK[:, p, :] for p in range(9))  # (T,9)
+    i_n, i_m = np.array([0, 1, 0]), np.array([1, 2, 2])
+    od = sum(K[:, p, i_n] * AK[:, p, i_m] for p in range(9))  # (T,3)
+    q = _materialize(jnp.concatenate([dg, od], -1).T)  # (12,T): Â_nn, then Â_01, Â_12, Â_02
+    d = [q[i] for i in range(12)]
+    ws, Ws = _eigh3_lists([[d[0], d[9], d[11]], [d[9], d[1], d[10]], [d[11], d[10], d[2]]])
+    neg = [jnp.minimum(w, 0.0) for w in ws]
+    Ns = _materialize(_from_components([[sum(Ws[i][k] * neg[k] * Ws[j][k] for k in range(3)) for j in range(3)] for i in range(3)]))
+    Dm = jnp.minimum(q[3:9].T, 0.0)
+    KD = jnp.concatenate([_bmm(K[..., :, :3], Ns), K[..., :, 3:] * Dm[..., None, :]], -1)
+    return A - _bmm(KD, _T(K))
+
+
+def _project_linear(mu, lam, dtype, batch):
+    """A⁺ of the small-strain law: A = 2μ P_dev + (2μ + 3λ) P_vol (+ 0 on skew dF), so
+    A⁺ = max(2μ, 0) P_dev + max(2μ + 3λ, 0) P_vol."""
+    mu = jnp.asarray(mu, dtype)[..., None, None]
+    lam = jnp.asarray(lam, dtype)[..., None, None]
+    A = jnp.maximum(2.0 * mu, 0.0) * jnp.asarray(_P_DEV, dtype) + jnp.maximum(2.0 * mu + 3.0 * lam, 0.0) * jnp.asarray(_P_VOL, dtype)
+    return jnp.broadcast_to(A, batch + (9, 9))
+
+
+def _project_eigh(A):
+    """A⁺ = Q diag(max(w, 0)) Qᵀ of the symmetric part of A by batched ``jnp.linalg.eigh``."""
+    w, Q = jnp.linalg.eigh(0.5 * (A + _T(A)))
+    return (Q * jnp.maximum(w, 0.0)[..., None, :]) @ _T(Q)
+
+
+PROJECTIONS = ("analytic", "eigh")
+
+
+def projected_tangent_moduli(law: str, F, mu, lam, projection: str = "analytic"):
+    """Positive semi-definite part A⁺ of :func:`tangent_moduli` (…,9,9) [Pa]: the negative
+    eigenvalues of the symmetric 9×9 A clamped to zero (Teran et al. 2005 style projection in
+    F-space, so every element Hessian V Gᵀ A⁺ G is PSD — what Newton needs where compressed or
+    inverted elements make the tangent indefinite).
+
+    ``projection="analytic"`` (default) uses the invariant subspaces of isotropic laws (see
+    :func:`_project_isotropic`; closed form for ``linear``); ``"eigh"`` clamps the
+    eigenvalues from a batched ``jnp.linalg.eigh`` (reference; ~70 ms at r2 on the 2-core
+    CPU against a few ms).  Both give the same matrix to rounding (tested)."""
+    if projection not in PROJECTIONS:
+        raise ValueError(f"unknown projection {projection!r}; valid: {list(PROJECTIONS)}")
+    batch = F.shape[:-2]
+    mu = jnp.broadcast_to(jnp.asarray(mu, F.dtype), batch).reshape(-1)
+    lam = jnp.broadcast_to(jnp.asarray(lam, F.dtype), batch).reshape(-1)
+    F = F.reshape(-1, 3, 3)
+    if law == "linear" and projection == "analytic":
+        Ap = _project_linear(mu, lam, F.dtype, F.shape[:-2])
+    else:
+        A = tangent_moduli(law, F, mu, lam)
+        Ap = _project_eigh(A) if projection == "eigh" else _project_isotropic(_materialize(A), F)
+    return Ap.reshape(batch + (9, 9))
+
+
+def _element_blocks(A, grad_n, vol):
+    """(T,9,9) moduli → (T,12,12) element Hessians in two passes (the intermediate kept as a
+    buffer: fusing it into the 144 outputs recomputes it, measured 6.2 vs 4.5 ms at r2):
+        B[t,c,j,b,d] = Σ_k A[(c,j),(d,k)] ∇N_bk,    H[t,(a,c),(b,d)] = V Σ_j ∇N_aj B[t,c,j,b,d]."""
+    A = A.reshape(A.shape[:-2] + (3, 3, 3, 3))  # t c j d k
+    gn = grad_n.astype(A.dtype)
+    Bm = _materialize(sum(A[:, :, :, None, :, k] * gn[:, None, None, :, None, k] for k in range(3)))  # t c j b d
+    H = sum(gn[:, :, None, None, None, j] * Bm[:, None, :, j, :, :] for j in range(3))  # t a c b d
+    return (H * vol.astype(A.dtype)[:, None, None, None, None]).reshape(A.shape[0], 12, 12)
+
+
+def element_hessians(x, body: TetBody, params: FEMParams, project: bool = False, projection: str = "analytic"):
+    """Element Hessians H_e = ∂²(V_e Ψ(F_e))/∂x_e² [N/m], shape (T,12,12).
+
+    H_e = V_e Gᵀ A_e G with A_e = ∂P/∂F (:func:`tangent_moduli`, the derivative of
+    :func:`first_piola`) and G[(c,j),(a,d)] = δ_cd ∇N_aj the map from the element's nodal
+    positions to F; row/column 3a + c for local node a of ``body.tets[e]`` and component c.
+    Summed over elements these give the Hessian of :func:`energy` (tests: ``jax.hessian``
+    per element and ``jax.jvp(jax.grad(energy))`` products).
+
+    ``project=True`` replaces A_e by its PSD part A_e⁺ (negative eigenvalues of the
+    symmetric 9×9 clamped to zero, :func:`projected_tangent_moduli`), making every H_e PSD
+    (it is then not the exact Hessian where elements are strongly compressed or inverted).
+    ``projection`` selects how ("analytic" default, "eigh" reference).  The result has the
+    dtype of x (μ, λ are cast to it); works under jit/vmap.
+    """
+    _check_x(x, body)
+    F = deformation_gradient(x, body)
+    mu = jnp.asarray(params.mu, F.dtype)
+    lam = jnp.asarray(params.lam, F.dtype)
+    if project:
+        A = projected_tangent_moduli(body.law, F, mu, lam, projection)
+    else:
+        A = tangent_moduli(body.law, F, mu, lam)
+    return _element_blocks(_materialize(A), body.grad_n, body.vol)
+
+
+__all__ += ["tangent_moduli", "projected_tangent_moduli", "element_hessians", "PROJECTIONS"]

@@ -327,3 +327,49 @@ def thigh_network(
     surf = make_body(X, surface.edges(), law="linear", damping_normalised=False)
     vol = make_body(X, np.stack([np.arange(n), n + np.arange(n)], axis=1), anchors=anchors, law=volume_law, damping_normalised=False)
     return surf, vol
+
+
+# ----------------------------------------------------------------------------------------
+# Element Hessians (tangent stiffness blocks)
+def element_hessians(x, body: SpringBody, params: Mapping, project: bool = False) -> jax.Array:
+    """Per-spring Hessians of the elastic energy [N/m], shape (S,6,6).
+
+    With d = p_i − p_j, l = ‖d‖, u = d/l and the law's tension t = ∂E_s/∂l and stiffness
+    t' = ∂²E_s/∂l² (autodiff of the law energy, as in :func:`gradient`):
+        K_s = t' u uᵀ + (t/l)(I − u uᵀ),     H_s = [[K_s, −K_s], [−K_s, K_s]],
+    rows/columns 3a + c for the spring's two points a = 0 (``pairs[s,0]``), 1 and component
+    c.  Rows of an anchor point (index ≥ N) are dropped by the assembly (their connectivity
+    entry is −1 in :func:`hessian_conn`).  ``project=True`` uses max(t', 0) and max(t/l, 0)
+    (SPEC: "use max(s, 0) in the Jacobian"), so every H_s is PSD (a compressed spring's
+    negative geometric stiffness t/l < 0 is dropped).  Elastic energy only, not damping.
+    """
+    pts = _points(x, body)
+    d = pts[body.pairs[:, 0]] - pts[body.pairs[:, 1]]
+    l = jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-30)
+    fn, _ = SPRING_LAWS[body.law]
+    p = dict(params)
+    p["rest"] = body.rest
+    dl = l - body.rest.astype(l.dtype)
+    # the law energy is a sum of per-spring terms, so the jvp with ones is the diagonal t'
+    t, tp = jax.jvp(jax.grad(lambda z: jnp.sum(fn(z, p))), (dl,), (jnp.ones_like(dl),))
+    t, tp = t.astype(l.dtype), tp.astype(l.dtype)
+    a = t / l
+    if project:
+        a = jnp.maximum(a, 0.0)
+        tp = jnp.maximum(tp, 0.0)
+    u = d / l[:, None]
+    uu = u[:, :, None] * u[:, None, :]
+    K = tp[:, None, None] * uu + a[:, None, None] * (jnp.eye(3, dtype=l.dtype) - uu)
+    sgn = jnp.asarray([[1.0, -1.0], [-1.0, 1.0]], l.dtype)
+    H = sgn[None, :, None, :, None] * K[:, None, :, None, :]  # (S,2,3,2,3)
+    return H.reshape(-1, 6, 6)
+
+
+def hessian_conn(body: SpringBody) -> np.ndarray:
+    """Connectivity (S,2) int of the spring Hessian blocks for the sparse assembly:
+    ``body.pairs`` with anchor indices (≥ N) replaced by −1 (host NumPy)."""
+    pairs = np.asarray(body.pairs).astype(np.int64)
+    return np.where(pairs >= body.n_nodes, -1, pairs)
+
+
+__all__ += ["element_hessians", "hessian_conn"]

@@ -1,0 +1,343 @@
+"""Solvers: Newton convergence orders, inner solvers against a dense solve, an independent P1 code
+(scikit-fem) on the same mesh, implicit vs explicit vs diffrax, stability at dt = 1/20 s, the
+stable-step estimate against the exact generalized eigenvalue, implicit-differentiation Taylor
+tests, vmap over parameters, and failure reporting."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import tissuejax as tj
+from tissuejax import terms
+from tissuejax.models import fem
+from tissuejax.solvers import dynamic, linear, newton, ode, sparse, static
+from tissuejax.solvers import system as S
+from tissuejax.solvers.newton import NewtonOptions
+
+G = jnp.array([0.0, 0.0, -9.81])
+
+
+def beam_system(res=(6, 2, 2), law="stable_neohookean", E=50e3, nu=0.45, rho=1000.0):
+    mesh = tj.mesh.beam(res)
+    body = fem.make_body(mesh, law)
+    p = fem.make_params(mesh, E=E, nu=nu, rho=rho)
+    m = np.asarray(fem.lumped_mass(body, p.rho))
+    fixed = np.zeros(mesh.n_nodes, bool)
+    fixed[mesh.node_sets["clamp"]] = True
+    system = S.make_system([terms.fem_term("beam", body), terms.gravity_term("gravity", m)], m, fixed)
+    params = {"beam": p, "gravity": {"g": G}}
+    return mesh, system, params
+
+
+@functools.lru_cache(maxsize=None)
+def _beam(res=(6, 2, 2), law="stable_neohookean", E=50e3):
+    return beam_system(res, law, E)
+
+
+def tip(mesh, x):
+    t = mesh.node_sets["tip"]
+    return jnp.mean(x[t, 2] - jnp.asarray(mesh.nodes)[t, 2])
+
+
+DIRECT = NewtonOptions(linear="direct", project=False, rtol=1e-11, atol=0.0, max_iter=30)
+
+
+# ------------------------------------------------------------------------------ Newton orders
+def _orders(res_hist):
+    r = np.asarray(res_hist)
+    r = r[np.isfinite(r)]
+    return r
+
+
+def test_full_newton_converges_quadratically():
+    mesh, system, params = _beam()
+    x0 = jnp.asarray(mesh.nodes)
+    out = static.solve_static(system, params, x0, options=DIRECT, load_steps=2)
+    r = _orders(out.infos[-1].residuals) / float(out.infos[-1].f_ref)
+    assert r[-1] < 1e-11
+    # in the asymptotic range the exponent log r_{k+1} / log r_k approaches 2
+    tail = [(a, b) for a, b in zip(r[:-1], r[1:]) if a < 1e-2 and b > 1e-15]
+    assert tail, r
+    for a, b in tail:
+        assert np.log(b) / np.log(a) > 1.7, r
+
+
+def test_modified_newton_converges_linearly_and_to_the_same_answer():
+    mesh, system, params = _beam()
+    x0 = jnp.asarray(mesh.nodes)
+    full = static.solve_static(system, params, x0, options=DIRECT, load_steps=2)
+    mod_opts = dataclasses.replace(DIRECT, method="modified", refresh=1000, max_iter=200, rtol=1e-9)
+    mod = static.solve_static(system, params, full.x * 0 + x0, options=mod_opts, load_steps=2)
+    np.testing.assert_allclose(np.asarray(mod.x), np.asarray(full.x), atol=1e-8)
+    r = _orders(mod.infos[-1].residuals)
+    ratios = (r[1:] / r[:-1])[len(r) // 2:]
+    # linear: asymptotically a constant contraction factor below 1 that does not collapse to 0
+    assert np.all(ratios < 0.9), ratios
+    assert ratios.min() > 1e-2 and ratios.max() / ratios.min() < 1.5, ratios
+    assert mod.newton_iterations > full.newton_iterations
+
+
+# ------------------------------------------------------------------------------ inner solvers
+def test_sor_cg_direct_equal_dense_solve():
+    mesh, system, params = _beam((4, 2, 2))
+    x = jnp.asarray(mesh.nodes) + 1e-3 * jnp.asarray(np.random.default_rng(0).standard_normal((mesh.n_nodes, 3)))
+    vals = sparse.apply_dirichlet(system.pattern, S.hessian_values(system, params, x, project=True), system.fixed)
+    A = sparse.to_scipy(system.pattern, vals).toarray()
+    b = jnp.asarray(np.random.default_rng(1).standard_normal((mesh.n_nodes, 3))) * S.free_mask(system)
+    ref = np.linalg.solve(A, np.asarray(b).reshape(-1)).reshape(-1, 3)
+    P = linear.make_preconditioner("block_jacobi", system.pattern, vals)
+    u_cg, info = linear.cg(lambda v: sparse.matvec(system.pattern, vals, v), b, None, P, rtol=1e-13, maxiter=5000)
+    plan = linear.sor_plan(system.pattern)
+    u_sor, sinfo = linear.sor(system.pattern, vals, plan, b, omega=1.5, rtol=1e-12, max_sweeps=20000)
+    u_dir, _ = linear.direct(system.pattern, vals, b)
+    scale = np.abs(ref).max()
+    for u in (u_cg, u_sor, u_dir):
+        np.testing.assert_allclose(np.asarray(u), ref, atol=1e-8 * scale)
+    assert int(info.iterations) < 5000 and int(sinfo.iterations) < 20000
+
+
+def test_cg_survives_indefinite_operator():
+    A = jnp.diag(jnp.array([2.0, 1.0, -1.0]))
+    b = jnp.array([1.0, 1.0, 1.0])
+    u, info = linear.cg(lambda v: A @ v, b, rtol=1e-12, maxiter=10)
+    assert bool(info.negative_curvature)
+    assert np.all(np.isfinite(np.asarray(u)))
+    assert float(jnp.dot(b, u)) > 0  # a descent direction for the quadratic 0.5 u'Au - b'u
+
+
+# ------------------------------------------------------------------------------ scikit-fem
+def test_linear_static_beam_equals_scikit_fem():
+    skfem = pytest.importorskip("skfem")
+    from skfem.models.elasticity import lame_parameters, linear_elasticity
+
+    res = (10, 2, 2)
+    mesh, system, params = beam_system(res, law="linear")
+    x0 = jnp.asarray(mesh.nodes)
+    out = static.solve_static(system, params, x0, options=DIRECT)
+    u = np.asarray(out.x - x0)
+
+    m = skfem.MeshTet(mesh.nodes.T.copy(), mesh.tets.T.copy())
+    ib = skfem.Basis(m, skfem.ElementVector(skfem.ElementTetP1()))
+    K = skfem.asm(linear_elasticity(*lame_parameters(50e3, 0.45)), ib)
+
+    @skfem.LinearForm
+    def gravity(v, w):
+        return -1000.0 * 9.81 * v[2]
+
+    f = skfem.asm(gravity, ib)
+    D = ib.get_dofs(lambda X: np.isclose(X[0], 0.0)).all()
+    u_sk = skfem.solve(*skfem.condense(K, f, D=D))[ib.nodal_dofs].T
+    assert np.abs(u - u_sk).max() <= 1e-6 * np.abs(u_sk).max()
+
+
+# ------------------------------------------------------------------------------ dynamics
+def _simulate(step, state, n):
+    for _ in range(n):
+        state = step(state)
+    return state
+
+
+def test_implicit_explicit_and_diffrax_agree_at_small_dt():
+    mesh, system, params = _beam((4, 2, 2), E=20e3)
+    x0 = jnp.asarray(mesh.nodes)
+    s0 = dynamic.initial_state(x0)
+    h_stable = float(dynamic.stable_time_step(system, params, x0))
+    h = 0.25 * h_stable
+    T = 0.04
+    n = int(np.ceil(T / h))
+    h = T / n
+    ex = jax.jit(lambda s: dynamic.explicit_step(system, params, s, h))
+    im_opts = dynamic.ImplicitOptions(newton=NewtonOptions(linear="direct", rtol=1e-10, max_iter=10))
+    im = jax.jit(lambda s: dynamic.implicit_step(im_opts, system, params, s, h)[0])
+    se = _simulate(ex, s0, n)
+    si = _simulate(im, s0, n)
+    sol = ode.simulate_ode(system, params, x0, t1=T, rtol=1e-8, atol=1e-11)
+    z_ex, z_im, z_ode = float(tip(mesh, se.x)), float(tip(mesh, si.x)), float(tip(mesh, sol.ys[0][-1]))
+    assert abs(z_ex - z_ode) < 0.01 * abs(z_ode)
+    assert abs(z_im - z_ode) < 0.03 * abs(z_ode)  # first order: O(h ω) numerical damping
+
+
+def _oscillator():
+    """A soft cantilever released from a deformed shape (no damping)."""
+    mesh, system, params = _beam((4, 2, 2), E=20e3)
+    x0 = jnp.asarray(mesh.nodes)
+    return mesh, system, params, x0
+
+
+def test_implicit_bounded_where_symplectic_diverges_at_20hz():
+    mesh, system, params, x0 = _oscillator()
+    h = 1.0 / 20.0
+    h_stable = float(dynamic.stable_time_step(system, params, x0))
+    assert h > 2 * h_stable  # the case the seed moved to implicit integration for
+    s0 = dynamic.initial_state(x0)
+    ex = jax.jit(lambda s: dynamic.explicit_step(system, params, s, h))
+    se = s0
+    for _ in range(20):
+        se = ex(se)
+    amp_ex = float(jnp.max(jnp.abs(se.x - x0)))
+    assert not np.isfinite(amp_ex) or amp_ex > 1.0  # metres: blown up
+    im_opts = dynamic.ImplicitOptions(newton=NewtonOptions(linear="direct", max_iter=20))
+    im = jax.jit(lambda s: dynamic.implicit_step(im_opts, system, params, s, h))
+    si = s0
+    amps = []
+    for _ in range(40):
+        si, info = im(si)
+        assert bool(info.converged)
+        amps.append(float(jnp.max(jnp.abs(si.x - x0))))
+    assert max(amps) < 0.1  # bounded: centimetres of sag on a 10 cm beam
+    assert amps[-1] < 0.95 * max(amps)  # and numerically damped toward equilibrium
+
+
+def test_stable_time_step_within_factor_two():
+    mesh, system, params, x0 = _oscillator()
+    vals = sparse.apply_dirichlet(system.pattern, S.hessian_values(system, params, x0, project=True), system.fixed)
+    K = sparse.to_scipy(system.pattern, vals).toarray()
+    free = np.asarray(~system.fixed).reshape(-1)
+    m = np.repeat(np.asarray(system.mass), 3)
+    w2 = scipy.linalg.eigh(K[np.ix_(free, free)], np.diag(m[free]), eigvals_only=True)[-1]
+    h_exact = 2.0 / np.sqrt(w2)
+    h_pow = float(dynamic.stable_time_step(system, params, x0))
+    h_ger = float(dynamic.stable_time_step(system, params, x0, method="gershgorin"))
+    assert 0.5 < h_pow / h_exact < 2.0
+    assert 0.5 < h_ger / h_exact <= 1.0 + 1e-9  # a bound: never above the true limit here
+    # and the estimate separates stable from unstable runs of symplectic Euler (undamped)
+    xpert = x0 + 1e-4 * jnp.asarray(np.random.default_rng(0).standard_normal(x0.shape)) * S.free_mask(system)
+    for factor, stable in ((0.5, True), (2.0, False)):
+        h = factor * h_pow
+        step = jax.jit(lambda s: dynamic.explicit_step(system, params, s, h))
+        s = dynamic.State(xpert, jnp.zeros_like(x0), jnp.asarray(0.0))
+        for _ in range(400):
+            s = step(s)
+        amp = float(jnp.max(jnp.abs(s.x - x0)))
+        assert (np.isfinite(amp) and amp < 0.5) == stable, (factor, amp)  # bounded swing vs blow-up
+
+
+def test_check_time_step_names_the_bound():
+    with pytest.raises(dynamic.TimeStepError, match="stability bound"):
+        dynamic.check_time_step(1e-2, 1e-3)
+
+
+# ------------------------------------------------------------------------------ gradients
+def _taylor(f, g, theta, direction, eps=(1e-2, 5e-3, 2.5e-3)):
+    f0 = f(theta)
+    slope = float(jnp.vdot(g, direction))
+    errs = [abs(f(theta + e * direction) - f0 - e * slope) for e in eps]
+    return errs, slope
+
+
+def test_static_solution_gradient_taylor():
+    mesh, system, params = _beam()
+    x0 = jnp.asarray(mesh.nodes)
+    opts = NewtonOptions(linear="direct", rtol=1e-12, atol=0.0, max_iter=40)
+
+    def tip_of(scale):
+        p = dict(params)
+        p["beam"] = params["beam"]._replace(mu=params["beam"].mu * scale[0], lam=params["beam"].lam * scale[1])
+        x, _ = static.equilibrium_path(system, p, x0, n_steps=2, options=opts)
+        return tip(mesh, x)
+
+    theta = jnp.array([1.0, 1.0])
+    g = jax.grad(tip_of)(theta)
+    d = jnp.array([0.7, -0.4])
+    errs, slope = _taylor(lambda t: float(tip_of(t)), g, theta, d)
+    assert abs(slope) > 1e-4  # the tip moves with the stiffness
+    # second-order remainder: halving eps divides the error by ~4
+    assert errs[1] < errs[0] / 3 and errs[2] < errs[1] / 3, errs
+    # forward mode agrees with reverse mode
+    jf = jax.jvp(tip_of, (theta,), (d,))[1]
+    np.testing.assert_allclose(float(jf), slope, rtol=1e-6)
+
+
+def test_implicit_rollout_gradient_taylor_with_checkpoint():
+    mesh, system, params = _beam((4, 2, 2), E=20e3)
+    x0 = jnp.asarray(mesh.nodes)
+    opts = dynamic.ImplicitOptions(alpha=2.0, newton=NewtonOptions(linear="direct", rtol=1e-12, atol=0.0, max_iter=20))
+    h = 0.02
+
+    def final_tip(theta):
+        p = dict(params)
+        p["beam"] = params["beam"]._replace(mu=params["beam"].mu * theta[0])
+        v0 = jnp.zeros_like(x0).at[:, 2].set(theta[1]) * S.free_mask(system)
+        s0 = dynamic.initial_state(x0, v0)
+        step = lambda s, xf: dynamic.implicit_step(opts, system, p, s, h, xf)
+        final, outs, _ = dynamic.rollout(step, s0, 5, checkpoint=True)
+        return tip(mesh, final.x)
+
+    theta = jnp.array([1.0, 0.05])
+    g = jax.grad(final_tip)(theta)
+    d = jnp.array([0.5, 0.3])
+    errs, slope = _taylor(lambda t: float(final_tip(t)), g, theta, d)
+    assert abs(slope) > 1e-5
+    assert errs[1] < errs[0] / 3 and errs[2] < errs[1] / 3, errs
+
+
+def test_vmap_static_solve_over_parameter_batch():
+    mesh, system, params = _beam((4, 2, 2))
+    x0 = jnp.asarray(mesh.nodes)
+    opts = NewtonOptions(linear="cg", rtol=1e-10, max_iter=40)
+    scales = jnp.array([0.8, 1.0, 1.5])
+
+    def solve(s):
+        p = dict(params)
+        p["beam"] = params["beam"]._replace(mu=params["beam"].mu * s, lam=params["beam"].lam * s)
+        x, info = static.equilibrium_path(system, p, x0, n_steps=2, options=opts)
+        return tip(mesh, x), info.converged[-1]
+
+    tips, conv = jax.jit(jax.vmap(solve))(scales)
+    assert bool(jnp.all(conv))
+    for s, t in zip(scales, tips):
+        ref, _ = solve(s)
+        np.testing.assert_allclose(float(t), float(ref), rtol=1e-7)
+    assert float(tips[0]) < float(tips[1]) < float(tips[2]) < 0  # stiffer beams sag less
+
+
+# ------------------------------------------------------------------------------ failures
+def test_diverging_static_solve_raises_and_saves_last_good_state(tmp_path):
+    mesh, system, params = _beam((4, 2, 2))
+    x0 = jnp.asarray(mesh.nodes)
+    p = dict(params)
+    p["gravity"] = {"g": jnp.array([0.0, 0.0, -9.81e5])}  # absurd load
+    opts = NewtonOptions(linear="cg", max_iter=2, line_search=True)
+    path = tmp_path / "last_good.h5"
+    with pytest.raises(static.SolverError, match="static solve failed at load factor") as e:
+        static.solve_static(system, p, x0, options=opts, load_steps=1, max_halvings=2, save_on_failure=path)
+    assert e.value.state is not None and np.all(np.isfinite(e.value.state))
+    from tissuejax import results
+
+    st = results.load_state(path)
+    np.testing.assert_allclose(st["x"], e.value.state)
+
+
+def test_bad_inputs_are_clear_errors():
+    mesh, system, params = _beam((4, 2, 2))
+    x0 = jnp.asarray(mesh.nodes)
+    with pytest.raises(ValueError, match="NaN"):
+        static.solve_static(system, params, x0.at[0, 0].set(jnp.nan))
+    with pytest.raises(ValueError, match="nodes"):
+        static.solve_static(system, params, x0[:-1])
+    with pytest.raises(KeyError, match="missing"):
+        static.solve_static(system, {"beam": params["beam"]}, x0)
+    with pytest.raises(ValueError, match="method"):
+        NewtonOptions(method="quasi")
+    with pytest.raises(ValueError, match="matrix_free"):
+        NewtonOptions(operator="matrix_free", linear="sor")
+
+
+def test_matrix_free_and_sor_newton_reach_the_direct_answer():
+    mesh, system, params = _beam((4, 2, 2))
+    x0 = jnp.asarray(mesh.nodes)
+    ref = static.solve_static(system, params, x0, options=DIRECT).x
+    for opts in (
+        NewtonOptions(operator="matrix_free", precond="none", rtol=1e-9, max_iter=40),
+        NewtonOptions(linear="sor", lin_rtol=1e-6, lin_maxiter=5000, rtol=1e-9, max_iter=60),
+        NewtonOptions(linear="cg", precond="jacobi", rtol=1e-9, forcing=True, max_iter=40),
+    ):
+        out = static.solve_static(system, params, x0, options=opts)
+        np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)

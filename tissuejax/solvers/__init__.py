@@ -1,0 +1,11 @@
+"""Solvers: they see only a total energy (a :class:`~tissuejax.solvers.system.System`), a lumped
+mass and constraints — never which model produced the energy.
+
+* :mod:`.sparse` — 3×3 block-sparse tangent matrices assembled from element Hessian blocks.
+* :mod:`.linear` — CG (Jacobi / block-Jacobi / AMG preconditioned), multicolour SOR, direct.
+* :mod:`.system` — composition of energy terms, Dirichlet constraints, mass.
+* :mod:`.static` — full and modified Newton–Raphson with line search and load stepping.
+* :mod:`.dynamic` — implicit Euler (incremental potential; Baraff–Witkin one-iteration mode),
+  explicit symplectic / forward Euler, stable time-step estimate, rollouts.
+* :mod:`.ode` — diffrax integration of the same ODE.
+"""

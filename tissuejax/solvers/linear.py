@@ -1,0 +1,277 @@
+r"""Inner linear solvers for Newton and implicit steps: A u = b with A symmetric (the tangent
+stiffness, plus M/h² in dynamics), on vectors shaped like the positions (N,3).
+
+* :func:`cg` — preconditioned conjugate gradients (Hestenes–Stiefel) in ``lax.while_loop``:
+  r = b − A u; z = P⁻¹ r; p = z; repeat α = rᵀz / pᵀAp, u += α p, r −= α A p, z = P⁻¹ r,
+  β = r⁺ᵀz⁺ / rᵀz, p = z + β p; stop when ‖r‖ ≤ max(rtol ‖b‖, atol) or after ``maxiter``.
+  **Indefinite operators do not break it**: on negative or zero curvature pᵀAp ≤ 0 it stops and
+  returns the iterate so far (Steihaug truncation), or, on the very first iteration, the
+  preconditioned steepest-descent direction P⁻¹b scaled by rᵀz/|pᵀAp| — both are descent
+  directions for the Newton line search.  The info says it happened.
+* preconditioners built from the assembled 3×3 blocks: ``"jacobi"`` (diagonal), ``"block_jacobi"``
+  (inverse node blocks, seed-style 3×3 block-Jacobi), ``"none"``.
+* :func:`sor` — the seed's SOR, as **multicolour block SOR**: nodes are coloured so that no two
+  nodes of one colour share a block; within a colour all block updates
+  u_i ← (1 − ω) u_i + ω A_ii⁻¹ (b_i − Σ_{j≠i} A_ij u_j) are independent (Gauss–Seidel order is
+  colour by colour), so each sweep costs one sparse product and vectorises.  Converges for SPD A
+  and 0 < ω < 2.
+* ``"lu"`` preconditioner — a host-side SuperLU factorisation kept by handle (:func:`lu_factor`,
+  :func:`lu_preconditioner`) and refreshed only when CG needs too many iterations, so one
+  factorisation preconditions many Newton iterations and time steps.
+* :func:`direct` — sparse LU (SuperLU through SciPy, minimum-degree ordering) on the host via
+  ``jax.pure_callback``: exact and robust for small and medium systems; it works under ``jit``
+  and ``vmap`` (sequentially) but runs on the CPU host even when JAX runs on a GPU.
+
+All take the matrix as (pattern, values) from :mod:`.sparse`; :func:`cg` takes any linear
+``matvec`` (assembled or matrix-free).  Gradients through solves are not taken through these
+iterations: the static and implicit solvers differentiate the equilibrium implicitly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import sparse
+
+__all__ = ["CGInfo", "cg", "make_preconditioner", "SORPlan", "sor_plan", "sor", "direct", "PRECONDITIONERS"]
+
+PRECONDITIONERS = ("none", "jacobi", "block_jacobi", "amg", "lu")
+
+
+class CGInfo(NamedTuple):
+    """iterations; relative residual ‖r‖/‖b‖ at exit; negative_curvature (bool) — exited on pᵀAp ≤ 0."""
+
+    iterations: jax.Array
+    residual: jax.Array
+    negative_curvature: jax.Array
+
+
+def _dot(a, b):
+    return jnp.sum(a * b)
+
+
+def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e-6, atol=0.0, maxiter: int = 200):
+    """Solve A u = b by preconditioned CG (module docstring).  Returns (u, :class:`CGInfo`).
+
+    ``matvec(v) -> A v`` and ``precond(r) -> P⁻¹ r`` act on arrays shaped like ``b``;
+    ``x0`` warm-starts (default 0).  Jittable; ``maxiter`` is static."""
+    precond = precond or (lambda r: r)
+    u0 = jnp.zeros_like(b) if x0 is None else x0
+    r0 = b - matvec(u0) if x0 is not None else b
+    z0 = precond(r0)
+    bnorm = jnp.sqrt(_dot(b, b))
+    tiny = jnp.finfo(b.dtype).tiny
+    stop = jnp.maximum(rtol * bnorm, atol)
+
+    def cond(s):
+        u, r, z, p, rz, k, neg = s
+        return (k < maxiter) & (jnp.sqrt(_dot(r, r)) > stop) & ~neg
+
+    def body(s):
+        u, r, z, p, rz, k, neg = s
+        Ap = matvec(p)
+        pAp = _dot(p, Ap)
+        bad = ~(pAp > 0)
+        alpha = rz / jnp.where(bad, 1.0, pAp)
+        # negative curvature: keep u (k > 0), or take the scaled preconditioned residual (k == 0)
+        alpha_first = rz / jnp.maximum(jnp.abs(pAp), tiny + 1e-30 * rz)
+        u_new = jnp.where(bad, jnp.where(k == 0, u + alpha_first * p, u), u + alpha * p)
+        r_new = jnp.where(bad, r, r - alpha * Ap)
+        z_new = precond(r_new)
+        rz_new = _dot(r_new, z_new)
+        beta = rz_new / jnp.where(rz == 0, 1.0, rz)
+        p_new = z_new + beta * p
+        return u_new, r_new, z_new, p_new, rz_new, k + 1, bad
+
+    init = (u0, r0, z0, z0, _dot(r0, z0), jnp.asarray(0, jnp.int32), jnp.asarray(False))
+    u, r, _, _, _, k, neg = jax.lax.while_loop(cond, body, init)
+    res = jnp.sqrt(_dot(r, r)) / jnp.where(bnorm > 0, bnorm, 1.0)
+    return u, CGInfo(k, res, neg)
+
+
+def _safe_inv3(D):
+    """Batched inverse of 3×3 blocks; singular blocks (zero stiffness, e.g. an isolated node)
+    fall back to a scaled identity so the preconditioner stays finite."""
+    det = jnp.linalg.det(D)
+    scale = jnp.maximum(jnp.abs(jnp.trace(D, axis1=-2, axis2=-1)) / 3.0, 1e-300)
+    ok = jnp.abs(det) > 1e-12 * scale**3
+    Dsafe = jnp.where(ok[:, None, None], D, jnp.eye(3, dtype=D.dtype) * scale[:, None, None])
+    return jnp.linalg.inv(Dsafe)
+
+
+def make_preconditioner(kind: str, pattern, values, amg=None) -> Callable:
+    """P⁻¹ as a function (N,3) → (N,3) from assembled ``values`` on ``pattern``:
+    ``"none"``, ``"jacobi"``, ``"block_jacobi"`` or ``"amg"`` (needs an AMG hierarchy ``amg``)."""
+    if kind == "none":
+        return lambda r: r
+    if kind == "lu":
+        raise ValueError("preconditioner 'lu' is managed by the Newton solver (lu_factor / lu_preconditioner)")
+    if kind == "amg":
+        if amg is None:
+            raise ValueError("preconditioner 'amg' needs an AMG hierarchy (built by the static/implicit driver)")
+        from . import amg as amg_mod
+
+        return lambda r: amg_mod.vcycle(amg, r.reshape(-1)).reshape(r.shape)
+    D = sparse.diagonal_blocks(pattern, values)
+    if kind == "jacobi":
+        d = jnp.diagonal(D, axis1=-2, axis2=-1)
+        dinv = jnp.where(d > 0, 1.0 / jnp.where(d > 0, d, 1.0), 1.0)
+        return lambda r: dinv * r
+    if kind == "block_jacobi":
+        Dinv = _safe_inv3(D)
+        return lambda r: jnp.einsum("nij,nj->ni", Dinv, r)
+    raise ValueError(f"unknown preconditioner {kind!r}; valid: {list(PRECONDITIONERS)}")
+
+
+# ------------------------------------------------------------------------------------------
+# multicolour block SOR
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class SORPlan:
+    """Per colour c: ``nodes[c]`` (n_c,) the nodes of that colour, and its off-diagonal blocks as
+    ``local_row[c]`` (index into nodes[c]), ``col[c]`` (global node) and ``slot[c]`` (block slot)."""
+
+    nodes: tuple
+    local_row: tuple
+    col: tuple
+    slot: tuple
+
+
+def sor_plan(pattern) -> SORPlan:
+    """Host-side colouring and per-colour block lists for :func:`sor` (build once per pattern)."""
+    colour = np.asarray(sparse.node_coloring(pattern))
+    row = np.asarray(pattern.row)
+    col = np.asarray(pattern.col)
+    off = row != col
+    nodes, lrow, cols, slots = [], [], [], []
+    for c in range(int(colour.max()) + 1):
+        nc = np.nonzero(colour == c)[0]
+        pos = np.full(colour.size, -1)
+        pos[nc] = np.arange(nc.size)
+        sel = np.nonzero(off & (colour[row] == c))[0]
+        nodes.append(jnp.asarray(nc, jnp.int32))
+        lrow.append(jnp.asarray(pos[row[sel]], jnp.int32))
+        cols.append(jnp.asarray(col[sel], jnp.int32))
+        slots.append(jnp.asarray(sel, jnp.int32))
+    return SORPlan(tuple(nodes), tuple(lrow), tuple(cols), tuple(slots))
+
+
+def sor(pattern, values, plan: SORPlan, b, x0=None, *, omega=1.5, rtol=1e-4, max_sweeps: int = 50, check_every: int = 5):
+    """Multicolour block SOR sweeps for A u = b (module docstring), from ``x0`` (default 0),
+    until ‖b − A u‖ ≤ rtol ‖b‖ (checked every ``check_every`` sweeps) or ``max_sweeps``.
+    Returns (u, :class:`CGInfo`) with iterations = sweeps."""
+    Dinv = _safe_inv3(sparse.diagonal_blocks(pattern, values))
+    u0 = jnp.zeros_like(b) if x0 is None else x0
+    bnorm = jnp.sqrt(_dot(b, b))
+
+    def sweep(u):
+        for nodes, lr, col, slot in zip(plan.nodes, plan.local_row, plan.col, plan.slot):
+            s = jax.ops.segment_sum(jnp.einsum("kij,kj->ki", values[slot], u[col]), lr, num_segments=nodes.shape[0])
+            new = jnp.einsum("nij,nj->ni", Dinv[nodes], b[nodes] - s)
+            u = u.at[nodes].set((1.0 - omega) * u[nodes] + omega * new)
+        return u
+
+    def resid(u):
+        r = b - sparse.matvec(pattern, values, u)
+        return jnp.sqrt(_dot(r, r)) / jnp.where(bnorm > 0, bnorm, 1.0)
+
+    def cond(s):
+        u, k, res = s
+        return (k < max_sweeps) & (res > rtol)
+
+    def body(s):
+        u, k, _ = s
+        u = jax.lax.fori_loop(0, check_every, lambda i, v: sweep(v), u)
+        return u, k + check_every, resid(u)
+
+    u, k, res = jax.lax.while_loop(cond, body, (u0, jnp.asarray(0, jnp.int32), resid(u0)))
+    return u, CGInfo(k, res, jnp.asarray(False))
+
+
+# ------------------------------------------------------------------------------------------
+# direct sparse solve on the host
+def _host_lu(row, col, values, n_nodes: int, dtype=np.float64):
+    """SuperLU factor of the assembled matrix (host), or None if it is exactly singular."""
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spla
+
+    row = np.asarray(row)
+    col = np.asarray(col)
+    values = np.asarray(values, dtype=dtype)
+    n = n_nodes * 3
+    r = (row[:, None, None] * 3 + np.arange(3)[None, :, None]).repeat(3, axis=2)
+    c = (col[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1)
+    A = sps.csc_matrix((values.reshape(-1), (r.reshape(-1), c.reshape(-1))), shape=(n, n))
+    try:
+        return spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    except RuntimeError:
+        return None
+
+
+def _host_direct(row, col, values, b):
+    b = np.asarray(b)
+    lu = _host_lu(row, col, values, b.shape[0])
+    if lu is None:  # exactly singular: report as NaN, the caller's checks turn it into an error
+        return np.full(b.shape, np.nan, b.dtype)
+    return lu.solve(b.reshape(-1).astype(np.float64)).reshape(b.shape).astype(b.dtype)
+
+
+# Host-side cache of factorisations, so one LU can precondition CG over many Newton iterations
+# and time steps (the factorisation reused while the tangent changes slowly).  A handle is a
+# plain int32 that travels through jitted code; the factor itself stays on the host.
+_FACTORS: dict[int, object] = {}
+_NEXT = [1]
+_KEEP = 8  # factorisations kept alive (oldest evicted)
+
+
+def _host_factor(row, col, values, n_nodes):
+    # float32 factors: half the memory traffic per triangular solve; CG runs in the caller's
+    # precision, so only the preconditioner is single precision
+    lu = _host_lu(row, col, values, int(np.asarray(n_nodes)), np.float32)
+    h = _NEXT[0]
+    _NEXT[0] += 1
+    if lu is not None:
+        _FACTORS[h] = lu
+        for old in sorted(_FACTORS)[:-_KEEP]:
+            del _FACTORS[old]
+    return np.asarray(h if lu is not None else -1, np.int32)
+
+
+def _host_factor_solve(handle, r):
+    r = np.asarray(r)
+    lu = _FACTORS.get(int(np.asarray(handle)))
+    if lu is None:  # evicted or singular: identity (CG then still converges, slowly)
+        return r
+    return lu.solve(r.reshape(-1).astype(np.float32)).reshape(r.shape).astype(r.dtype)
+
+
+def lu_factor(pattern, values) -> jax.Array:
+    """Factor the assembled matrix on the host (SciPy SuperLU) and return an int32 handle
+    (−1 if singular) usable inside ``jit``: :func:`lu_preconditioner` applies it."""
+    return jax.pure_callback(_host_factor, jax.ShapeDtypeStruct((), jnp.int32), pattern.row, pattern.col, values, jnp.asarray(pattern.n_nodes), vmap_method="sequential")
+
+
+def lu_preconditioner(handle) -> Callable:
+    """P⁻¹ r = (LU)⁻¹ r with a (possibly lagged) factorisation from :func:`lu_factor`: an exact
+    solve for the matrix it was built from, an excellent preconditioner for nearby ones."""
+
+    def apply(r):
+        return jax.pure_callback(_host_factor_solve, jax.ShapeDtypeStruct(r.shape, r.dtype), handle, r, vmap_method="sequential")
+
+    return apply
+
+
+def direct(pattern, values, b):
+    """Solve A u = b exactly by sparse LU on the host (SciPy SuperLU).  Returns (u, CGInfo) with
+    iterations = 1; a singular matrix gives NaN, which callers report as a failed solve."""
+    out = jax.ShapeDtypeStruct(b.shape, b.dtype)
+    u = jax.pure_callback(_host_direct, out, pattern.row, pattern.col, values, b, vmap_method="sequential")
+    r = b - sparse.matvec(pattern, values, u)
+    bnorm = jnp.sqrt(_dot(b, b))
+    res = jnp.sqrt(_dot(r, r)) / jnp.where(bnorm > 0, bnorm, 1.0)
+    return u, CGInfo(jnp.asarray(1, jnp.int32), res, jnp.asarray(False))

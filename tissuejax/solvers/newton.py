@@ -1,0 +1,390 @@
+r"""Newton–Raphson minimisation of Φ(x) = E(x; θ, s) + Q(x) under Dirichlet constraints — the one
+non-linear solver behind static resolution (seed eq. (20)) and implicit Euler (seed eqs. (18)–(19)).
+
+Q is an optional quadratic added by implicit Euler (the incremental potential):
+
+    Q(x) = ½ Σ_i c_i m_i ‖x_i − y_i‖² + ½ κ (x − x₀)ᵀ K₀ (x − x₀)
+
+(c = 1/h² + α/h, y the inertial target, κ = β/h with K₀ the tangent at the step start: Rayleigh
+damping αM + βK).  Iteration k (seed eq. (20), SPEC §5.3):
+
+    R_k = free ⊙ ∇Φ(x_k)                      residual force [N] on the free DOFs
+    stop if ‖R_k‖ ≤ atol + rtol · f_ref        (f_ref: the larger of ‖R₀‖ and the external load norm)
+    K   = ∇²Φ(x_k)            full Newton,  or  K refreshed every m iterations (modified Newton)
+    solve K Δ = −R_k           CG (Jacobi / block-Jacobi / AMG), multicolour SOR or direct LU
+    x_{k+1} = x_k + ω Δ        ω from a backtracking (Armijo) line search on Φ, halving from
+                               ``omega`` down to ``omega_min`` (the seed's relaxation weight)
+
+Indefinite tangents: with ``project="auto"`` (default) Newton assembles the exact tangent and,
+only in an iteration where it proves indefinite (CG meets pᵀAp ≤ 0, or the step is not a descent
+direction), re-assembles it with every element Hessian projected to positive semi-definite
+(measured: the base beam sag converges in 12 exact-Newton iterations, but in 42 with the
+projection always on, because compressed elements keep it active at the solution).
+``project=True`` always projects; ``project=False`` never does.  Projection makes every element Hessian positive
+semi-definite before assembly (clamped eigenvalues of ∂P/∂F for FEM, max(t,0) and
+max(t′,0) for springs, curvature term dropped for contact), so the assembled K is PSD on the free
+DOFs and CG, SOR and the Cholesky-like LU stay well defined; Newton then converges linearly rather
+than quadratically while elements are compressed past their stability limit.  Matrix-free CG
+(exact Hessian–vector products, no projection possible) relies on CG's negative-curvature
+truncation (:func:`~tissuejax.solvers.linear.cg`).  If the step is not a descent direction the
+solver falls back to the preconditioned gradient.
+
+Gradients: :func:`minimize` attaches an implicit-function-theorem derivative to the solution —
+for any tangent of (system, θ, targets, Q), ẋ solves ∇²Φ ẋ = −∂(∇Φ)/∂(·) on the free DOFs
+(ẋ = target tangent on prescribed DOFs), through ``lax.custom_linear_solve`` so both ``jax.jvp``
+and ``jax.grad`` work and no Newton or CG iteration is ever unrolled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import linear, sparse
+from . import system as sysm
+
+__all__ = ["NewtonOptions", "NewtonInfo", "Quadratic", "minimize", "STATUS"]
+
+STATUS = {0: "converged", 1: "maximum iterations reached", 2: "non-finite residual (NaN/inf): the state diverged", 3: "line search failed: no decrease of the energy along the Newton direction"}
+
+
+@dataclasses.dataclass(frozen=True)
+class NewtonOptions:
+    """Newton solver settings (static: part of the compiled function's identity).
+
+    method: ``"newton"`` (tangent every iteration) or ``"modified"`` (tangent every ``refresh``
+    iterations; SPEC default m = 5).  linear: ``"cg"``, ``"sor"`` or ``"direct"``.  precond for CG:
+    ``"block_jacobi"`` (default), ``"jacobi"``, ``"none"``, ``"amg"``.  operator: ``"assembled"``
+    (element Hessian blocks) or ``"matrix_free"`` (``jax.jvp`` products; CG only).
+    Tolerances: converge when ‖R‖ ≤ atol + rtol·f_ref [N]; inner tolerance ``lin_rtol`` (CG relative
+    residual; with ``forcing=True`` the Eisenstat–Walker forcing term
+    η_k = clip(0.9 (‖R_k‖/‖R_{k−1}‖)², lin_rtol, 0.1) is used instead, so early iterations do
+    less inner work).  omega: first trial step (seed's relaxation weight, default 1);
+    omega_min: smallest step of the halving line search (SPEC: 1/16)."""
+
+    method: str = "newton"
+    refresh: int = 5
+    linear: str = "cg"
+    precond: str = "block_jacobi"
+    operator: str = "assembled"
+    max_iter: int = 20
+    rtol: float = 1e-6
+    atol: float = 1e-10
+    lin_rtol: float = 1e-6
+    lin_maxiter: int = 1000
+    forcing: bool = False
+    sor_omega: float = 1.5
+    omega: float = 1.0
+    omega_min: float = 1.0 / 16.0
+    line_search: bool = True
+    project: bool | str = "auto"
+    armijo: float = 1e-4
+    tangent_rtol: float = 1e-10
+    lu_refresh_iters: int = 20
+
+    def __post_init__(self):
+        checks = [
+            (self.method in ("newton", "modified"), f"method must be 'newton' or 'modified', got {self.method!r}"),
+            (self.linear in ("cg", "sor", "direct"), f"linear must be 'cg', 'sor' or 'direct', got {self.linear!r}"),
+            (self.precond in linear.PRECONDITIONERS, f"precond must be one of {list(linear.PRECONDITIONERS)}, got {self.precond!r}"),
+            (self.operator in ("assembled", "matrix_free"), f"operator must be 'assembled' or 'matrix_free', got {self.operator!r}"),
+            (not (self.operator == "matrix_free" and self.linear != "cg"), "operator='matrix_free' works only with linear='cg' (SOR and direct need the assembled matrix)"),
+            (self.max_iter >= 1 and self.refresh >= 1, "max_iter and refresh must be >= 1"),
+            (0 < self.sor_omega < 2, f"SOR needs 0 < sor_omega < 2, got {self.sor_omega}"),
+            (0 < self.omega_min <= self.omega <= 1, f"need 0 < omega_min <= omega <= 1, got omega={self.omega}, omega_min={self.omega_min}"),
+            (self.rtol >= 0 and self.atol >= 0 and self.lin_rtol > 0, "tolerances must be non-negative (lin_rtol > 0)"),
+            (self.project in (True, False, "auto"), f"project must be True, False or 'auto', got {self.project!r}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"NewtonOptions: {msg}")
+
+
+class NewtonInfo(NamedTuple):
+    """Diagnostics returned with every solve.
+
+    iterations; converged (bool); status (int, see :data:`STATUS`); residuals (max_iter+1,) the
+    residual norms ‖R_k‖ [N] (NaN after exit); inner_iterations (max_iter,) CG iterations / SOR
+    sweeps per Newton iteration; step_sizes (max_iter,) the accepted ω; negative_curvature (int)
+    the number of inner solves that hit pᵀAp ≤ 0; f_ref [N] the force scale of the relative
+    tolerance."""
+
+    iterations: jax.Array
+    converged: jax.Array
+    status: jax.Array
+    residuals: jax.Array
+    inner_iterations: jax.Array
+    step_sizes: jax.Array
+    negative_curvature: jax.Array
+    f_ref: jax.Array
+    factor: Any = None
+
+
+class Quadratic(NamedTuple):
+    """The implicit-Euler quadratic Q (module docstring): cm (N,) = c·m [kg/s²], y (N,3) [m],
+    x0 (N,3) [m], kappa = β/h [1/s... dimensionless×K], k0 (B,3,3) tangent blocks at x0 or None."""
+
+    cm: jax.Array
+    y: jax.Array
+    x0: jax.Array
+    kappa: Any = None
+    k0: Any = None
+
+
+# ------------------------------------------------------------------------------------------
+def _phi(system, params, load, quad, x):
+    e = sysm.energy(system, params, x, load)
+    if quad is not None:
+        d = x - quad.y
+        e = e + 0.5 * jnp.sum(quad.cm[:, None] * d * d)
+        if quad.k0 is not None:
+            dx = x - quad.x0
+            e = e + 0.5 * quad.kappa * jnp.sum(dx * sparse.matvec(system.pattern, quad.k0, dx))
+    return e
+
+
+def _grad(system, params, load, quad, x):
+    return jax.grad(lambda y: _phi(system, params, load, quad, y))(x)
+
+
+def _values(system, params, quad, x, project):
+    diag = None if quad is None else quad.cm
+    v = sysm.hessian_values(system, params, x, project=project, diag=diag)
+    if quad is not None and quad.k0 is not None:
+        v = v + quad.kappa * quad.k0
+    return sparse.apply_dirichlet(system.pattern, v, system.fixed)
+
+
+def _operator(opts, system, params, load, quad, x, values):
+    free = sysm.free_mask(system, x.dtype)
+    if opts.operator == "assembled":
+        return lambda v: sparse.matvec(system.pattern, values, v)
+
+    def mv(v):
+        hv = jax.jvp(lambda y: _grad(system, params, load, quad, y), (x,), (free * v,))[1]
+        return free * hv + (1.0 - free) * v
+
+    return mv
+
+
+def _inner_solve(opts, system, values, matvec, b, amg, plan, rtol, P=None):
+    if opts.linear == "direct":
+        return linear.direct(system.pattern, values, b)
+    if opts.linear == "sor":
+        return linear.sor(system.pattern, values, plan, b, omega=opts.sor_omega, rtol=rtol, max_sweeps=opts.lin_maxiter)
+    # matrix-free CG has no assembled diagonal: it runs unpreconditioned
+    if P is None and opts.operator == "assembled":
+        P = linear.make_preconditioner(opts.precond, system.pattern, values, amg)
+    return linear.cg(matvec, b, None, P, rtol=rtol, maxiter=opts.lin_maxiter)
+
+
+class _State(NamedTuple):
+    x: jax.Array
+    k: jax.Array
+    values: Any
+    res: jax.Array
+    res_prev: jax.Array
+    hist: jax.Array
+    inner: jax.Array
+    steps: jax.Array
+    neg: jax.Array
+    status: jax.Array
+    done: jax.Array
+    factor: jax.Array
+    last_inner: jax.Array
+
+
+def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, amg, plan, factor=None):
+    """The Newton loop (jittable).  Returns (x, NewtonInfo)."""
+    dt = x_start.dtype
+    free = sysm.free_mask(system, dt)
+    x = sysm.apply_fixed(system, x_start, x_fixed)
+    assembled = opts.operator == "assembled"
+    g0 = free * _grad(system, params, load, quad, x)
+    # force scale: the larger of the initial residual and the external (load-term) forces
+    gl = jnp.zeros_like(x)
+    for spec, body in zip(system.specs, system.bodies):
+        if spec.load:
+            gl = gl + jax.grad(lambda y: spec.energy(y, body, params[spec.name]))(x)
+    f_ref = jnp.maximum(jnp.linalg.norm(g0), load * jnp.linalg.norm(free * gl))
+    tol = opts.atol + opts.rtol * f_ref
+    r0 = jnp.linalg.norm(g0)
+    if assembled:  # placeholder of the right shape; iteration 0 always assembles
+        shape = jax.eval_shape(lambda: _values(system, params, quad, x, opts.project is True))
+        values0 = jnp.zeros(shape.shape, shape.dtype)
+    else:
+        values0 = jnp.zeros((), dt)
+    n = opts.max_iter
+    nan_vec = jnp.full((n + 1,), jnp.nan, dt)
+    st = _State(
+        x=x, k=jnp.asarray(0, jnp.int32), values=values0, res=r0, res_prev=r0,
+        hist=nan_vec.at[0].set(r0), inner=jnp.zeros((n,), jnp.int32), steps=jnp.zeros((n,), dt),
+        neg=jnp.asarray(0, jnp.int32), status=jnp.where(jnp.isfinite(r0), jnp.where(r0 <= tol, 0, 1), 2).astype(jnp.int32),
+        done=(r0 <= tol) | ~jnp.isfinite(r0),
+        factor=jnp.asarray(-1 if factor is None else factor, jnp.int32),
+        last_inner=jnp.asarray(0, jnp.int32),
+    )
+    use_lu = assembled and opts.linear == "cg" and opts.precond == "lu"
+
+    def cond(s: _State):
+        return (s.k < n) & ~s.done
+
+    def body(s: _State):
+        x = s.x
+        g = free * _grad(system, params, load, quad, x)
+        if assembled:
+            refresh = (opts.method == "newton") | (s.k % opts.refresh == 0)
+            values = jax.lax.cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), lambda: s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
+        else:
+            values = s.values
+        matvec = _operator(opts, system, params, load, quad, x, values)
+        if opts.forcing:
+            eta = jnp.clip(0.9 * (s.res / s.res_prev) ** 2, opts.lin_rtol, 0.1)
+            eta = jnp.where(s.k == 0, 0.1, eta)
+        else:
+            eta = opts.lin_rtol
+        handle = s.factor
+        P = None
+        if use_lu:  # (re)factor only when there is none or the lagged one needed too many CG iterations
+            need = (s.factor < 0) | (s.last_inner > opts.lu_refresh_iters)
+            handle = jax.lax.cond(need, lambda: linear.lu_factor(system.pattern, values), lambda: s.factor)
+            P = linear.lu_preconditioner(handle)
+        d, info = _inner_solve(opts, system, values, matvec, -g, amg, plan, eta, P)
+        d = free * d
+        slope = jnp.sum(g * d)
+        bad_dir = ~(slope < 0) | ~jnp.all(jnp.isfinite(d))
+        if assembled and opts.project == "auto":
+            # the exact tangent was indefinite (CG met negative curvature, or the step is not a
+            # descent direction): redo this iteration with PSD-projected element Hessians
+            def projected():
+                vp = _values(system, params, quad, x, True)
+                dp, ip = _inner_solve(opts, system, vp, _operator(opts, system, params, load, quad, x, vp), -g, amg, plan, eta, P)
+                return free * dp, ip
+
+            redo = info.negative_curvature | bad_dir
+            d, info = jax.lax.cond(redo, projected, lambda: (d, info))
+            info = info._replace(negative_curvature=redo)
+            slope = jnp.sum(g * d)
+            bad_dir = ~(slope < 0) | ~jnp.all(jnp.isfinite(d))
+        # not a descent direction (failed inner solve): fall back to the scaled gradient
+        gg = jnp.sum(g * g)
+        d = jnp.where(bad_dir, -g * (gg / jnp.maximum(jnp.sum(g * matvec(g)), 1e-30 * gg)), d)
+        slope = jnp.sum(g * d)
+        phi0 = _phi(system, params, load, quad, x)
+        tolE = 64 * jnp.finfo(dt).eps * jnp.abs(phi0)
+
+        def ls_cond(c):
+            a, phi_a = c
+            ok = phi_a <= phi0 + opts.armijo * a * slope + tolE
+            return ~ok & (a > opts.omega_min * 1.0000001)
+
+        def ls_body(c):
+            a, _ = c
+            a = a * 0.5
+            pa = _phi(system, params, load, quad, x + a * d)
+            return a, jnp.where(jnp.isfinite(pa), pa, jnp.inf)
+
+        a0 = jnp.asarray(opts.omega, dt)
+        if opts.line_search:
+            pa0 = _phi(system, params, load, quad, x + a0 * d)
+            a, phi_a = jax.lax.while_loop(ls_cond, ls_body, (a0, jnp.where(jnp.isfinite(pa0), pa0, jnp.inf)))
+            ls_ok = jnp.isfinite(phi_a) & (phi_a <= phi0 + opts.armijo * a * slope + tolE)
+            # near convergence the energy decrease drowns in round-off (Φ sums terms much larger
+            # than their difference): then accept the full step if it reduces the residual force
+            r_full = jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d))
+            rescue = ~ls_ok & jnp.isfinite(r_full) & (r_full < s.res)
+            a = jnp.where(rescue, a0, a)
+            ls_ok = ls_ok | rescue
+        else:
+            a, ls_ok = a0, jnp.asarray(True)
+        x_new = jnp.where(ls_ok, x + a * d, x)
+        r_new = jnp.linalg.norm(free * _grad(system, params, load, quad, x_new))
+        finite = jnp.isfinite(r_new) & jnp.all(jnp.isfinite(x_new))
+        conv = finite & (r_new <= tol)
+        status = jnp.where(~finite, 2, jnp.where(conv, 0, jnp.where(ls_ok, 1, 3))).astype(jnp.int32)
+        # keep the last good state when the step produced non-finite values
+        x_keep = jnp.where(finite, x_new, x)
+        return _State(
+            x=x_keep, k=s.k + 1, values=values, res=jnp.where(finite, r_new, s.res), res_prev=s.res,
+            hist=s.hist.at[s.k + 1].set(r_new), inner=s.inner.at[s.k].set(info.iterations),
+            steps=s.steps.at[s.k].set(a), neg=s.neg + info.negative_curvature.astype(jnp.int32) + bad_dir.astype(jnp.int32),
+            status=status, done=conv | ~finite | (~ls_ok & opts.line_search),
+            factor=handle, last_inner=info.iterations,
+        )
+
+    s = jax.lax.while_loop(cond, body, st)
+    info = NewtonInfo(s.k, s.status == 0, s.status, s.hist, s.inner, s.steps, s.neg, f_ref, s.factor)
+    return s.x, info
+
+
+# ------------------------------------------------------------------------------------------
+# implicit differentiation of the minimiser
+def _residual(system, params, x_fixed, load, quad, x):
+    free = sysm.free_mask(system, x.dtype)
+    r = free * _grad(system, params, load, quad, x)
+    if x_fixed is None:
+        return r
+    return r + (1.0 - free) * (x - x_fixed)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _attach(opts, x_star, system, params, x_fixed, load, quad):
+    return x_star
+
+
+@_attach.defjvp
+def _attach_jvp(opts, primals, tangents):
+    x_star, system, params, x_fixed, load, quad = primals
+    _, d_sys, d_params, d_xf, d_load, d_quad = tangents
+    x = x_star
+    free = sysm.free_mask(system, x.dtype)
+    _, rhs = jax.jvp(lambda s, p, xf, l, q: _residual(s, p, xf, l, q, x), (system, params, x_fixed, load, quad), (d_sys, d_params, d_xf, d_load, d_quad))
+    dx_fixed = -(1.0 - free) * rhs
+
+    def hv(v):  # exact (unprojected) Hessian–vector product of Φ at the solution
+        return jax.jvp(lambda y: _grad(system, params, load, quad, y), (x,), (v,))[1]
+
+    b = -free * rhs - free * hv(dx_fixed)
+
+    if opts.operator == "assembled":
+        values = jax.lax.stop_gradient(_values(system, params, quad, x, project=False))
+
+        def matvec(v):
+            return sparse.matvec(system.pattern, values, v)
+    else:
+        values = None
+
+        def matvec(v):
+            return free * hv(free * v) + (1.0 - free) * v
+
+    def solve(mv, rhs_):
+        if (opts.linear == "direct" or opts.precond == "lu") and values is not None:
+            return linear.direct(system.pattern, values, rhs_)[0]
+        P = linear.make_preconditioner("block_jacobi", system.pattern, values) if values is not None else None
+        return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
+
+    dx_free = jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True)
+    return x_star, free * dx_free + dx_fixed
+
+
+def minimize(opts: NewtonOptions, system, params, x_fixed, x_start, load=1.0, quad: Quadratic | None = None, amg=None, plan=None, factor=None):
+    """Minimise Φ = E(·; θ, load) + Q from ``x_start`` with the prescribed DOFs at ``x_fixed``.
+
+    Returns (x*, :class:`NewtonInfo`).  Pure and jittable (``opts`` static); x* carries the
+    implicit-function-theorem derivative with respect to system, params, x_fixed, load and quad.
+    ``amg`` (a lagged AMG hierarchy), ``plan`` (an SOR plan) and ``factor`` (the handle of a
+    lagged LU factorisation, ``info.factor`` of a previous solve, for ``precond="lu"``) are
+    solver data, not differentiated."""
+    if opts.operator == "assembled" and not system.assembled:
+        raise ValueError("NewtonOptions(operator='assembled') needs Hessian hooks on every non-linear term; use operator='matrix_free'")
+    if opts.linear == "sor" and plan is None:
+        raise ValueError("linear='sor' needs an SOR plan: linear.sor_plan(system.pattern)")
+    sg = jax.lax.stop_gradient
+    load = jnp.asarray(load, x_start.dtype)
+    x_sol, info = _newton(opts, sg(system), sg(params), sg(x_fixed), sg(x_start), sg(load), sg(quad), sg(amg), plan, factor)
+    x = _attach(opts, x_sol, system, params, x_fixed, load, quad)
+    return x, info

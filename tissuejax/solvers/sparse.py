@@ -1,0 +1,262 @@
+r"""Symmetric 3×3 block-sparse matrices over N nodes (assembled tangent stiffness).
+
+A matrix K ∈ ℝ^{3N×3N} with DOF 3i + c (node i, component c) is stored as B 3×3 blocks
+``values[b] = K[3 row[b] : 3 row[b]+3, 3 col[b] : 3 col[b]+3]`` [N/m] on a
+:class:`BlockPattern` — the node pairs (i, j) that share an element, both (i, j) and (j, i),
+plus every diagonal (i, i) — sorted by (row, col) (block CSR order).
+
+Assembly.  An energy term with element connectivity ``conn`` (E, k) (entries −1: not a node,
+e.g. a spring's anchor) supplies element Hessians H_e (E, 3k, 3k), row/column 3a + c for
+local node a.  :func:`make_pattern` maps every local block (a, b) of every element to its
+block slot once on the host; :func:`assemble` then sums
+
+    K_{ij} = Σ_e Σ_{a,b : conn[e,a]=i, conn[e,b]=j} H_e[3a:3a+3, 3b:3b+3]
+
+with one scatter-add per term (slot −1 entries go to a dummy slot B that is dropped).
+All array code (:func:`assemble`, :func:`matvec`, :func:`diagonal_blocks`,
+:func:`apply_dirichlet`) is jittable, vmappable and differentiable; pattern construction,
+:func:`to_scipy` and :func:`node_coloring` run on the host (NumPy/SciPy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "BlockPattern",
+    "make_pattern",
+    "assemble",
+    "matvec",
+    "diagonal_blocks",
+    "apply_dirichlet",
+    "to_scipy",
+    "node_coloring",
+]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class BlockPattern:
+    """Sparsity pattern of a symmetric 3×3 block matrix over ``n_nodes`` nodes.
+
+    row (B,) int32 block rows, sorted (ties by column); col (B,) int32 block columns;
+    diag (N,) int32 slot of each node's diagonal block (always present); mirror (B,) int32
+    slot of the transposed block (col[b], row[b]).  The pattern is structurally symmetric:
+    (i, j) is a block iff (j, i) is.  Arrays are PyTree leaves; ``n_nodes`` = N and
+    ``n_blocks`` = B are static.
+    """
+
+    row: jax.Array
+    col: jax.Array
+    diag: jax.Array
+    mirror: jax.Array
+    n_nodes: int = dataclasses.field(metadata=dict(static=True))
+    n_blocks: int = dataclasses.field(metadata=dict(static=True))
+
+
+def _pairs(conn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For (E,k) conn: rows a[e, i, j] = conn[e, i], cols b[e, i, j] = conn[e, j] (E,k,k)
+    and the mask of pairs whose two entries are nodes."""
+    E, k = conn.shape
+    a = np.broadcast_to(conn[:, :, None], (E, k, k))
+    b = np.broadcast_to(conn[:, None, :], (E, k, k))
+    return a, b, (a >= 0) & (b >= 0)
+
+
+def make_pattern(n_nodes: int, conns: Sequence[np.ndarray]) -> tuple[BlockPattern, tuple[jax.Array, ...]]:
+    """Build the block pattern of all element connectivities ``conns`` (host, NumPy).
+
+    Each conn is an integer (E_k, k_k) array of node indices in 0..N−1, or −1 for "not a
+    node" (ignored: e.g. spring anchors).  Returns ``(pattern, slots)`` with ``slots[k]``
+    (E_k, k_k, k_k) int32: the block slot of local block (a, b) of element e, or B (a dummy
+    slot, dropped by :func:`assemble`) where conn[e, a] or conn[e, b] is −1.
+    """
+    N = int(n_nodes)
+    if N < 1:
+        raise ValueError(f"n_nodes must be >= 1, got {n_nodes}")
+    if isinstance(conns, np.ndarray) or hasattr(conns, "shape"):
+        raise TypeError("conns must be a sequence of (E, k) connectivity arrays, e.g. [body.tets]; wrap a single array in a list")
+    checked = []
+    for t, c in enumerate(conns):
+        c = np.asarray(c)
+        if c.ndim != 2 or not np.issubdtype(c.dtype, np.integer):
+            raise ValueError(f"conns[{t}] must be an integer (E, k) array, got dtype {c.dtype} and shape {c.shape}")
+        if c.size and (c.min() < -1 or c.max() >= N):
+            raise ValueError(f"conns[{t}] has node indices outside -1..{N - 1} (min {c.min()}, max {c.max()})")
+        checked.append(c.astype(np.int64))
+    keys = [np.arange(N, dtype=np.int64) * (N + 1)]  # every diagonal block
+    for c in checked:
+        a, b, ok = _pairs(c)
+        keys.append((a * N + b)[ok])
+    uk = np.unique(np.concatenate(keys))
+    B = int(uk.size)
+    row = (uk // N).astype(np.int32)
+    col = (uk % N).astype(np.int32)
+    diag = np.searchsorted(uk, np.arange(N, dtype=np.int64) * (N + 1)).astype(np.int32)
+    mirror = np.searchsorted(uk, col.astype(np.int64) * N + row).astype(np.int32)
+    slots = []
+    for c in checked:
+        a, b, ok = _pairs(c)
+        s = np.where(ok, np.searchsorted(uk, np.where(ok, a * N + b, 0)), B)
+        slots.append(jnp.asarray(s.astype(np.int32)))
+    pattern = BlockPattern(row=jnp.asarray(row), col=jnp.asarray(col), diag=jnp.asarray(diag), mirror=jnp.asarray(mirror), n_nodes=N, n_blocks=B)
+    return pattern, tuple(slots)
+
+
+def _materialize(a):
+    """Identity that keeps ``a`` a buffer in XLA (a one-row scatter is not fused; the same
+    device as ``tissuejax.models.fem._materialize``)."""
+    return a.at[0].set(a[0])
+
+
+def _check_values(pattern: BlockPattern, values) -> None:
+    if values.shape != (pattern.n_blocks, 3, 3):
+        raise ValueError(f"values must have shape ({pattern.n_blocks}, 3, 3) (one 3x3 block per pattern slot), got {tuple(values.shape)}")
+
+
+def _check_vector(pattern: BlockPattern, v, name: str = "v") -> None:
+    if v.shape != (pattern.n_nodes, 3):
+        raise ValueError(f"{name} must have shape ({pattern.n_nodes}, 3) (one 3-vector per node), got {tuple(v.shape)}")
+
+
+def assemble(pattern: BlockPattern, slots, blocks, diag=None) -> jax.Array:
+    """Sum element blocks into block values (B,3,3) [N/m].
+
+    ``slots`` / ``blocks``: sequences (one entry per term, matching :func:`make_pattern`'s
+    conns; a single array is accepted for one term) of slot arrays (E_k, k, k) and element
+    Hessians (E_k, 3k, 3k) with rows/columns 3a + c.  values[s] = Σ H_e[3a:3a+3, 3b:3b+3]
+    over all (e, a, b) with slots[e, a, b] = s (dummy slot B dropped).
+    ``diag``: optional (N,3) (added to the diagonal entries, e.g. lumped masses m_i/h²) or
+    (N,3,3) (added to the diagonal blocks).
+
+    The element Hessians are taken as symmetric: only their k(k+1)/2 blocks (a ≤ b) are
+    scatter-added, the diagonal ones (a = b) into D and the others into O, and
+        values[s] = D[s] + O[s] + O[mirror[s]]ᵀ
+    (an off-diagonal block (a, b) lands on the slot of (conn[a], conn[b]), which may be the
+    lower or the upper one; its transpose belongs to the mirror slot).  This halves the
+    scatter — the cost of the assembly on CPU (measured 3.4 vs 7 ms at r2) — and the result
+    is exactly symmetric.
+    """
+    if not isinstance(slots, (list, tuple)):
+        slots, blocks = (slots,), (blocks,)
+    if not isinstance(blocks, (list, tuple)) or len(blocks) != len(slots):
+        raise ValueError(f"assemble needs one block array per slot array; got {len(slots)} slot arrays and "
+                         f"{len(blocks) if isinstance(blocks, (list, tuple)) else 'a non-sequence of'} block arrays")
+    if not slots and diag is None:
+        raise ValueError("assemble needs at least one (slots, blocks) term or a diag")
+    dtypes = [b.dtype for b in blocks] + ([jnp.asarray(diag).dtype] if diag is not None else [])
+    dtype = jnp.result_type(*dtypes)
+    values = jnp.zeros((pattern.n_blocks, 3, 3), dtype)
+    offd = None
+    for t, (s, h) in enumerate(zip(slots, blocks)):
+        if s.ndim != 3 or s.shape[1] != s.shape[2]:
+            raise ValueError(f"slots[{t}] must have shape (E, k, k), got {tuple(s.shape)}")
+        E, k = s.shape[0], s.shape[1]
+        if h.shape != (E, 3 * k, 3 * k):
+            raise ValueError(f"blocks[{t}] must have shape ({E}, {3 * k}, {3 * k}) to match slots[{t}] {tuple(s.shape)}, got {tuple(h.shape)}")
+        hb = jnp.transpose(h.astype(dtype).reshape(E, k, 3, k, 3), (0, 1, 3, 2, 4)).reshape(E, k * k, 3, 3)
+        sf = s.reshape(E, k * k)
+        iu, ju = np.triu_indices(k, 1)
+        dia = np.arange(k) * (k + 1)
+        off = iu * k + ju
+        for acc, pick in (("d", dia), ("o", off)):
+            if pick.size == 0:
+                continue
+            # keep the updates a buffer: XLA's CPU scatter is a serial loop, and fusing the
+            # element Hessian computation into it (which it does under a joint jit) is ~3x slower
+            blk = _materialize(hb[:, pick].reshape(-1, 3, 3))
+            tgt = sf[:, pick].reshape(-1)
+            # slot B (anchors / padding) is out of bounds: mode="drop" discards it
+            if acc == "d":
+                values = values.at[tgt].add(blk, mode="drop")
+            else:
+                offd = (jnp.zeros_like(values) if offd is None else offd).at[tgt].add(blk, mode="drop")
+    if offd is not None:
+        values = values + offd + jnp.swapaxes(offd[pattern.mirror], -1, -2)
+    if diag is not None:
+        d = jnp.asarray(diag, dtype)
+        N = pattern.n_nodes
+        if d.shape == (N, 3):
+            d = d[:, :, None] * jnp.eye(3, dtype=dtype)
+        elif d.shape != (N, 3, 3):
+            raise ValueError(f"diag must have shape ({N}, 3) or ({N}, 3, 3), got {tuple(d.shape)}")
+        values = values.at[pattern.diag].add(d, unique_indices=True)
+    return values
+
+
+def matvec(pattern: BlockPattern, values, v) -> jax.Array:
+    """y = K v, (N,3): y_i = Σ_{b : row[b] = i} values[b] v_{col[b]} (gather, 3×3 products,
+    sorted segment sum)."""
+    _check_values(pattern, values)
+    _check_vector(pattern, v)
+    vc = v[pattern.col].astype(jnp.result_type(values.dtype, v.dtype))
+    prod = values[:, :, 0] * vc[:, None, 0] + values[:, :, 1] * vc[:, None, 1] + values[:, :, 2] * vc[:, None, 2]
+    return jax.ops.segment_sum(prod, pattern.row, num_segments=pattern.n_nodes, indices_are_sorted=True)
+
+
+def diagonal_blocks(pattern: BlockPattern, values) -> jax.Array:
+    """The N diagonal blocks K_ii (N,3,3) (for block-Jacobi and SOR)."""
+    _check_values(pattern, values)
+    return values[pattern.diag]
+
+
+def apply_dirichlet(pattern: BlockPattern, values, fixed) -> jax.Array:
+    """Eliminate prescribed DOFs symmetrically: zero the rows and columns of every DOF with
+    ``fixed`` (N,3) bool (or (N,) for whole nodes) True and set its diagonal entry to 1.
+
+    The result is the identity on the fixed DOFs and K restricted to the free DOFs elsewhere,
+    so it stays symmetric (and SPD on the free subspace when K is); solve K' u = r with
+    r = 0 on fixed DOFs for a zero increment there."""
+    _check_values(pattern, values)
+    fixed = jnp.asarray(fixed, bool)
+    N = pattern.n_nodes
+    if fixed.shape == (N,):
+        fixed = jnp.broadcast_to(fixed[:, None], (N, 3))
+    if fixed.shape != (N, 3):
+        raise ValueError(f"fixed must have shape ({N}, 3) or ({N},), got {tuple(fixed.shape)}")
+    fr = fixed[pattern.row]  # (B,3): row DOFs fixed
+    fc = fixed[pattern.col]
+    keep = ~fr[:, :, None] & ~fc[:, None, :]
+    out = jnp.where(keep, values, jnp.zeros((), values.dtype))
+    ones = (pattern.row == pattern.col)[:, None, None] & fr[:, :, None] & jnp.eye(3, dtype=bool)
+    return jnp.where(ones, jnp.ones((), values.dtype), out)
+
+
+def to_scipy(pattern: BlockPattern, values):
+    """The 3N×3N matrix as ``scipy.sparse.csr_matrix`` (host copy; DOF 3i + c)."""
+    import scipy.sparse as sp
+
+    _check_values(pattern, values)
+    row = np.asarray(pattern.row)
+    col = np.asarray(pattern.col)
+    vals = np.asarray(values)
+    N = pattern.n_nodes
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=N))]).astype(np.int64)
+    return sp.bsr_matrix((vals, col.astype(np.int64), indptr), shape=(3 * N, 3 * N)).tocsr()
+
+
+def node_coloring(pattern: BlockPattern) -> np.ndarray:
+    """Greedy distance-1 colouring of the node graph (host): colour[i] is the smallest
+    colour not used by an earlier neighbour j (a block (i, j), j ≠ i), so no two nodes that
+    share a block have the same colour — the nodes of one colour can be relaxed
+    simultaneously in multicolour SOR.  Returns (N,) int colours 0..C−1."""
+    row = np.asarray(pattern.row)
+    col = np.asarray(pattern.col)
+    N = pattern.n_nodes
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=N))])
+    colour = np.full(N, -1, dtype=np.int64)
+    cols = col.tolist()
+    ptr = indptr.tolist()
+    out = colour.tolist()
+    for i in range(N):
+        used = {out[j] for j in cols[ptr[i] : ptr[i + 1]] if j != i}
+        c = 0
+        while c in used:
+            c += 1
+        out[i] = c
+    return np.asarray(out, dtype=np.int64)

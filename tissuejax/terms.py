@@ -1,0 +1,88 @@
+r"""Glue between the models and the model-agnostic solvers: each function wraps one model as a
+:class:`tissuejax.solvers.system.Term` (energy, body, Hessian hook, connectivity, flags).
+
+Parameters of each term (what ``params[name]`` holds):
+
+* :func:`fem_term` — a :class:`~tissuejax.models.fem.FEMParams` (μ, λ, ρ per element).
+* :func:`spring_term` — the spring parameter dict of :func:`~tissuejax.models.springs.make_params`.
+* :func:`gravity_term` — ``{"g": (3,) m/s²}``; body = nodal masses (N,) [kg].  A load term.
+* :func:`force_term` — ``{"forces": (N,3) N}`` constant nodal forces.  A load term.
+* :func:`tool_term` — ``{"tool": Tool, "stiffness": k, "eps": ε}``: a rigid tool (its pose is a
+  parameter, so trajectories just update it and ``jax.grad`` with respect to it is the
+  reaction force); body = candidate nodes and nodal area weights.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .models import external, fem, springs
+from .solvers.system import Term
+from . import tools
+
+__all__ = ["fem_term", "spring_term", "gravity_term", "force_term", "tool_term", "pressure_forces"]
+
+
+def fem_term(name: str, body: fem.TetBody) -> Term:
+    """The elastic energy of a tetrahedral body (any law), with element Hessian blocks."""
+    return Term(name, fem.energy, body, hessian=fem.element_hessians, conn=np.asarray(body.tets))
+
+
+def spring_term(name: str, body: springs.SpringBody) -> Term:
+    """The elastic energy of a spring network (anchors are fixed points, not DOFs)."""
+    return Term(name, springs.energy, body, hessian=springs.element_hessians, conn=springs.hessian_conn(body))
+
+
+def _gravity(x, mass, p):
+    return external.gravity_energy(x, mass, p["g"])
+
+
+def gravity_term(name: str, mass) -> Term:
+    """Gravity on nodal masses (N,) [kg]: E = −Σ m_i g·x_i; params ``{"g": g}``."""
+    return Term(name, _gravity, np.asarray(mass), linear=True, load=True)
+
+
+def _forces(x, body, p):
+    return external.nodal_force_energy(x, p["forces"])
+
+
+def force_term(name: str) -> Term:
+    """Constant (dead) nodal forces; params ``{"forces": (N,3) N}``."""
+    return Term(name, _forces, None, linear=True, load=True)
+
+
+def _tool_energy(x, body, p):
+    return tools.contact_energy(x, p["tool"], p, nodes=body["nodes"], weights=body["weights"])
+
+
+def _tool_hessian(x, body, p, project):
+    return tools.contact_hessian_blocks(x, p["tool"], p, nodes=body["nodes"], weights=body["weights"], project=project)
+
+
+def tool_term(name: str, nodes, n_nodes: int, weights=None) -> Term:
+    """Frictionless penalty contact of a rigid tool with candidate ``nodes`` (n_c,) (e.g. the
+    surface nodes) weighted by ``weights`` (n_c,) (nodal areas [m²] → k in Pa/m; default 1 → k in N/m)."""
+    nodes = np.asarray(nodes, dtype=np.int64)
+    w = np.ones(nodes.shape[0]) if weights is None else np.asarray(weights, float)
+    if w.shape != nodes.shape:
+        raise ValueError(f"tool {name!r}: weights must have one entry per candidate node ({nodes.shape[0]}), got {w.shape}")
+    import jax.numpy as jnp
+
+    body = {"nodes": jnp.asarray(nodes, jnp.int32), "weights": jnp.asarray(w)}
+    return Term(name, _tool_energy, body, hessian=_tool_hessian, conn=tools.contact_conn(nodes, n_nodes))
+
+
+def pressure_forces(nodes: np.ndarray, faces: np.ndarray, pressure: float) -> np.ndarray:
+    """Nodal forces (N,3) [N] of a uniform dead pressure ``pressure`` [Pa] (> 0 pushes inward,
+    against the outward normal) on the triangles ``faces`` (F,3) of the reference surface:
+    f_i = −p Σ_{f∋i} A_f n_f / 3 (exact for P1 on flat faces; a dead load: the direction does
+    not follow the deformation — use it with :func:`force_term`)."""
+    X = np.asarray(nodes, float)
+    F = np.asarray(faces, np.int64)
+    if F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError(f"pressure faces must be (F,3) triangles, got {F.shape}")
+    an = 0.5 * np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])  # A n per face
+    f = np.zeros_like(X)
+    for k in range(3):
+        np.add.at(f, F[:, k], -pressure * an / 3.0)
+    return f
