@@ -298,6 +298,8 @@ def test_block_operator_formats_match_scipy():
         op = amg.block_operator(mat, blk, fmt=fmt)
         x = rng.standard_normal(mat.shape[1])
         np.testing.assert_allclose(np.asarray(mv(op, jnp.asarray(x))), mat @ x, rtol=1e-12, atol=1e-12)
+        X = jnp.asarray(x.reshape(-1, blk[1]).T)  # component-major input gives component-major output
+        np.testing.assert_allclose(np.asarray(mv(op, X)).T.reshape(-1), mat @ x, rtol=1e-12, atol=1e-12)
         op2 = amg._refill(op, 2.0 * mat)
         np.testing.assert_allclose(np.asarray(mv(op2, jnp.asarray(x))), 2.0 * (mat @ x), rtol=1e-12, atol=1e-12)
     # a block-tridiagonal matrix: DIA with offsets (-1, 0, 1); a dense matrix does not fit either layout

@@ -94,7 +94,7 @@ Ramps (``ramp = ...``, for displacements, gravity and loads)
     ``type`` = ``"static"`` (kinds static and quasistatic) | ``"implicit"`` (default for
     dynamic) | ``"explicit"`` | ``"ode"``.  Newton settings (static, implicit): ``method``
     ("newton" | "modified"), ``refresh``, ``linear`` ("cg" | "sor" | "direct"), ``precond``
-    ("block_jacobi" | "jacobi" | "none" | "amg"), ``operator`` ("assembled" |
+    (one of ``solvers.linear.PRECONDITIONERS``: "block_jacobi", "jacobi", "none", "amg", "lu"), ``operator`` ("assembled" |
     "matrix_free"), ``rtol``, ``atol`` [N], ``max_iter``, ``lin_rtol``, ``lin_maxiter``,
     ``forcing``, ``omega``, ``omega_min``, ``line_search``, ``project`` (PSD-projected
     element Hessians, default true), ``sor_omega`` (see
@@ -151,7 +151,7 @@ from . import mesh as tmesh
 from . import results, terms, tools
 from .mesh import Mesh, MeshError
 from .models import fem, springs
-from .solvers import dynamic, newton, static
+from .solvers import dynamic, linear, newton, static
 from .solvers import system as sysm
 from .solvers.static import SolverError
 
@@ -1017,7 +1017,7 @@ def _parse_tool(v: Any, i: int) -> ToolSpec:
 def _newton_options(t: _Table, defaults: Mapping[str, Any]) -> newton.NewtonOptions:
     convs = {
         "method": _choice(("newton", "modified")), "refresh": _integer(1), "linear": _choice(("cg", "sor", "direct")),
-        "precond": _choice(("block_jacobi", "jacobi", "none", "amg")), "operator": _choice(("assembled", "matrix_free")),
+        "precond": _choice(linear.PRECONDITIONERS), "operator": _choice(("assembled", "matrix_free")),
         "rtol": _real("[0, inf)"), "atol": _real("[0, inf)"), "max_iter": _integer(1), "lin_rtol": _real("(0, 1)"),
         "lin_maxiter": _integer(1), "forcing": _boolean, "omega": _real("(0, 1]"), "omega_min": _real("(0, 1]"),
         "line_search": _boolean, "project": _boolean, "sor_omega": _real("(0, 2)"),

@@ -149,48 +149,77 @@ def _from_soa(X: jax.Array) -> jax.Array:
     return X.T.reshape(-1)
 
 
+def _dia_pad(op: BlockOp) -> tuple[int, int]:
+    return max(0, -min(op.offsets)), max(0, max(op.offsets))
+
+
+def _ell_rows(op: BlockOp, Xt: jax.Array) -> jax.Array:
+    """Sliced-ELL product on row-major blocks: Xt (n_cols, bj) → (n_rows, bi)."""
+    outs = []
+    for vals, cols in zip(op.values, op.cols):
+        g = Xt[cols].reshape(cols.shape[0], -1, 1)  # (n_q, K_q·bj, 1): gather whole blocks
+        outs.append(jnp.matmul(vals, g)[..., 0])  # batched (bi × K_q·bj) matvecs
+    Y = outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=0)
+    return Y[op.inv_perm] if op.inv_perm.size else Y
+
+
 def _mv(op: BlockOp, X: jax.Array) -> jax.Array:
     """Y = A X in component-major layout: X (bj, n_cols) → Y (bi, n_rows)."""
     nr, nc = op.shape
     bi, bj = op.block
     if op.fmt == "dia":
         V = op.values[0]  # (bi, bj, n_diag, n)
-        lo = max(0, -min(op.offsets))
-        hi = max(0, max(op.offsets))
+        lo, hi = _dia_pad(op)
         Xp = jnp.pad(X, ((0, 0), (lo, hi))) if (lo or hi) else X
         shifted = [[jax.lax.slice_in_dim(Xp[j], lo + o, lo + o + nr) for o in op.offsets] for j in range(bj)]
-        # One scalar sum per output component, then a stack.  Measured: writing it vectorised
-        # over i as one (bi, n) expression compiles 2× faster, but XLA then fuses the whole
-        # product into consumers that read each row several times (the block-diagonal solve of
-        # the smoother) and the V-cycle runs 2.5× slower (optimization_barrier is dropped by
-        # XLA:CPU and does not help).
-        ys = []
-        for i in range(bi):
-            acc = None
-            for d in range(len(op.offsets)):
-                for j in range(bj):
-                    term = V[i, j, d] * shifted[j][d]
-                    acc = term if acc is None else acc + term
-            ys.append(acc)
-        return jnp.stack(ys, axis=0)
-    Xt = X.T  # (n_cols, bj): gather whole blocks
-    outs = []
-    for vals, cols in zip(op.values, op.cols):
-        g = Xt[cols].reshape(cols.shape[0], -1, 1)  # (n_q, K_q·bj, 1)
-        outs.append(jnp.matmul(vals, g)[..., 0])  # batched (bi × K_q·bj) matvecs
-    Y = outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=0)
-    if op.inv_perm.size:
-        Y = Y[op.inv_perm]
-    return Y.T
+        return _dia_sum(V, shifted, bi, bj, len(op.offsets), axis=0)
+    return _ell_rows(op, X.T).T
+
+
+def _dia_sum(V, shifted, bi: int, bj: int, nd: int, axis: int) -> jax.Array:
+    """Σ_{d,j} V[i, j, d] ⊙ shifted[j][d] for every i, stacked along ``axis``.
+
+    One scalar sum per output component, then a stack.  Measured: writing it vectorised over i
+    as one (bi, n) expression compiles 2× faster, but XLA then fuses the whole product into
+    consumers that read each row several times (the block-diagonal solve of the smoother) and
+    the V-cycle runs 2.5× slower (``optimization_barrier`` is dropped by XLA:CPU, no help)."""
+    ys = []
+    for i in range(bi):
+        acc = None
+        for d in range(nd):
+            for j in range(bj):
+                term = V[i, j, d] * shifted[j][d]
+                acc = term if acc is None else acc + term
+        ys.append(acc)
+    return jnp.stack(ys, axis=axis)
+
+
+def _mv_flat(op: BlockOp, x: jax.Array) -> jax.Array:
+    """y = A x on flat interleaved vectors (DOF b·i + c), without layout transposes: DIA reads
+    stride-b slices of x (a transpose to component-major first was measured 2–4× slower, XLA
+    fuses it into every shifted read), ELL gathers rows of x viewed as (n, b)."""
+    nr, nc = op.shape
+    bi, bj = op.block
+    if op.fmt == "dia":
+        lo, hi = _dia_pad(op)
+        xp = jnp.pad(x, (bj * lo, bj * hi)) if (lo or hi) else x
+        shifted = [[jax.lax.slice(xp, (bj * (lo + o) + j,), (bj * (lo + o + nr - 1) + j + 1,), (bj,))
+                    for o in op.offsets] for j in range(bj)]
+        return _dia_sum(op.values[0], shifted, bi, bj, len(op.offsets), axis=1).reshape(-1)
+    return _ell_rows(op, x.reshape(nc, bj)).reshape(-1)
 
 
 def block_matvec(op: BlockOp, x: jax.Array) -> jax.Array:
-    """y = A x for a :class:`BlockOp`, x and y flat (DOF ``b·i + c``); jittable."""
+    """y = A x for a :class:`BlockOp`; jittable.  x is either flat (n_cols·bj,), DOF b·i + c
+    (returns flat), or component-major (bj, n_cols) (returns (bi, n_rows); the V-cycle's layout,
+    measured 1.4–1.9× faster than the flat form for block-DIA)."""
     nc = op.shape[1]
     bj = op.block[1]
-    if x.shape != (nc * bj,):
-        raise ValueError(f"block_matvec: x has shape {tuple(x.shape)}, the operator needs ({nc * bj},)")
-    return _from_soa(_mv(op, _to_soa(x, bj)))
+    if x.shape == (nc * bj,):
+        return _mv_flat(op, x)
+    if x.shape == (bj, nc):
+        return _mv(op, x)
+    raise ValueError(f"block_matvec: x has shape {tuple(x.shape)}, the operator needs ({nc * bj},) or ({bj}, {nc})")
 
 
 def _bsr_blocks(M: sp.spmatrix, block: tuple[int, int]):
@@ -805,11 +834,19 @@ def amg_setup(
     already applied (fixed rows/columns zero off the diagonal, positive diagonal).
     coords: (N,3) node positions (rest, or current for a deformed tangent: they only define the
     rigid-body modes).  fixed: optional (N,3) bool of fixed DOFs; by default the DOFs whose rows
-    have no off-diagonal non-zero.  strength: θ of the strength of connection (0 keeps every
-    non-zero block).  smoother: ``"chebyshev"`` (degree ``degree`` on [λ_max/cheb_ratio, λ_max])
-    or ``"jacobi"`` (``degree`` damped block-Jacobi sweeps).  max_coarse: the coarsest level has
-    at most this many DOFs (unless coarsening stalls or ``max_levels`` is reached).  dtype: dtype
-    of the device arrays (default JAX's default float; float32 halves the memory traffic).
+    have no off-diagonal non-zero.  strength: θ of the strength of connection, one value or one
+    per level (the last repeating; 0 keeps every non-zero block).  smoother: ``"chebyshev"``
+    (degree ``degree`` on [λ_max/cheb_ratio, λ_max]) or ``"jacobi"`` (``degree`` damped
+    block-Jacobi sweeps).  max_coarse: the coarsest level has at most this many DOFs (unless
+    coarsening stalls or ``max_levels`` is reached).  dtype: dtype of the device arrays (default
+    JAX's default float; float32 halves the memory traffic).
+
+    Defaults measured on the clamped beam (PCG iterations to 1e-6 for the gravity load, base /
+    r2 / r4): θ = (0.05, 0.1), Chebyshev degree 2, ratio 30, max_coarse 500 give 16 / 20 / 20.
+    With θ = 0 the second coarsening is too aggressive (r2: 126 → 4 aggregates, 22 iterations);
+    degree 3 saves ~20 % of the iterations for ~30 % more work per cycle; ratio 10–60 changes
+    ±2 iterations; V(1,1) damped Jacobi needs ~1.8× the iterations.  Near-incompressible
+    ν = 0.49: 34 / 46 iterations (base / r2).
     """
     X = np.asarray(coords, dtype=float)
     if X.ndim != 2 or X.shape[1] != 3:

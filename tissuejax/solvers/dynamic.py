@@ -144,6 +144,7 @@ def explicit_step(system, params, state: State, h, x_fixed=None, *, alpha=0.0, b
     return State(x1, v1, t0 + h)
 
 
+@functools.partial(jax.jit, static_argnames=("method", "iterations", "seed"))
 def stable_time_step(system, params, x, *, method: str = "power", iterations: int = 100, seed: int = 0) -> jax.Array:
     """Largest stable symplectic-Euler step 2/ω_max [s] at configuration x, with
     ω_max² = λ_max(M⁻¹K) on the free DOFs: ``"power"`` iteration (an estimate from below of ω, so
