@@ -4,6 +4,9 @@
     python experiments/bench_beam.py                       # S1 + S2 at base and r2
     python experiments/bench_beam.py --res base r2 r4 --scene S1
     python experiments/bench_beam.py --scene S2 --dt 0.016667 0.05
+    # the figures quoted in the issue notes:
+    python experiments/bench_beam.py --res r2 --scene S1 --law neohookean stable_neohookean --precond lu --lin-rtol 1e-3 [--pin-core 0]
+    python experiments/bench_beam.py --res r2 --scene S2 --precond lu --lin-rtol 1e-1 --rtol 1e-2 [--pin-core 0]
 
 compile_s: the first call (tracing + XLA compilation + one run); wall_s: a second, steady-state
 call of the same compiled functions.  S2 wall_s is for the whole simulated second (per simulated
@@ -51,7 +54,7 @@ def tip(mesh, x):
 
 
 def base_record(**kw):
-    rec = {"jax_version": jax.__version__, "cpu_count": os.cpu_count(), "machine": platform.machine(), "platform": platform.platform(), "backend": jax.default_backend()}
+    rec = {"jax_version": jax.__version__, "cpu_count": os.cpu_count(), "cpus_used": len(os.sched_getaffinity(0)), "machine": platform.machine(), "platform": platform.platform(), "backend": jax.default_backend()}
     rec.update(kw)
     return rec
 
@@ -138,7 +141,10 @@ def main(argv=None):
     ap.add_argument("--lin-maxiter", type=int, default=2000)
     ap.add_argument("--load-steps", type=int, default=1)
     ap.add_argument("--bw", action="store_true", help="S2 with the one-iteration Baraff-Witkin step")
+    ap.add_argument("--pin-core", type=int, default=None, help="run on this CPU core only (XLA's 2-thread CPU execution is slower here)")
     args = ap.parse_args(argv)
+    if args.pin_core is not None:
+        os.sched_setaffinity(0, {args.pin_core})
     costs = {}
     for res in args.res:
         for law in args.law:

@@ -341,6 +341,7 @@ def test_matrix_free_and_sor_newton_reach_the_direct_answer():
         NewtonOptions(operator="matrix_free", precond="none", rtol=1e-9, max_iter=40),
         NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60),
         NewtonOptions(linear="cg", precond="jacobi", rtol=1e-9, forcing=True, max_iter=40),
+        NewtonOptions(linear="cg", precond="lu", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
     ):
         out = static.solve_static(system, params, x0, options=opts)
         np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)

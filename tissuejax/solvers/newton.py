@@ -196,6 +196,8 @@ class _State(NamedTuple):
     done: jax.Array
     factor: jax.Array
     last_inner: jax.Array
+    g: jax.Array
+    phi: jax.Array
 
 
 def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, amg, plan, factor=None):
@@ -227,6 +229,8 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         done=(r0 <= tol) | ~jnp.isfinite(r0),
         factor=jnp.asarray(-1 if factor is None else factor, jnp.int32),
         last_inner=jnp.asarray(0, jnp.int32),
+        g=g0,
+        phi=_phi(system, params, load, quad, x),
     )
     use_lu = assembled and opts.linear == "cg" and opts.precond == "lu"
 
@@ -235,7 +239,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
 
     def body(s: _State):
         x = s.x
-        g = free * _grad(system, params, load, quad, x)
+        g = s.g  # projected gradient and Φ at x are carried from the previous iteration
         if assembled:
             refresh = (opts.method == "newton") | (s.k % opts.refresh == 0)
             values = jax.lax.cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), lambda: s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
@@ -272,9 +276,9 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             bad_dir = ~(slope < 0) | ~jnp.all(jnp.isfinite(d))
         # not a descent direction (failed inner solve): fall back to the scaled gradient
         gg = jnp.sum(g * g)
-        d = jnp.where(bad_dir, -g * (gg / jnp.maximum(jnp.sum(g * matvec(g)), 1e-30 * gg)), d)
+        d = jax.lax.cond(bad_dir, lambda: -g * (gg / jnp.maximum(jnp.sum(g * matvec(g)), 1e-30 * gg)), lambda: d)
         slope = jnp.sum(g * d)
-        phi0 = _phi(system, params, load, quad, x)
+        phi0 = s.phi
         tolE = 64 * jnp.finfo(dt).eps * jnp.abs(phi0)
 
         def ls_cond(c):
@@ -295,25 +299,31 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             ls_ok = jnp.isfinite(phi_a) & (phi_a <= phi0 + opts.armijo * a * slope + tolE)
             # near convergence the energy decrease drowns in round-off (Φ sums terms much larger
             # than their difference): then accept the full step if it reduces the residual force
-            r_full = jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d))
+            r_full = jax.lax.cond(ls_ok, lambda: jnp.asarray(jnp.inf, dt), lambda: jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d)))
             rescue = ~ls_ok & jnp.isfinite(r_full) & (r_full < s.res)
             a = jnp.where(rescue, a0, a)
+            phi_a = jnp.where(rescue, pa0, phi_a)
             ls_ok = ls_ok | rescue
         else:
             a, ls_ok = a0, jnp.asarray(True)
+            phi_a = _phi(system, params, load, quad, x + a0 * d)
         x_new = jnp.where(ls_ok, x + a * d, x)
-        r_new = jnp.linalg.norm(free * _grad(system, params, load, quad, x_new))
+        phi_new = jnp.where(ls_ok, phi_a, phi0)
+        g_new = free * _grad(system, params, load, quad, x_new)
+        r_new = jnp.linalg.norm(g_new)
         finite = jnp.isfinite(r_new) & jnp.all(jnp.isfinite(x_new))
         conv = finite & (r_new <= tol)
         status = jnp.where(~finite, 2, jnp.where(conv, 0, jnp.where(ls_ok, 1, 3))).astype(jnp.int32)
         # keep the last good state when the step produced non-finite values
         x_keep = jnp.where(finite, x_new, x)
+        g_keep = jnp.where(finite, g_new, g)
+        phi_keep = jnp.where(finite, phi_new, phi0)
         return _State(
             x=x_keep, k=s.k + 1, values=values, res=jnp.where(finite, r_new, s.res), res_prev=s.res,
             hist=s.hist.at[s.k + 1].set(r_new), inner=s.inner.at[s.k].set(info.iterations),
             steps=s.steps.at[s.k].set(a), neg=s.neg + info.negative_curvature.astype(jnp.int32) + bad_dir.astype(jnp.int32),
             status=status, done=conv | ~finite | (~ls_ok & opts.line_search),
-            factor=handle, last_inner=info.iterations,
+            factor=handle, last_inner=info.iterations, g=g_keep, phi=phi_keep,
         )
 
     s = jax.lax.while_loop(cond, body, st)
