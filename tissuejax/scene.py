@@ -376,6 +376,12 @@ def _boolean(v: Any, path: str) -> bool:
     return v
 
 
+def _projection(v: Any, path: str) -> bool | str:
+    if isinstance(v, bool) or v == "auto":
+        return v
+    raise SceneError(f"{path} must be true, false or \"auto\" (project only where the tangent is indefinite), got {_show(v)}")
+
+
 def _string(v: Any, path: str) -> str:
     if not isinstance(v, str):
         raise SceneError(f"{path} must be a string, got {_show(v)}")
@@ -1020,7 +1026,7 @@ def _newton_options(t: _Table, defaults: Mapping[str, Any]) -> newton.NewtonOpti
         "precond": _choice(linear.PRECONDITIONERS), "operator": _choice(("assembled", "matrix_free")),
         "rtol": _real("[0, inf)"), "atol": _real("[0, inf)"), "max_iter": _integer(1), "lin_rtol": _real("(0, 1)"),
         "lin_maxiter": _integer(1), "forcing": _boolean, "omega": _real("(0, 1]"), "omega_min": _real("(0, 1]"),
-        "line_search": _boolean, "project": _boolean, "sor_omega": _real("(0, 2)"),
+        "line_search": _boolean, "project": _projection, "sor_omega": _real("(0, 2)"),
     }
     kw = dict(defaults)
     kw.update({k: t.get(k, c) for k, c in convs.items() if t.has(k)})
@@ -1719,10 +1725,10 @@ def _solve_fn(options: newton.NewtonOptions) -> Callable:
 
 @functools.lru_cache(maxsize=32)
 def _implicit_fn(options: dynamic.ImplicitOptions) -> Callable:
-    def step(system, drive, amg, plan, params, state, h):
+    def step(system, drive, amg, plan, params, state, h, factor=None):
         t1 = state.t + h
         one = jnp.ones((), state.x.dtype)
-        return dynamic.implicit_step(options, system, drive.params_at(params, t1, one), state, h, drive.targets_at(t1, one), amg=amg, plan=plan)
+        return dynamic.implicit_step(options, system, drive.params_at(params, t1, one), state, h, drive.targets_at(t1, one), amg=amg, plan=plan, factor=factor)
 
     return jax.jit(step)
 
@@ -2122,7 +2128,14 @@ def _run_implicit(built: Built, rec: _Recorder, bar: results.Progress) -> None:
     scene, s = built.scene, built.scene.solver
     dt = built.x_rest.dtype
     state = built.state0
-    step = lambda st, h: built.step(built.params, st, jnp.asarray(h, dt))  # noqa: E731
+    lu = {"handle": jnp.asarray(-1, jnp.int32)}  # a lagged LU factorisation (precond = "lu") lives across steps
+
+    def step(st, h):
+        new, info = built.step(built.params, st, jnp.asarray(h, dt), lu["handle"])
+        if info.factor is not None:
+            lu["handle"] = info.factor
+        return new, info
+
     rec.frame(0.0, 1.0, state.x, state.v, stats=_Stats().row())
     stats = _Stats()
     for k in range(1, built.n_steps + 1):
