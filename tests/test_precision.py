@@ -43,3 +43,22 @@ def test_float32_body_computes_in_float32():
     assert g.dtype == jnp.float32
     g64 = jax.grad(fem.energy)(jnp.asarray(mesh.nodes * 1.01), fem.make_body(mesh, "stable_neohookean"), fem.make_params(mesh, 10e3, 0.45, 1000.0))
     np.testing.assert_allclose(np.asarray(g), np.asarray(g64), rtol=2e-4, atol=1e-6 * float(np.abs(g64).max()))
+
+
+def test_every_law_stays_float32_with_a_float32_body():
+    """Regression: a float64 NumPy identity inside the laws (corotational polar rotation,
+    linear, StVK) used to promote float32 bodies to float64."""
+    import jax
+    import jax.numpy as jnp
+
+    import tissuejax as tj
+    from tissuejax.models import fem
+
+    mesh = tj.mesh.box(1, 1, 1)
+    p = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), fem.make_params(mesh, 10e3, 0.45, 1000.0))
+    x = jnp.asarray(mesh.nodes * 1.01, jnp.float32)
+    for law in fem.LAWS:
+        body = fem.make_body(mesh, law, dtype=jnp.float32)
+        assert fem.energy(x, body, p).dtype == jnp.float32, law
+        assert jax.grad(fem.energy)(x, body, p).dtype == jnp.float32, law
+    assert fem.polar_rotation(jnp.eye(3, dtype=jnp.float32)[None] * 1.1).dtype == jnp.float32

@@ -236,6 +236,11 @@ def _T(A):
 _EYE = np.eye(3)
 
 
+def _I(a):
+    """The 3×3 identity in ``a``'s dtype (a NumPy float64 constant would promote float32 bodies)."""
+    return jnp.eye(3, dtype=a.dtype)
+
+
 def _sym_eigvals(H):
     """Eigenvalues l1 ≥ l2 ≥ l3 of symmetric 3×3 matrices (trigonometric formula, batched)."""
     p1 = H[..., 0, 1] ** 2 + H[..., 0, 2] ** 2 + H[..., 1, 2] ** 2
@@ -243,7 +248,7 @@ def _sym_eigvals(H):
     p2 = (H[..., 0, 0] - q) ** 2 + (H[..., 1, 1] - q) ** 2 + (H[..., 2, 2] - q) ** 2 + 2.0 * p1
     p = jnp.sqrt(p2 / 6.0)
     ps = jnp.where(p > 0, p, 1.0)
-    B = (H - q[..., None, None] * _EYE) / ps[..., None, None]
+    B = (H - q[..., None, None] * _I(H)) / ps[..., None, None]
     r = jnp.clip(_det(B) / 2.0, -1.0, 1.0)
     phi = jnp.arccos(r) / 3.0
     l1 = q + 2.0 * p * jnp.cos(phi)
@@ -254,7 +259,7 @@ def _sym_eigvals(H):
 def _sym_min_eigvec(H, lam_min):
     """Unit eigenvector of symmetric 3×3 matrices H for their smallest eigenvalue
     ``lam_min``: the largest cross product of two rows of H − λ_min I."""
-    A = H - lam_min[..., None, None] * _EYE
+    A = H - lam_min[..., None, None] * _I(H)
     c01 = jnp.cross(A[..., 0, :], A[..., 1, :])
     c02 = jnp.cross(A[..., 0, :], A[..., 2, :])
     c12 = jnp.cross(A[..., 1, :], A[..., 2, :])
@@ -283,12 +288,12 @@ def _polar_rotation_primal(F):
     i1 = s1 + s2 + s3
     i2 = s1 * s2 + s2 * s3 + s3 * s1
     i3 = s1 * s2 * s3
-    U = (-(C @ C) + (i1**2 - i2)[..., None, None] * C + (i1 * i3)[..., None, None] * _EYE) / (i1 * i2 - i3)[..., None, None]
-    M = C + (1.0 - i1)[..., None, None] * U + i2[..., None, None] * _EYE  # U + cof U
+    U = (-(C @ C) + (i1**2 - i2)[..., None, None] * C + (i1 * i3)[..., None, None] * _I(C)) / (i1 * i2 - i3)[..., None, None]
+    M = C + (1.0 - i1)[..., None, None] * U + i2[..., None, None] * _I(C)  # U + cof U
     sgn = jnp.where(J < 0, -1.0, 1.0)[..., None, None]
     Q = (F + sgn * _cof(F)) @ (_T(_cof(M)) / _det(M)[..., None, None])
     v = _sym_min_eigvec(C, c3)
-    refl = _EYE - 2.0 * v[..., :, None] * v[..., None, :]
+    refl = _I(v) - 2.0 * v[..., :, None] * v[..., None, :]
     return jnp.where((J < 0)[..., None, None], Q @ refl, Q)
 
 
@@ -314,10 +319,10 @@ def _polar_rotation_jvp(primals, tangents):
     A = _T(R) @ dF
     A = A - _T(A)  # skew = [a]× with a = axial
     a = jnp.stack([A[..., 2, 1], A[..., 0, 2], A[..., 1, 0]], axis=-1)
-    M = _tr(S)[..., None, None] * _EYE - S
+    M = _tr(S)[..., None, None] * _I(S) - S
     # regularise the (rare) singular case s_i + s_j = 0 of strongly inverted elements
     eps = 1e-12 * (jnp.abs(_tr(S)) + 1.0)
-    M = M + eps[..., None, None] * _EYE
+    M = M + eps[..., None, None] * _I(M)
     # closed-form 3×3 solve (M⁻¹ = cof(M)ᵀ / det M; batched LAPACK solves are slow on CPU)
     w = jnp.einsum("...ji,...j->...i", _cof(M), a) / _det(M)[..., None]
     W = jnp.stack(
@@ -336,11 +341,11 @@ def _polar_rotation_jvp(primals, tangents):
 def psi(law: str, F, mu, lam):
     """Strain-energy density Ψ(F; μ, λ) of ``law`` [J/m³] (see the module docstring)."""
     if law == "linear":
-        eps = 0.5 * (F + _T(F)) - _EYE
+        eps = 0.5 * (F + _T(F)) - _I(F)
         tre = _tr(eps)
         return mu * jnp.sum(eps * eps, axis=(-1, -2)) + 0.5 * lam * tre**2
     if law == "stvk":
-        E = 0.5 * (_T(F) @ F - _EYE)
+        E = 0.5 * (_T(F) @ F - _I(F))
         trE = _tr(E)
         return mu * jnp.sum(E * E, axis=(-1, -2)) + 0.5 * lam * trE**2
     if law == "corotational":
@@ -377,11 +382,11 @@ def first_piola(law: str, F, mu, lam):
     m = mu[..., None, None]
     l = lam[..., None, None]
     if law == "linear":
-        eps = 0.5 * (F + _T(F)) - _EYE
-        return 2.0 * m * eps + l * _tr(eps)[..., None, None] * _EYE
+        eps = 0.5 * (F + _T(F)) - _I(F)
+        return 2.0 * m * eps + l * _tr(eps)[..., None, None] * _I(F)
     if law == "stvk":
-        E = 0.5 * (_T(F) @ F - _EYE)
-        return F @ (2.0 * m * E + l * _tr(E)[..., None, None] * _EYE)
+        E = 0.5 * (_T(F) @ F - _I(F))
+        return F @ (2.0 * m * E + l * _tr(E)[..., None, None] * _I(F))
     if law == "corotational":
         R = polar_rotation(F)
         return 2.0 * m * (F - R) + l * (_tr(_T(R) @ F) - 3.0)[..., None, None] * R
