@@ -219,6 +219,18 @@ def _det(F):
     )
 
 
+
+def _positive_det(F, what: str):
+    """det F, raising from compiled code (``eqx.error_if``) where an element is inverted or flat
+    (J ≤ 0): there the classic neo-Hookean ``what`` is undefined."""
+    J = _det(F)
+    return eqx.error_if(
+        J,
+        jnp.any(J <= 0),
+        f"classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where {what} is "
+        "undefined; use law='stable_neohookean', smaller load steps or a smaller time step",
+    )
+
 def _cof(F):
     """Cofactor matrix, cof F = det(F) F⁻ᵀ (= ∂ det F / ∂F)."""
     a, b, c = F[..., :, 0], F[..., :, 1], F[..., :, 2]
@@ -395,13 +407,7 @@ def first_piola(law: str, F, mu, lam):
         J = _det(F)
         return m * F + (lh * (J - 1.0) - mu)[..., None, None] * _cof(F)
     if law == "neohookean":
-        J = _det(F)
-        J = eqx.error_if(
-            J,
-            jnp.any(J <= 0),
-            "classic neo-Hookean: an element is inverted or flat (J = det F <= 0); use "
-            "law='stable_neohookean', smaller load steps or a smaller time step",
-        )
+        J = _positive_det(F, "the stress")
         FinvT = _cof(F) / J[..., None, None]
         return m * (F - FinvT) + (lam * jnp.log(J))[..., None, None] * FinvT
     raise ValueError(f"unknown FEM law {law!r}; valid laws: {list(LAWS)}")
@@ -577,13 +583,7 @@ def tangent_moduli(law: str, F, mu, lam):
         g = _cof(F)
         return m2 * I9 + lh[..., None, None] * _outer9(g, g) + (lh * (J - 1.0) - mu)[..., None, None] * HJ
     if law == "neohookean":
-        J = _det(F)
-        J = eqx.error_if(
-            J,
-            jnp.any(J <= 0),
-            "classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where the "
-            "tangent is undefined; use law='stable_neohookean', smaller load steps or a smaller time step",
-        )
+        J = _positive_det(F, "the tangent")
         G = _cof(F) / J[..., None, None]
         t = G[..., :, None, None, :] * _T(G)[..., None, :, :, None]  # G_il G_kj
         return m2 * I9 + (mu - lam * jnp.log(J))[..., None, None] * _t4(t) + l2 * _outer9(G, G)
