@@ -395,3 +395,29 @@ def test_matrix_free_and_sor_newton_reach_the_direct_answer():
     ):
         out = static.solve_static(system, params, x0, options=opts)
         np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)
+
+
+def test_lazy_cond_is_lazy_under_vmap():
+    """newton._lazy_cond gives fn() where pred holds and the default elsewhere, batched or not,
+    and under vmap its branch is skipped when no member needs it (lax.cond would run it for all)."""
+    from tissuejax.solvers.newton import _lazy_cond
+
+    calls = []
+
+    def f(p, v):
+        def branch():
+            jax.debug.callback(lambda: calls.append(1))
+            return v * 10.0
+
+        return _lazy_cond(p, branch, v)
+
+    v = jnp.arange(4.0)
+    out = jax.jit(jax.vmap(f))(jnp.array([True, False, True, False]), v)
+    np.testing.assert_array_equal(np.asarray(out), [0.0, 1.0, 20.0, 3.0])
+    assert calls, "the branch must run when some member needs it"
+    calls.clear()
+    out = jax.jit(jax.vmap(f))(jnp.zeros(4, bool), v)
+    jax.block_until_ready(out)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(v))
+    assert not calls, "no member needs the branch: it must not run under vmap"
+    assert float(jax.jit(f)(True, 2.0)) == 20.0 and float(jax.jit(f)(False, 2.0)) == 2.0

@@ -53,7 +53,13 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   repeating its last scenario (results discarded) so every call reuses one compiled function.
   Note that under ``vmap`` Newton (and CG inside it) iterates until every member of the chunk
   has converged, converged members are frozen, so their results equal the unbatched solve;
-  the per-member iteration counts are kept.  A member that does not converge at some point is
+  the per-member iteration counts are kept.  A finished member's inner loops (CG, line
+  search) exit at once and the solver's rarely taken branches (PSD re-solve, gradient
+  fallback) run only when some member takes them (:func:`tissuejax.solvers.newton._lazy_cond`);
+  even so every batched iteration computes every member, so on a CPU — where a single
+  solve's array operations are already vectorised — the vmapped chunk does not beat the loop
+  (``experiments/bench_batch.py``); it pays off where one member's arrays are too small to
+  fill the machine (GPU).  A member that does not converge at some point is
   re-run alone on the per-scenario path (which halves failed steps).
 * **per-scenario** (everything else).  Parameters that change *topology or shapes* (mesh
   resolution, the number of load/time steps, the law, solver options such as ``max_iter`` or

@@ -172,6 +172,24 @@ def _operator(opts, system, params, load, quad, x, values):
     return mv
 
 
+
+def _lazy_cond(pred, fn, default):
+    r"""``fn()`` if ``pred`` else ``default`` (same PyTree), evaluated lazily even under ``vmap``.
+
+    ``lax.cond`` with a batched predicate becomes a ``select`` under ``jax.vmap``: both branches
+    run for every member.  A ``while_loop`` of zero or one trip does not: under ``vmap`` its body
+    runs only if *some* member's predicate is true, and members whose predicate is false keep
+    their carry.  Unbatched it costs what ``lax.cond`` costs.  Only for the solver's internals,
+    which are never differentiated through (:func:`minimize` attaches the implicit derivative).
+    Measured on a vmapped chunk of static indentation solves: the PSD re-solve of
+    ``project="auto"`` ran in every Newton iteration of every member under ``lax.cond``."""
+
+    def body(c):
+        return jnp.zeros_like(c[0]), fn()
+
+    return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), default))[1]
+
+
 def _inner_solve(opts, system, values, matvec, b, amg, plan, rtol, P=None):
     if opts.linear == "direct":
         return linear.direct(system.pattern, values, b)
@@ -241,9 +259,13 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
     def body(s: _State):
         x = s.x
         g = s.g  # projected gradient and Φ at x are carried from the previous iteration
+        # ``idle``: this member already stopped.  Unbatched the body never runs then; under
+        # ``vmap`` it runs for every member while any is active (and its result is discarded),
+        # so an idle member must not keep the batched inner loops (CG, line search) iterating.
+        idle = s.done
         if assembled:
-            refresh = (opts.method == "newton") | (s.k % opts.refresh == 0)
-            values = jax.lax.cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), lambda: s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
+            refresh = ((opts.method == "newton") | (s.k % opts.refresh == 0)) & ~idle
+            values = _lazy_cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
         else:
             values = s.values
         matvec = _operator(opts, system, params, load, quad, x, values)
@@ -251,12 +273,13 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             eta = jnp.clip(0.9 * (s.res / s.res_prev) ** 2, opts.lin_rtol, 0.1)
             eta = jnp.where(s.k == 0, 0.1, eta)
         else:
-            eta = opts.lin_rtol
+            eta = jnp.asarray(opts.lin_rtol, dt)
+        eta = jnp.where(idle, jnp.finfo(dt).max, eta)  # idle: the inner solve exits at once
         handle = s.factor
         P = None
         if use_lu:  # (re)factor only when there is none or the lagged one needed too many CG iterations
-            need = (s.factor < 0) | (s.last_inner > opts.lu_refresh_iters)
-            handle = jax.lax.cond(need, lambda: linear.lu_factor(system.pattern, values), lambda: s.factor)
+            need = ((s.factor < 0) | (s.last_inner > opts.lu_refresh_iters)) & ~idle
+            handle = _lazy_cond(need, lambda: linear.lu_factor(system.pattern, values), s.factor)
             P = linear.lu_preconditioner(handle)
         d, info = _inner_solve(opts, system, values, matvec, -g, amg, plan, eta, P)
         d = free * d
@@ -270,14 +293,14 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
                 dp, ip = _inner_solve(opts, system, vp, _operator(opts, system, params, load, quad, x, vp), -g, amg, plan, eta, P)
                 return free * dp, ip
 
-            redo = info.negative_curvature | bad_dir
-            d, info = jax.lax.cond(redo, projected, lambda: (d, info))
+            redo = (info.negative_curvature | bad_dir) & ~idle
+            d, info = _lazy_cond(redo, projected, (d, info))
             info = info._replace(negative_curvature=redo)
             slope = jnp.sum(g * d)
             bad_dir = ~(slope < 0) | ~jnp.all(jnp.isfinite(d))
         # not a descent direction (failed inner solve): fall back to the scaled gradient
         gg = jnp.sum(g * g)
-        d = jax.lax.cond(bad_dir, lambda: -g * (gg / jnp.maximum(jnp.sum(g * matvec(g)), 1e-30 * gg)), lambda: d)
+        d = _lazy_cond(bad_dir & ~idle, lambda: -g * (gg / jnp.maximum(jnp.sum(g * matvec(g)), 1e-30 * gg)), d)
         slope = jnp.sum(g * d)
         phi0 = s.phi
         tolE = 64 * jnp.finfo(dt).eps * jnp.abs(phi0)
@@ -285,7 +308,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         def ls_cond(c):
             a, phi_a = c
             ok = phi_a <= phi0 + opts.armijo * a * slope + tolE
-            return ~ok & (a > opts.omega_min * 1.0000001)
+            return ~ok & (a > opts.omega_min * 1.0000001) & ~idle
 
         def ls_body(c):
             a, _ = c
@@ -303,7 +326,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             # near convergence the energy decrease drowns in round-off (Φ sums terms much larger
             # than their difference): then accept the full step if it reduces the residual force
             with _guard.trial_points():
-                r_full = jax.lax.cond(ls_ok, lambda: jnp.asarray(jnp.inf, dt), lambda: jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d)))
+                r_full = _lazy_cond(~ls_ok & ~idle, lambda: jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d)), jnp.asarray(jnp.inf, dt))
             rescue = ~ls_ok & jnp.isfinite(r_full) & (r_full < s.res)
             a = jnp.where(rescue, a0, a)
             phi_a = jnp.where(rescue, pa0, phi_a)
