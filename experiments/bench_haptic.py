@@ -7,11 +7,18 @@ model's RMS force error against the full model at the same probe positions (% of
 aim <= 5 %).  Compile time (the physics adapter's prepare) is reported separately.
 
     python experiments/bench_haptic.py [--duration 30] [--scenes thigh_exam liver_palpation] [--rates 60 150]
+                                       [--backend process|thread] [--no-affinity] [--spin SECONDS]
 
-Timings depend on the machine's load: on a shared machine they are pessimistic.
+``--backend process`` (default) runs the physics in its own process (shared-memory snapshots,
+haptic thread pinned to its own core); ``thread`` is the single-process two-thread loop.
+
+Timings depend on the machine's load: on a shared machine they are pessimistic.  A zero-work
+scheduler probe (``--probe``, default 10 s, printed first and stored under machine) measures
+the floor the OS/hypervisor leaves: deadlines it misses no haptic code can meet.
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -26,32 +33,89 @@ from tissuejax.haptics import config  # noqa: E402
 from tissuejax.haptics.loop import HapticLoop  # noqa: E402
 
 
+def scheduler_probe(seconds: float, rate: float = 1000.0) -> dict:
+    """The machine's floor: the loop's scheduler (same core, priority and 0.6-period pure spin as
+    the process backend's haptic thread) with no work at all.  Deadlines it misses are wake-up
+    delays of the OS / hypervisor that no haptic code can avoid."""
+    import threading
+
+    import numpy as np
+
+    from tissuejax.haptics.loop import cpu_plan, raise_priority, wait_until
+
+    out = {}
+
+    def body():
+        cpus, _ = cpu_plan(True)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
+        out["priority"] = raise_priority("auto")
+        n = int(seconds * rate)
+        lat = np.zeros(n)
+        T = 1.0 / rate
+        t0 = time.perf_counter() + 0.01
+        for i in range(n):
+            ts = t0 + i * T
+            wait_until(ts, 0.6 * T, False)
+            lat[i] = time.perf_counter() - ts
+        out.update({"probe_s": seconds, "cpus": sorted(cpus) if cpus else None, "late_fraction": float(np.mean(lat > T)),
+                    "deadlines_met_percent": round(100 * float(np.mean(lat <= T)), 3), "wake_latency_ms_p99": round(float(np.percentile(lat, 99)) * 1e3, 4),
+                    "wake_latency_ms_max": round(float(lat.max()) * 1e3, 3), "load_avg_1min": round(os.getloadavg()[0], 2)})
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of haptic loop per run (default 30)")
     ap.add_argument("--scenes", nargs="+", default=["thigh_exam", "liver_palpation"])
     ap.add_argument("--rates", nargs="+", type=float, default=[60.0, 150.0], help="physics rates [Hz]")
+    ap.add_argument("--backend", choices=["process", "thread"], default="process", help="physics backend (default process)")
+    ap.add_argument("--no-affinity", action="store_true", help="process backend: do not pin the haptic thread / physics process to cores")
+    ap.add_argument("--no-xla-single-thread", action="store_true", help="process backend: leave XLA's intra-op threading as it is")
+    ap.add_argument("--spin", type=float, default=None, help="scheduler spin window [s] (default: the loop's)")
+    ap.add_argument("--probe", type=float, default=10.0, help="seconds of the zero-work scheduler probe (0: none)")
     a = ap.parse_args()
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
                "load_avg_1min_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+    if a.probe > 0:
+        machine["scheduler_probe"] = scheduler_probe(a.probe)
+        print(json.dumps({"bench": "haptic_scheduler_probe", **machine["scheduler_probe"]}), flush=True)
     for name in a.scenes:
         for rate in a.rates:
-            hs = config.load_haptic_scene(name, [f"loop.physics_rate={rate}"])
-            adapter = config.make_physics(hs)
+            ov = [f"loop.physics_rate={rate}", f"loop.physics_backend={a.backend}"]
+            if a.no_affinity:
+                ov.append("loop.cpu_affinity=false")
+            hs = config.load_haptic_scene(name, ov)
+            opts = dataclasses.replace(hs.loop, xla_single_thread=not a.no_xla_single_thread, spin=a.spin)
             dev = config.make_device(hs)
-            lp = HapticLoop(adapter, dev, hs.loop)
-            t0 = time.perf_counter()
-            adapter.prepare()  # compile (run() calls it again: cached)
-            compile_s = time.perf_counter() - t0
+            load0 = os.getloadavg()[0]
+            if a.backend == "process":
+                lp = HapticLoop(config.physics_recipe(hs), dev, opts)  # built and compiled in the physics process
+            else:
+                adapter = config.make_physics(hs)
+                lp = HapticLoop(adapter, dev, opts)
+                t0 = time.perf_counter()
+                adapter.prepare()  # compile (run() calls it again: cached)
+                compile_s = time.perf_counter() - t0
             run = lp.run(a.duration)
             st = run.statistics()
             h, ph, lm = st["haptic"], st["physics"], st["local_model"]
+            if a.backend == "process":
+                compile_s = ph["compile_s"]
             print(json.dumps({
                 "bench": "haptic_loop", "scene": name, "model": hs.model, "physics_rate_target_hz": rate, "duration_s": a.duration,
+                "physics_backend": a.backend, "cpu_affinity": opts.cpu_affinity, "haptic_cpus": h["cpus"], "physics_cpus": ph.get("cpus"),
+                "xla_flags": ph.get("xla_flags"), "spin_ms": None if opts.spin is None else opts.spin * 1e3,
+                "load_avg_1min_before_run": round(load0, 2), "load_avg_1min_after_run": round(os.getloadavg()[0], 2),
                 "compile_s": round(compile_s, 2),
                 "haptic_rate_hz": round(h["achieved_rate_hz"], 2),
                 "tick_latency_ms": {k: round(v, 4) for k, v in h["latency_ms"].items()},
-                "tick_work_ms_p99": round(h["work_ms"]["p99"], 4),
+                "tick_work_ms_p50": round(h["work_ms"]["p50"], 4), "tick_work_ms_p99": round(h["work_ms"]["p99"], 4),
+                "snapshot_retries": h["snapshot_retries"],
                 "deadlines_met_percent": round(100 * h["deadlines_met_fraction"], 3),
                 "missed_deadlines": h["missed_deadlines"],
                 "max_force_step_N": round(h["max_force_step_N"], 4), "device_max_force_step_N": hs.limits.max_force_step,
@@ -65,5 +129,5 @@ def main() -> None:
             }), flush=True)
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # required: the physics process is spawned and re-imports this file
     main()

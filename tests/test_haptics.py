@@ -193,9 +193,9 @@ class HalfSpace:
 SCRIPT = devices.Script.from_segments([0.0, 0.0, 0.01], [(0.3, [0, 0, -0.02]), (0.3, [0, 0, 0.02])], repeat=True)
 
 
-def test_loop_runs_one_second_at_1khz():
+def test_loop_runs_one_second_at_1khz():  # the thread backend (the process backend: test_haptic_process.py)
     dev = devices.SimulatedDevice(SCRIPT)
-    run = loop.HapticLoop(HalfSpace(), dev, loop.LoopOptions(physics_rate=60.0)).run(1.0)
+    run = loop.HapticLoop(HalfSpace(), dev, loop.LoopOptions(physics_rate=60.0, physics_backend="thread")).run(1.0)
     st = run.statistics()
     h, ph = st["haptic"], st["physics"]
     assert h["achieved_rate_hz"] > 800.0  # generous: shared 2-core machine
@@ -212,7 +212,7 @@ def test_loop_runs_one_second_at_1khz():
 
 def test_thread_errors_stop_both_and_zero_the_force():
     dev = devices.SimulatedDevice(SCRIPT)
-    lp = loop.HapticLoop(HalfSpace(fail_at=8), dev, loop.LoopOptions(physics_rate=60.0))
+    lp = loop.HapticLoop(HalfSpace(fail_at=8), dev, loop.LoopOptions(physics_rate=60.0, physics_backend="thread"))
     t0 = time.perf_counter()
     with pytest.raises(loop.HapticLoopError, match="physics thread failed.*solver exploded") as ei:
         lp.run(5.0)
@@ -228,7 +228,7 @@ def test_thread_errors_stop_both_and_zero_the_force():
 
     dev = BrokenDevice(SCRIPT)
     with pytest.raises(loop.HapticLoopError, match="haptic thread failed.*USB unplugged"):
-        loop.HapticLoop(HalfSpace(), dev, loop.LoopOptions()).run(5.0)
+        loop.HapticLoop(HalfSpace(), dev, loop.LoopOptions(physics_backend="thread")).run(5.0)
     assert np.linalg.norm(dev.force) == 0.0
 
 

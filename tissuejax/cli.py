@@ -196,7 +196,8 @@ def _haptic(args: argparse.Namespace) -> int:
         return EXIT_OK
     if not args.scene:
         raise ValueError("tissuejax haptic needs a SCENE (a haptic .toml or a built-in name; see tissuejax haptic --list)")
-    hs = hcfg.load_haptic_scene(args.scene, args.set or [], args.physics_set or [])
+    sets = list(args.set or []) + ([f"loop.physics_backend={args.physics_backend}"] if getattr(args, "physics_backend", None) else [])
+    hs = hcfg.load_haptic_scene(args.scene, sets, args.physics_set or [])
     out = Path(args.out) if args.out else Path("tissuejax-out") / f"haptic-{hs.name}"
     try:
         summary = hcfg.run_haptic(hs, out, device=args.device, duration=args.duration, trajectory=args.trajectory)
@@ -275,6 +276,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output directory (default ./tissuejax-out/haptic-<scene name>)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a haptic-scene value, e.g. --set loop.physics_rate=150")
     p.add_argument("--physics-set", action="append", metavar="KEY=VALUE", help="override a value of the physics scene")
+    p.add_argument("--physics-backend", choices=["process", "thread"], default=None,
+                   help="run the physics in its own process (default; shared-memory snapshots) or in a thread (= --set loop.physics_backend=...)")
     p.add_argument("--list", action="store_true", help="list the built-in haptic scenes")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_haptic)

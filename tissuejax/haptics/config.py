@@ -11,8 +11,11 @@ unknown keys are errors that list the valid ones (and suggest the closest).
               ``duration`` [s] (default 10, the CLI's ``--duration`` wins)
 ``[loop]``    ``haptic_rate`` [Hz] = 1000, ``physics_rate`` [Hz] = 60 (20–150 in the seed),
               ``k_initial`` [N/m] = 300, ``k_min`` [N/m] = 20, ``stiffness_every`` = 1,
-              ``spin`` [s] = 3e-4, ``priority`` = "auto" | "fifo" | "normal",
-              ``sphere_radius`` [m] (sphere model; default from the body's size)
+              ``spin`` [s] (default: 0.3 ms thread / 0.6 period process backend), ``priority`` = "auto" | "fifo" | "normal",
+              ``sphere_radius`` [m] (sphere model; default from the body's size),
+              ``physics_backend`` = "process" (default: physics in its own process, snapshots
+              through shared memory) | "thread", ``cpu_affinity`` = true (process backend:
+              haptic thread on one core, physics on the others)
 ``[device]``  ``type`` = "simulated" (default) | "recorded" | "openhaptics" | "forcedimension",
               ``max_force`` [N] = 7, ``max_stiffness`` [N/m] = 1000, ``max_force_step`` [N] = 0.5
   ``[device.script]``   the simulated probe path: ``start`` [3] m and ``moves`` = [{duration [s],
@@ -50,13 +53,13 @@ from .. import scene as sc
 from ..scene import SceneError, _boolean, _choice, _list, _real, _string, _Table, _vector
 from .devices import DEVICE_TYPES, DeviceLimits, Hand, Script
 from .local import MODEL_KINDS
-from .loop import LoopOptions
+from .loop import PHYSICS_BACKENDS, LoopOptions
 
-__all__ = ["HapticScene", "load_haptic_scene", "list_builtin", "builtin_path", "run_haptic", "make_device", "make_physics", "write_outputs"]
+__all__ = ["HapticScene", "load_haptic_scene", "list_builtin", "builtin_path", "run_haptic", "make_device", "make_physics", "physics_recipe", "physics_from_scene", "write_outputs"]
 
 TOP_KEYS = ("haptic", "loop", "device", "echo")
 HAPTIC_KEYS = ("name", "description", "physics", "tool", "model", "duration")
-LOOP_KEYS = ("haptic_rate", "physics_rate", "k_initial", "k_min", "stiffness_every", "spin", "priority", "sphere_radius")
+LOOP_KEYS = ("haptic_rate", "physics_rate", "k_initial", "k_min", "stiffness_every", "spin", "priority", "sphere_radius", "physics_backend", "cpu_affinity")
 DEVICE_KEYS = ("type", "max_force", "max_stiffness", "max_force_step", "script", "hand", "recorded", "mapping")
 SCRIPT_KEYS = ("start", "moves", "repeat")
 MOVE_KEYS = ("duration", "move")
@@ -90,6 +93,9 @@ class HapticScene:
     echo: dict | None
     base_dir: Path
     text: str
+    source: str | None = None  # what load_haptic_scene was given (the physics process reloads it)
+    overrides: tuple = ()
+    physics_overrides: tuple = ()
 
 
 def _integer1(v: Any, path: str) -> int:
@@ -133,9 +139,11 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
             k_initial=lt.get("k_initial", _real(_POS), 300.0),
             k_min=lt.get("k_min", _real("[0, inf)"), 20.0),
             stiffness_every=lt.get("stiffness_every", _integer1, 1),
-            spin=lt.get("spin", _real("[0, 0.01]"), 3e-4),
+            spin=lt.get("spin", _real("[0, 0.01]"), None),
             priority=lt.get("priority", _choice(("auto", "fifo", "normal")), "auto"),
             sphere_radius=lt.get("sphere_radius", _real(_POS), None),
+            physics_backend=lt.get("physics_backend", _choice(PHYSICS_BACKENDS), "process"),
+            cpu_affinity=lt.get("cpu_affinity", _boolean, True),
         )
     except ValueError as err:
         if isinstance(err, SceneError):
@@ -200,10 +208,29 @@ def load_haptic_scene(source: str | Path, overrides: Sequence[str] = (), physics
     except tomllib.TOMLDecodeError as err:
         raise SceneError(f"{p}: invalid TOML: {err}") from None
     raw = sc.apply_overrides(raw, list(overrides))
-    return parse_haptic(raw, text=text, base_dir=p.resolve().parent, default_name=p.stem, physics_overrides=physics_overrides)
+    hs = parse_haptic(raw, text=text, base_dir=p.resolve().parent, default_name=p.stem, physics_overrides=physics_overrides)
+    return dataclasses.replace(hs, source=str(p.resolve()), overrides=tuple(overrides), physics_overrides=tuple(physics_overrides))
 
 
 # ------------------------------------------------------------------------------------------
+def physics_from_scene(source: str, overrides: Sequence[str] = (), physics_overrides: Sequence[str] = ()):
+    """The physics adapter of a haptic scene file or built-in name (what a
+    :class:`~tissuejax.haptics.process.PhysicsRecipe` from :func:`physics_recipe` builds in
+    the physics process)."""
+    return make_physics(load_haptic_scene(source, overrides, physics_overrides))
+
+
+def physics_recipe(hs: HapticScene):
+    """The picklable recipe of ``hs``'s physics (for ``physics_backend = "process"``): the
+    scene's source file and overrides, reloaded and built in the physics process."""
+    from .process import PhysicsRecipe
+
+    if hs.source is None:
+        raise SceneError("physics_backend = 'process' rebuilds the physics from the haptic scene file: load the scene with load_haptic_scene "
+                         "(a file or built-in name), or set loop.physics_backend = \"thread\"")
+    return PhysicsRecipe.haptic_scene(hs.source, hs.overrides, hs.physics_overrides)
+
+
 def make_physics(hs: HapticScene):
     """Build the physics scene and its adapter (FEM / mass-spring scenes via
     :func:`tissuejax.scene.build`)."""
@@ -310,10 +337,10 @@ def run_haptic(hs: HapticScene, out_dir: str | Path, *, device: str | None = Non
     """Build, run and write a haptic scene; returns a summary (statistics + files)."""
     from .loop import HapticLoop
 
-    adapter = make_physics(hs)
     dev = make_device(hs, device, trajectory)
+    physics = physics_recipe(hs) if hs.loop.physics_backend == "process" else make_physics(hs)
     T = float(duration if duration is not None else hs.duration)
-    run = HapticLoop(adapter, dev, hs.loop).run(T)
+    run = HapticLoop(physics, dev, hs.loop).run(T)
     params = {"loop": {k: v for k, v in dataclasses.asdict(hs.loop).items() if v is not None}, "limits": dataclasses.asdict(hs.limits)}
     text = hs.text + "\n# ---- physics scene ----\n" + hs.physics.text
     files = write_outputs(run, Path(out_dir), name=hs.name, text=text, params=params)

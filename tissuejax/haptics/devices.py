@@ -25,6 +25,7 @@ and ``stop()`` (which must leave the device with zero force).  ``t`` is the loop
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import threading
@@ -104,6 +105,9 @@ class Script:
             raise ValueError("Script times must be strictly increasing")
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "positions", p)
+        # plain-float copies for the 1 kHz path (NumPy calls on 3 numbers cost ~10x more)
+        object.__setattr__(self, "_tl", t.tolist())
+        object.__setattr__(self, "_pl", [tuple(r) for r in p.tolist()])
 
     @classmethod
     def from_segments(cls, start: Sequence[float], moves: Sequence[tuple[float, Sequence[float]]], repeat: bool = False) -> "Script":
@@ -120,17 +124,39 @@ class Script:
         return float(t)
 
     def position(self, t: float) -> np.ndarray:
-        tt = self._wrap(t)
-        return np.array([np.interp(tt, self.times, self.positions[:, j]) for j in range(3)])
+        return np.array(self.position3(t))
 
     def velocity(self, t: float) -> np.ndarray:
+        return np.array(self.velocity3(t))
+
+    def position3(self, t: float) -> tuple[float, float, float]:
+        """p(t) as three floats: ``np.interp`` per coordinate (clamped at both ends), in
+        plain Python (the same IEEE operations)."""
         tt = self._wrap(t)
-        if self.times.size < 2:
-            return np.zeros(3)
-        i = int(np.clip(np.searchsorted(self.times, tt, side="right") - 1, 0, self.times.size - 2))
-        if tt < self.times[0] or tt > self.times[-1]:
-            return np.zeros(3)
-        return (self.positions[i + 1] - self.positions[i]) / (self.times[i + 1] - self.times[i])
+        T, P = self._tl, self._pl
+        j = bisect.bisect_right(T, tt) - 1
+        if j < 0:
+            return P[0]
+        if j >= len(T) - 1:
+            return P[-1]
+        if tt == T[j]:
+            return P[j]
+        p0, p1 = P[j], P[j + 1]
+        h = T[j + 1] - T[j]
+        dt0 = tt - T[j]
+        return ((p1[0] - p0[0]) / h * dt0 + p0[0], (p1[1] - p0[1]) / h * dt0 + p0[1], (p1[2] - p0[2]) / h * dt0 + p0[2])
+
+    def velocity3(self, t: float) -> tuple[float, float, float]:
+        """ṗ(t) as three floats (zero outside the keyframes; the right-hand segment's slope at a keyframe)."""
+        tt = self._wrap(t)
+        T, P = self._tl, self._pl
+        n = len(T)
+        if n < 2 or tt < T[0] or tt > T[-1]:
+            return (0.0, 0.0, 0.0)
+        i = min(max(bisect.bisect_right(T, tt) - 1, 0), n - 2)
+        h = T[i + 1] - T[i]
+        p0, p1 = P[i], P[i + 1]
+        return ((p1[0] - p0[0]) / h, (p1[1] - p0[1]) / h, (p1[2] - p0[2]) / h)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,46 +182,70 @@ class SimulatedDevice:
         self._lock = threading.Lock()
         self.reset()
 
+    # state as plain floats (x, v, force are NumPy copies for callers)
+    @property
+    def x(self) -> np.ndarray:
+        return np.array(self._x)
+
+    @property
+    def v(self) -> np.ndarray:
+        return np.array(self._v)
+
+    @property
+    def force(self) -> np.ndarray:
+        return np.array(self._f)
+
     def reset(self) -> None:
-        self.x = self.script.position(0.0)
-        self.v = self.script.velocity(0.0)
+        self._x = self.script.position3(0.0)
+        self._v = self.script.velocity3(0.0)
         self.t = 0.0
-        self.force = np.zeros(3)
+        self._f = (0.0, 0.0, 0.0)
         self.work = 0.0  # ∫ F·ẋ dt [J]: energy the rendered force put into the hand
 
     def start(self) -> None:
         self.reset()
 
     def _advance(self, t: float) -> None:
+        f0, f1, f2 = self._f
         if self.hand is None:
-            x_new = self.script.position(t)
-            self.work += float(self.force @ (x_new - self.x))
-            self.x, self.t = x_new, t
+            x_new = self.script.position3(t)
+            x = self._x
+            self.work += f0 * (x_new[0] - x[0]) + f1 * (x_new[1] - x[1]) + f2 * (x_new[2] - x[2])
+            self._x, self.t = x_new, t
             return
         h = self.hand
-        while self.t < t - 1e-12:
-            dt = min(self.substep, t - self.t)
-            tn = self.t + dt
-            a = (h.stiffness * (self.script.position(tn) - self.x) + h.damping * (self.script.velocity(tn) - self.v) + self.force) / h.mass
-            self.v = self.v + dt * a
-            dx = dt * self.v
-            self.work += float(self.force @ dx)
-            self.x = self.x + dx
-            self.t = tn
+        m, kh, ch = h.mass, h.stiffness, h.damping
+        pos, vel = self.script.position3, self.script.velocity3
+        x0, x1, x2 = self._x
+        v0, v1, v2 = self._v
+        tc, work, sub = self.t, self.work, self.substep
+        while tc < t - 1e-12:
+            dt = min(sub, t - tc)
+            tn = tc + dt
+            p, pv = pos(tn), vel(tn)
+            v0 = v0 + dt * ((kh * (p[0] - x0) + ch * (pv[0] - v0) + f0) / m)
+            v1 = v1 + dt * ((kh * (p[1] - x1) + ch * (pv[1] - v1) + f1) / m)
+            v2 = v2 + dt * ((kh * (p[2] - x2) + ch * (pv[2] - v2) + f2) / m)
+            d0, d1, d2 = dt * v0, dt * v1, dt * v2
+            work += f0 * d0 + f1 * d1 + f2 * d2
+            x0, x1, x2 = x0 + d0, x1 + d1, x2 + d2
+            tc = tn
+        self._x, self._v, self.t, self.work = (x0, x1, x2), (v0, v1, v2), tc, work
 
     def read_position(self, t: float) -> np.ndarray:
         with self._lock:
             self._advance(float(t))
-            return self.x.copy()
+            return np.array(self._x)
 
     def write_force(self, force: np.ndarray, t: float) -> None:
-        f = np.asarray(force, float)
+        f = np.asarray(force, float).tolist()
+        ok = len(f) == 3 and all(isinstance(c, float) and math.isfinite(c) for c in f)
         with self._lock:
-            self.force = f.copy() if np.all(np.isfinite(f)) else np.zeros(3)
+            self._f = tuple(f) if ok else (0.0, 0.0, 0.0)
 
     def stop(self) -> None:
         with self._lock:
-            self.force = np.zeros(3)
+            self._f = (0.0, 0.0, 0.0)
 
 
 # ------------------------------------------------------------------------------------------

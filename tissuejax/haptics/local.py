@@ -1,7 +1,9 @@
 r"""Local models for 1 kHz haptic rendering (seed eqs. (21)–(26), SPEC §7.1–7.4).
 
-Everything in this module is **plain NumPy** on small arrays: it runs in the haptic thread,
-where no JAX dispatch is allowed.  The physics thread builds an immutable snapshot
+Everything in this module is **plain NumPy** on small arrays (and, on the per-tick path of
+:class:`Renderer`, plain Python floats: the same operations as the NumPy reference functions
+:func:`model_force` / :func:`god_object`, without the ~1 µs overhead of each NumPy call on a
+3-vector): it runs in the haptic thread, where no JAX dispatch is allowed.  The physics thread builds an immutable snapshot
 (:class:`PlaneModel`, :class:`SphereModel`, :class:`TopologicalModel`) from the full model's
 contact report (:class:`ContactReport`) at 20–150 Hz; the haptic thread renders it with a
 :class:`Renderer` at 1 kHz.
@@ -369,13 +371,195 @@ def model_force(snap: _Snapshot, x_h: np.ndarray, k: float, proxy: np.ndarray | 
     return np.zeros(3), float(np.min(snap.normals @ x_h - snap.d)), xp
 
 
+# ------------------------------------------------------------------------------------------
+# the per-tick path in plain Python floats (the same operations as the NumPy reference
+# functions above; NumPy calls on 3-vectors cost ~1 µs each, which dominates a tick)
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _slacks(Nl: list, dl: list, x) -> list:
+    """nᵢ·x − dᵢ for every plane."""
+    x0, x1, x2 = x
+    return [n[0] * x0 + n[1] * x1 + n[2] * x2 - di for n, di in zip(Nl, dl)]
+
+
+def _argmin(v: list) -> int:
+    """First index of the minimum (as ``np.argmin``)."""
+    return min(range(len(v)), key=v.__getitem__)
+
+
+def _kkt_small(Nl: list, dl: list, active: list, x) -> tuple[list, list]:
+    """:func:`kkt_proxy` for 1–3 active planes: closed forms for 1 and 2 (Cramer), NumPy for 3."""
+    k = len(active)
+    if k == 1:
+        n = Nl[active[0]]
+        mu = (dl[active[0]] - _dot(n, x)) / _dot(n, n)
+        return [x[0] + n[0] * mu, x[1] + n[1] * mu, x[2] + n[2] * mu], [mu]
+    if k == 2:
+        a, b = Nl[active[0]], Nl[active[1]]
+        g11, g12, g22 = _dot(a, a), _dot(a, b), _dot(b, b)
+        r1, r2 = dl[active[0]] - _dot(a, x), dl[active[1]] - _dot(b, x)
+        det = g11 * g22 - g12 * g12
+        m1, m2 = (g22 * r1 - g12 * r2) / det, (g11 * r2 - g12 * r1) / det
+        return [x[0] + a[0] * m1 + b[0] * m2, x[1] + a[1] * m1 + b[1] * m2, x[2] + a[2] * m1 + b[2] * m2], [m1, m2]
+    a, b, c = Nl[active[0]], Nl[active[1]], Nl[active[2]]
+    g11, g12, g13, g22, g23, g33 = _dot(a, a), _dot(a, b), _dot(a, c), _dot(b, b), _dot(b, c), _dot(c, c)
+    r1, r2, r3 = dl[active[0]] - _dot(a, x), dl[active[1]] - _dot(b, x), dl[active[2]] - _dot(c, x)
+    c11, c12, c13 = g22 * g33 - g23 * g23, g13 * g23 - g12 * g33, g12 * g23 - g13 * g22  # cofactors (G symmetric)
+    c22, c23, c33 = g11 * g33 - g13 * g13, g12 * g13 - g11 * g23, g11 * g22 - g12 * g12
+    det = g11 * c11 + g12 * c12 + g13 * c13
+    m1 = (c11 * r1 + c12 * r2 + c13 * r3) / det
+    m2 = (c12 * r1 + c22 * r2 + c23 * r3) / det
+    m3 = (c13 * r1 + c23 * r2 + c33 * r3) / det
+    return ([x[0] + a[0] * m1 + b[0] * m2 + c[0] * m3, x[1] + a[1] * m1 + b[1] * m2 + c[1] * m3, x[2] + a[2] * m1 + b[2] * m2 + c[2] * m3],
+            [m1, m2, m3])
+
+
+def _eigmin_sym3(g11: float, g12: float, g13: float, g22: float, g23: float, g33: float) -> float:
+    """Smallest eigenvalue of a symmetric 3×3 matrix (trigonometric closed form, Smith 1961)."""
+    p1 = g12 * g12 + g13 * g13 + g23 * g23
+    q = (g11 + g22 + g33) / 3.0
+    p2 = (g11 - q) ** 2 + (g22 - q) ** 2 + (g33 - q) ** 2 + 2.0 * p1
+    if p2 <= 0.0:
+        return q
+    p = math.sqrt(p2 / 6.0)
+    b11, b22, b33, b12, b13, b23 = (g11 - q) / p, (g22 - q) / p, (g33 - q) / p, g12 / p, g13 / p, g23 / p
+    r = 0.5 * (b11 * (b22 * b33 - b23 * b23) - b12 * (b12 * b33 - b23 * b13) + b13 * (b12 * b23 - b22 * b13))
+    phi = math.acos(min(1.0, max(-1.0, r))) / 3.0
+    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+def _independent_small(Nl: list, idx: list, j: int) -> bool:
+    """:func:`_independent`: σ_min of the Gram matrix (the smallest eigenvalue, closed form for 2)."""
+    rows = idx + [j]
+    if len(rows) == 1:
+        return abs(_dot(Nl[j], Nl[j])) >= 1e-8
+    if len(rows) == 2:
+        a, b = Nl[rows[0]], Nl[rows[1]]
+        g11, g12, g22 = _dot(a, a), _dot(a, b), _dot(b, b)
+        h = 0.5 * (g11 - g22)
+        return 0.5 * (g11 + g22) - math.sqrt(h * h + g12 * g12) >= 1e-8
+    a, b, c = Nl[rows[0]], Nl[rows[1]], Nl[rows[2]]
+    return _eigmin_sym3(_dot(a, a), _dot(a, b), _dot(a, c), _dot(b, b), _dot(b, c), _dot(c, c)) >= 1e-8
+
+
+def _active_solve_small(Nl: list, dl: list, target, active: list, max_passes: int = 4) -> tuple[list, list, list]:
+    """:func:`_active_solve` on lists."""
+    active = list(active)
+    x, mu = list(target), []
+    for _ in range(max_passes):
+        while active:
+            x, mu = _kkt_small(Nl, dl, active, target)
+            neg = _argmin(mu)
+            if mu[neg] >= 0:
+                break
+            active.pop(neg)
+        if not active:
+            x, mu = list(target), []
+        s = _slacks(Nl, dl, x)
+        for a in active:
+            s[a] = 0.0
+        j = _argmin(s)
+        if s[j] >= -1e-10 or len(active) >= 3:
+            break
+        if _independent_small(Nl, active, j):
+            active.append(j)
+        else:
+            break
+    return x, active, mu
+
+
+def _god_object_small(Nl: list, dl: list, x_h, x_prev) -> tuple[list, list, list, list]:
+    """:func:`god_object` (including :func:`project_feasible` of x_prev) on lists; also
+    returns the slacks at x_h."""
+    if not Nl:
+        return list(x_h), [], [], []
+    s_prev = _slacks(Nl, dl, x_prev)
+    if min(s_prev) < -_TOL:
+        x_prev, _, _ = _active_solve_small(Nl, dl, x_prev, [_argmin(s_prev)])
+        s_prev = _slacks(Nl, dl, x_prev)
+    s_h = _slacks(Nl, dl, x_h)
+    cand = [i for i in range(len(Nl)) if s_prev[i] >= -1e-9 and s_h[i] < 0]
+    if not cand:
+        if min(s_h) >= 0:
+            return list(x_h), [], [], s_h
+        cand = [_argmin(s_h)]
+    tcross = [s_prev[i] / max(s_prev[i] - s_h[i], 1e-300) for i in cand]
+    active: list[int] = []
+    for o in sorted(range(len(cand)), key=tcross.__getitem__):  # stable, as np.argsort(kind="stable")
+        j = cand[o]
+        if len(active) == 3:
+            break
+        if not active or _independent_small(Nl, active, j):
+            active.append(j)
+    x, active, mu = _active_solve_small(Nl, dl, x_h, active)
+    return x, active, mu, s_h
+
+
+class _Geometry:
+    """A snapshot's geometry as plain floats (built once per snapshot on the haptic side)."""
+
+    __slots__ = ("kind", "a", "v", "Nl", "dl", "approach")
+
+    def __init__(self, snap: _Snapshot):
+        self.kind = snap.kind
+        if snap.kind == "plane":
+            self.v, self.a = tuple(snap.n.tolist()), float(snap.a)
+        elif snap.kind == "sphere":
+            self.v, self.a = tuple(snap.o.tolist()), float(snap.r)
+        else:
+            self.Nl = snap.normals.tolist()
+            self.dl = snap.d.tolist()
+            ref = snap.f_ref if float(np.linalg.norm(snap.f_ref)) > 0 else snap.normals[0]
+            self.approach = (0.1 * _unit(np.asarray(ref, float))).tolist()  # model_force's default proxy offset
+
+    def force(self, x, k: float, proxy) -> tuple[tuple, float, list | None]:
+        """:func:`model_force` on floats: (F (3 floats) [N], d [m], proxy)."""
+        if self.kind == "plane":
+            n = self.v
+            d = n[0] * x[0] + n[1] * x[1] + n[2] * x[2] - self.a
+            if d < 0:
+                c = -k * d
+                return (c * n[0], c * n[1], c * n[2]), d, None
+            return (0.0, 0.0, 0.0), d, None
+        if self.kind == "sphere":
+            o = self.v
+            v0, v1, v2 = x[0] - o[0], x[1] - o[1], x[2] - o[2]
+            L = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            n = (v0 / L, v1 / L, v2 / L) if L > 0 else (0.0, 0.0, 1.0)
+            d = L - self.a
+            if d < 0:
+                c = -k * d
+                return (c * n[0], c * n[1], c * n[2]), d, None
+            return (0.0, 0.0, 0.0), d, None
+        if proxy is None:
+            ap = self.approach
+            proxy = [x[0] + ap[0], x[1] + ap[1], x[2] + ap[2]]
+        xp, active, _, s_h = _god_object_small(self.Nl, self.dl, x, proxy)
+        if active:
+            e0, e1, e2 = xp[0] - x[0], xp[1] - x[1], xp[2] - x[2]
+            return (k * e0, k * e1, k * e2), -math.sqrt(e0 * e0 + e1 * e1 + e2 * e2), xp
+        return (0.0, 0.0, 0.0), (min(s_h) if s_h else float(np.min(np.asarray(self.Nl) @ np.asarray(x) - np.asarray(self.dl)))), xp
+
+    def feasible(self, x: list) -> list:
+        """:func:`project_feasible` (topological)."""
+        s = _slacks(self.Nl, self.dl, x)
+        if not s or min(s) >= -_TOL:
+            return x
+        return _active_solve_small(self.Nl, self.dl, x, [_argmin(s)])[0]
+
+
 class Renderer:
     """Haptic-side state machine (one per loop, used by the haptic thread only).
 
     ``tick(x_h, snap)`` → (F (3,) [N] within the limits, d [m], k [N/m]).  ``snap`` is the
     latest published snapshot; a new one (other ``seq``) retargets the stiffness ramp and
     starts the force blend (module docstring).  Non-finite x_h is replaced by the last finite
-    one (counted in ``nan_reads``); the output force is always finite."""
+    one (counted in ``nan_reads``); the output force is always finite.  The arithmetic runs
+    on plain Python floats (the snapshot's geometry is converted once per snapshot): the
+    same operations as :func:`model_force` / :func:`god_object`, several times cheaper than
+    NumPy calls on 3-vectors."""
 
     def __init__(self, f_haptic: float, max_force: float, max_stiffness: float, max_force_step: float, k_min: float = 0.0):
         self.f_haptic = float(f_haptic)
@@ -384,12 +568,13 @@ class Renderer:
         self.max_force_step = float(max_force_step)
         self.k_min = float(k_min)
         self.snap: _Snapshot | None = None
+        self._geo: _Geometry | None = None
         self.ramp: StiffnessRamp | None = None
-        self.proxy: np.ndarray | None = None
-        self.blend = np.zeros(3)
+        self.proxy: list | None = None
+        self.blend = (0.0, 0.0, 0.0)
         self.blend_left = 0
         self.blend_n = 1
-        self.f_prev = np.zeros(3)
+        self.f_prev = (0.0, 0.0, 0.0)
         self.x_last: np.ndarray | None = None
         self.nan_reads = 0
         self.clamped = 0
@@ -397,56 +582,64 @@ class Renderer:
     def _k_target(self, snap: _Snapshot) -> float:
         return min(max(float(snap.k), self.k_min), self.max_stiffness)
 
-    def _switch(self, snap: _Snapshot, x_h: np.ndarray) -> None:
+    def _switch(self, snap: _Snapshot, x) -> None:
         n_ticks = max(1, int(round(self.f_haptic / max(snap.rate, 1e-9))))
         if self.snap is None:
             self.ramp = StiffnessRamp(self._k_target(snap))
-            self.snap = snap
+            self.snap, self._geo = snap, _Geometry(snap)
             self.proxy = None
             return
         k = self.ramp.k
-        f_old, _, _ = model_force(self.snap, x_h, k, self.proxy)
-        self.snap = snap
+        f_old, _, _ = self._geo.force(x, k, self.proxy)
+        self.snap, self._geo = snap, _Geometry(snap)
         if snap.kind == "topological" and self.proxy is not None:
-            self.proxy = project_feasible(snap.normals, snap.d, self.proxy)
-        f_new, _, _ = model_force(snap, x_h, k, self.proxy)
-        self.blend = f_old - f_new
+            self.proxy = self._geo.feasible(self.proxy)
+        f_new, _, _ = self._geo.force(x, k, self.proxy)
+        self.blend = (f_old[0] - f_new[0], f_old[1] - f_new[1], f_old[2] - f_new[2])
         self.blend_left = self.blend_n = n_ticks
         self.ramp.retarget(self._k_target(snap), n_ticks)
 
     def tick(self, x_h: np.ndarray, snap: _Snapshot) -> tuple[np.ndarray, float, float]:
-        x_h = np.asarray(x_h, dtype=np.float64)
-        if x_h.shape != (3,) or not np.all(np.isfinite(x_h)):
+        xa = np.asarray(x_h, dtype=np.float64)
+        x = xa.tolist() if xa.shape == (3,) else None
+        if x is None or not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
             self.nan_reads += 1
             if self.x_last is None:
-                return self._limit(np.zeros(3)), float("inf"), 0.0
-            x_h = self.x_last
-        self.x_last = x_h
+                return self._limit((0.0, 0.0, 0.0)), float("inf"), 0.0
+            xa = self.x_last
+            x = xa.tolist()
+        self.x_last = xa
         if self.snap is None or snap.seq != self.snap.seq:
-            self._switch(snap, x_h)
+            self._switch(snap, x)
         k = self.ramp.tick()
-        f, d, proxy = model_force(self.snap, x_h, k, self.proxy)
+        f, d, proxy = self._geo.force(x, k, self.proxy)
         self.proxy = proxy
         if self.blend_left > 0:
-            f = f + self.blend * (self.blend_left / self.blend_n)
+            c = self.blend_left / self.blend_n
+            b = self.blend
+            f = (f[0] + b[0] * c, f[1] + b[1] * c, f[2] + b[2] * c)
             self.blend_left -= 1
         return self._limit(f), d, k
 
-    def _limit(self, f: np.ndarray) -> np.ndarray:
-        if not np.all(np.isfinite(f)):
-            f = np.zeros(3)
+    def _limit(self, f) -> np.ndarray:
+        f0, f1, f2 = f
+        if not (math.isfinite(f0) and math.isfinite(f1) and math.isfinite(f2)):
+            f0 = f1 = f2 = 0.0
             self.clamped += 1
-        mag = float(np.linalg.norm(f))
+        mag = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if mag > self.max_force:
-            f = f * (self.max_force / mag)
+            c = self.max_force / mag
+            f0, f1, f2 = f0 * c, f1 * c, f2 * c
             self.clamped += 1
-        df = f - self.f_prev
-        step = float(np.linalg.norm(df))
+        p0, p1, p2 = self.f_prev
+        d0, d1, d2 = f0 - p0, f1 - p1, f2 - p2
+        step = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if step > self.max_force_step:
-            f = self.f_prev + df * (self.max_force_step / step)
+            c = self.max_force_step / step
+            f0, f1, f2 = p0 + d0 * c, p1 + d1 * c, p2 + d2 * c
             self.clamped += 1
-        self.f_prev = f
-        return f
+        self.f_prev = (f0, f1, f2)
+        return np.array(self.f_prev)
 
 
 # ------------------------------------------------------------------------------------------
