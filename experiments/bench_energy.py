@@ -4,7 +4,8 @@ Usage: python experiments/bench_energy.py [--res r2] [--repeats 200] [--dtype fl
 
 Prints one JSON object per model with compile time (first call, includes tracing) and the
 median steady-state wall time of energy / gradient / HVP (``time.perf_counter`` around
-``block_until_ready``).  Gradient = ``jax.grad(energy)`` (the public path); HVP =
+``block_until_ready``; also the median process-CPU time and the 1-minute load average, since
+the 2-core machine is shared).  Gradient = ``jax.grad(energy)`` (the public path); HVP =
 ``jax.jvp(jax.grad(energy))``.  Issue #2 targets at r2 on the 2-core machine: gradient ≤ 1 ms
 and HVP ≤ 1.5 ms for the neo-Hookean and corotational models; springs gradient ≤ 0.5 ms.
 """
@@ -26,15 +27,18 @@ from tissuejax.models import fem, springs
 
 
 def _time(f, *args, repeats: int):
+    """(compile s, wall median s, wall 10th percentile s, process-CPU median s).  The CPU time
+    (all threads of this process) is less sensitive to other jobs on a shared machine."""
     t0 = time.perf_counter()
     jax.block_until_ready(f(*args))
     compile_s = time.perf_counter() - t0
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(f(*args))
+        cs.append(time.process_time() - c)
         ts.append(time.perf_counter() - t)
-    return compile_s, float(np.median(ts)), float(np.percentile(ts, 10))
+    return compile_s, float(np.median(ts)), float(np.percentile(ts, 10)), float(np.median(cs))
 
 
 def main() -> None:
@@ -77,12 +81,14 @@ def main() -> None:
         e = jax.jit(efn)
         g = jax.jit(jax.grad(efn))
         hv = jax.jit(lambda x, v, b, pp: jax.jvp(lambda y: jax.grad(efn)(y, b, pp), (x,), (v,))[1])
-        ce, te, _ = _time(e, x, body, params, repeats=args.repeats)
-        cg, tg, tg10 = _time(g, x, body, params, repeats=args.repeats)
-        ch, th, th10 = _time(hv, x, v, body, params, repeats=args.repeats)
+        ce, te, _, _ = _time(e, x, body, params, repeats=args.repeats)
+        cg, tg, tg10, tgc = _time(g, x, body, params, repeats=args.repeats)
+        ch, th, th10, thc = _time(hv, x, v, body, params, repeats=args.repeats)
         print(json.dumps({**base, "model": model, "compile_s": {"energy": ce, "grad": cg, "hvp": ch},
                           "energy_ms": 1e3 * te, "grad_ms": 1e3 * tg, "grad_p10_ms": 1e3 * tg10,
-                          "hvp_ms": 1e3 * th, "hvp_p10_ms": 1e3 * th10}), flush=True)
+                          "hvp_ms": 1e3 * th, "hvp_p10_ms": 1e3 * th10,
+                          "grad_cpu_ms": 1e3 * tgc, "hvp_cpu_ms": 1e3 * thc,
+                          "loadavg_1min": os.getloadavg()[0]}), flush=True)
 
 
 if __name__ == "__main__":

@@ -644,6 +644,113 @@ def test_polar_rotation_jvp_vs_finite_differences():
         assert np.abs(W + W.T).max() <= 1e-12 * np.abs(W).max()
 
 
+def _polar_cases():
+    """One fixed-size batch (compiled once) of hard polar-decomposition inputs, with the
+    relative gap (s_mid + sign(det F) s_min)/s_max that conditions the rotation variant."""
+    rng = np.random.default_rng(31)
+    Q1 = Rotation.random(60, random_state=32).as_matrix()
+    Q2 = Rotation.random(60, random_state=33).as_matrix()
+    cases = list(rng.normal(size=(80, 3, 3)))  # random, about half inverted
+    for k, d in enumerate([1e-2, 1e-5, 1e-8, 1e-11, 1e-14, 0.0, -1e-14, -1e-8, -1e-4, -1e-2]):
+        cases.append(Q1[k] @ np.diag([1.7, 0.6, d]) @ Q2[k])  # near-singular, both signs of J
+    for k, d in enumerate([-0.2, -0.5, -0.8, -1.1, -0.3]):  # inverted, s_mid + s_min > 0
+        cases.append(Q1[20 + k] @ np.diag([2.0, 1.3, d]) @ Q2[20 + k])
+    cases += list(Rotation.random(10, random_state=34).as_matrix())  # exact rotations
+    cases += [Rotation.from_rotvec([np.pi, 0, 0]).as_matrix(), np.eye(3)]
+    for k, sv in enumerate([[1.2, 1.2, 0.9], [1.1, 0.95, 0.95], [0.7, 0.7, 0.7], [1.2, 1.2, -0.9], [1.5, 1.0, 1.0]]):
+        cases.append(Q1[40 + k] @ np.diag(sv) @ Q2[40 + k])  # repeated stretches
+    cases += [1e4 * cases[0], 1e-4 * cases[1]]  # scale invariance
+    Fs = np.stack(cases)
+    s = np.linalg.svd(Fs, compute_uv=False)
+    gap = (s[:, 1] + np.sign(np.linalg.det(Fs)) * s[:, 2]) / s[:, 0]
+    return Fs, gap
+
+
+def test_polar_rotation_matches_svd_reference():
+    """The closed-form R against numpy's SVD rotation variant U diag(1,1,det UVᵀ) Vᵀ to 1e-10
+    on random, near-singular (J → 0 from both sides), inverted, exactly rotated, repeated-
+    stretch and scaled F, wherever the rotation variant is well posed (gap > 1e-3)."""
+    Fs, gap = _polar_cases()
+    R = np.asarray(polar_j(jnp.asarray(Fs)))
+    R_svd = np.stack([_svd_rotation(F) for F in Fs])
+    ok = gap > 1e-3
+    assert ok.sum() >= 100 and (np.linalg.det(Fs[ok]) < 0).sum() >= 30
+    err = np.abs(R - R_svd).reshape(len(Fs), -1).max(axis=1)
+    assert err[ok].max() <= 1e-10, (err[ok].max(), Fs[ok][err[ok].argmax()])
+    assert np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max() <= 1e-12
+    assert np.abs(np.linalg.det(R) - 1.0).max() <= 1e-12
+    # the maximising property holds even where R is not unique (gap ≤ 1e-3)
+    trR, trS = np.einsum("nij,nij->n", R, Fs), np.einsum("nij,nij->n", R_svd, Fs)
+    assert np.all(trR >= trS - 1e-9 * np.abs(Fs).reshape(len(Fs), -1).max(axis=1))
+
+
+def test_polar_rotation_degenerate_inputs_stay_finite():
+    """F = 0, rank-1 F, reflections and the non-unique strongly inverted states
+    (s_mid + s_min = 0, e.g. F = diag(1,1,−1) or the pushed-through tet's I − 1 1ᵀ): R stays a
+    proper rotation (no NaN); where F has rank ≥ 2 it maximises tr(RᵀF)."""
+    Fs = np.stack([np.zeros((3, 3)), np.outer([1.0, 2, 3], [0.5, -1, 2]), np.diag([1.0, 1e-9, 0.0]),
+                   np.diag([1.0, 1, -1]), np.diag([2.0, 1, -1]), np.eye(3) - np.ones((3, 3)), -np.eye(3),
+                   Rotation.random(random_state=35).as_matrix() @ np.diag([1.4, 0.9, -0.9])])
+    R = np.asarray(polar_j(jnp.asarray(Fs)))
+    assert np.all(np.isfinite(R))
+    assert np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max() <= 1e-12
+    assert np.abs(np.linalg.det(R) - 1.0).max() <= 1e-12
+    rank2 = np.linalg.matrix_rank(Fs, tol=1e-6) >= 2
+    trR = np.einsum("nij,nij->n", R, Fs)
+    trS = np.einsum("nij,nij->n", np.stack([_svd_rotation(F) for F in Fs]), Fs)
+    np.testing.assert_allclose(trR[rank2], trS[rank2], rtol=1e-12, atol=1e-12)
+
+
+def test_polar_dR_vs_central_differences_batch():
+    """The analytic dR = R[w]× against central differences of R for a batch that takes the
+    reflection branch (inverted elements present) and for the same F without them (the
+    component-major path of the fast gradient is checked by test_hessian_vector_product)."""
+    Fs, gap = _polar_cases()
+    sel = (gap > 0.05) & (np.linalg.svd(Fs, compute_uv=False)[:, 0] < 10)
+    Fs = Fs[sel][:48]
+    rng = np.random.default_rng(36)
+    dF = rng.normal(size=Fs.shape)
+    jvp = jax.jit(lambda F, dF: jax.jvp(fem.polar_rotation, (F,), (dF,)))
+    eps = 1e-6
+    flipped = Fs * np.sign(np.linalg.det(Fs))[:, None, None]  # same batch, no inverted element
+    for batch in (Fs, flipped):  # with and without inverted elements (cond branch / not)
+        d = dF
+        R, dR = (np.asarray(a) for a in jvp(jnp.asarray(batch), jnp.asarray(d)))
+        fd = (np.asarray(polar_j(jnp.asarray(batch + eps * d))) - np.asarray(polar_j(jnp.asarray(batch - eps * d)))) / (2 * eps)
+        scale = np.abs(fd).reshape(len(batch), -1).max(axis=1)
+        rel = np.abs(dR - fd).reshape(len(batch), -1).max(axis=1) / scale
+        assert rel.max() <= 2e-7, (rel.max(), np.linalg.det(batch[rel.argmax()]))
+        W = np.einsum("nki,nkj->nij", R, dR)
+        assert np.abs(W + np.swapaxes(W, 1, 2)).max() <= 1e-11 * np.abs(W).max()
+
+
+def test_polar_eigen_polynomial():
+    """β(s) = 2cos(⅔ arccos s) polynomial (replaces arccos/cos) to 3e-15 on [0, 1], and the
+    largest eigenvalue of C = FᵀF against numpy.linalg.eigvalsh, incl. repeated spectra."""
+    s = np.linspace(0.0, 1.0, 20001)
+    u = 2.0 * s - 1.0
+    beta = np.polynomial.polynomial.polyval(u, fem._BETA)
+    assert np.abs(beta - 2.0 * np.cos(2.0 / 3.0 * np.arccos(s))).max() <= 3e-15
+    Fs, _ = _polar_cases()
+    C = np.einsum("nki,nkj->nij", Fs, Fs)
+    C6 = [jnp.asarray(C[:, i, j]) for i, j in fem._SYM_IJ]
+    l1 = np.asarray(jax.jit(fem._sym_max_eigval)(C6))
+    ref = np.linalg.eigvalsh(C)[:, -1]
+    np.testing.assert_allclose(l1, ref, rtol=1e-13, atol=1e-300)
+
+
+def test_gradient_without_stored_soa_layout(small, deformed):
+    """A body without the derived ``grad_n_t`` copy (grad_n_t=None) transposes grad_n on the
+    fly and gives the same gradient."""
+    mesh, bodies, params, h = small
+    body = bodies["corotational"]
+    import dataclasses
+
+    bare = dataclasses.replace(body, grad_n_t=None)
+    np.testing.assert_array_equal(np.asarray(body.grad_n_t), np.transpose(np.asarray(body.grad_n), (1, 2, 0)))
+    assert _relnorm(gradient_j(deformed, bare, params), gradient_j(deformed, body, params)) <= 1e-13
+
+
 # ----------------------------------------------------------------------------------------
 # 7. Lamé helpers, parameters and input validation
 def test_lame_and_young_poisson_inverse():

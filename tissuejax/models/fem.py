@@ -111,6 +111,12 @@ class TetBody:
     vol (T,) rest volumes [m³]; rest (N,3) rest positions [m]; incidence (N,K) int32 indices
     into the flattened (T·4) element-corner list, padded with T·4 (a zero row) — the node →
     corner table used for lumped masses and by node-block solvers.
+
+    grad_n_t (4,3,T) is ``grad_n`` stored component-major (``grad_n_t[a, j, e] =
+    grad_n[e, a, j]``), the layout of the fast gradient (:func:`gradient`; strided reads of
+    ``grad_n`` cost it ~0.4 ms at r2).  It is a derived copy: :func:`make_body` fills it; a
+    body built with ``grad_n_t=None`` (or after replacing ``grad_n``) transposes ``grad_n`` on
+    the fly instead.  The energy and its autodiff reference read only ``grad_n``.
     """
 
     tets: jax.Array
@@ -119,6 +125,7 @@ class TetBody:
     rest: jax.Array
     incidence: jax.Array
     law: str = dataclasses.field(default="stable_neohookean", metadata=dict(static=True))
+    grad_n_t: jax.Array | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -163,6 +170,7 @@ def make_body(mesh: Mesh, law: str = "stable_neohookean", dtype=None) -> TetBody
         rest=jnp.asarray(X, dtype=dtype),
         incidence=jnp.asarray(_incidence(tets, X.shape[0])),
         law=law,
+        grad_n_t=jnp.asarray(np.ascontiguousarray(np.transpose(grad_n, (1, 2, 0))), dtype=dtype),
     )
 
 
@@ -224,7 +232,11 @@ def _det(F):
 def _positive_det(F, what: str):
     """det F, raising from compiled code (``eqx.error_if``) where an element is inverted or flat
     (J ≤ 0): there the classic neo-Hookean ``what`` is undefined."""
-    J = _det(F)
+    return _check_positive_J(_det(F), what)
+
+
+def _check_positive_J(J, what: str):
+    """J unchanged where all J > 0; else a run-time error (NaN at a line-search trial point)."""
     if _guard.at_trial_point():  # a line-search trial point: NaN there, the search backtracks
         return jnp.where(J > 0, J, jnp.nan)
     return eqx.error_if(
@@ -256,99 +268,263 @@ def _I(a):
     return jnp.eye(3, dtype=a.dtype)
 
 
-def _sym_eigvals(H):
-    """Eigenvalues l1 ≥ l2 ≥ l3 of symmetric 3×3 matrices (trigonometric formula, batched)."""
-    p1 = H[..., 0, 1] ** 2 + H[..., 0, 2] ** 2 + H[..., 1, 2] ** 2
-    q = _tr(H) / 3.0
-    p2 = (H[..., 0, 0] - q) ** 2 + (H[..., 1, 1] - q) ** 2 + (H[..., 2, 2] - q) ** 2 + 2.0 * p1
-    p = jnp.sqrt(p2 / 6.0)
-    ps = jnp.where(p > 0, p, 1.0)
-    B = (H - q[..., None, None] * _I(H)) / ps[..., None, None]
-    r = jnp.clip(_det(B) / 2.0, -1.0, 1.0)
-    phi = jnp.arccos(r) / 3.0
-    l1 = q + 2.0 * p * jnp.cos(phi)
-    l3 = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
-    return l1, 3.0 * q - l1 - l3, l3
+# Component-major ("structure of arrays") per-element code.  A 3×3 field over the elements is
+# a nested list ``f[i][j]`` of equally shaped arrays (shape (T,) in the energy path): XLA's CPU
+# backend vectorises such scalar code along T, whereas batched (T,3,3) products and minor-axis
+# stacks run several times slower.  XLA fuses cheap producers into *every* consumer (it has no
+# sibling multi-output fusion on CPU), so values read by many later expressions are kept as
+# buffers with :func:`_materialize` (measured at r2: dropping the keep of F slows the
+# component-major gradient by ~40 %, dropping those of M or M⁻¹ in the polar rotation too).
+def _comp(F):
+    """(…,3,3) → nested lists of (…) arrays."""
+    return [[F[..., i, j] for j in range(3)] for i in range(3)]
 
 
-def _sym_min_eigvec(H, lam_min):
-    """Unit eigenvector of symmetric 3×3 matrices H for their smallest eigenvalue
-    ``lam_min``: the largest cross product of two rows of H − λ_min I."""
-    A = H - lam_min[..., None, None] * _I(H)
-    c01 = jnp.cross(A[..., 0, :], A[..., 1, :])
-    c02 = jnp.cross(A[..., 0, :], A[..., 2, :])
-    c12 = jnp.cross(A[..., 1, :], A[..., 2, :])
-    n01, n02, n12 = (jnp.sum(c * c, -1) for c in (c01, c02, c12))
-    best = jnp.where((n01 >= n02) & (n01 >= n12), 0, jnp.where(n02 >= n12, 1, 2))
-    v = jnp.where((best == 0)[..., None], c01, jnp.where((best == 1)[..., None], c02, c12))
-    nv = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True))
-    fallback = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], H.dtype), v.shape)
-    return jnp.where(nv > 1e-150, v / jnp.maximum(nv, 1e-300), fallback)
+def _stack33(L):
+    """Nested lists of (…) arrays → (…,3,3)."""
+    return jnp.stack([jnp.stack(r, axis=-1) for r in L], axis=-2)
 
 
-def _polar_rotation_primal(F):
-    """Closed-form polar rotation, stable for nearly flat elements.
+def _det_l(A):
+    return (
+        A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1])
+        - A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0])
+        + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0])
+    )
 
-    With C = FᵀF, stretches s₁ ≥ s₂ from √eig(C) and s₃ = |det F|/(s₁ s₂), invariants
-    i1, i2, i3 and U = √C = [−C² + (i1² − i2) C + i1 i3 I] / (i1 i2 − i3) (Hoger & Carlson
-    1984), the identity F ± cof F = Q (U + cof U), cof U = C − i1 U + i2 I, gives the
-    orthogonal polar factor Q = (F ± cof F)(U + cof U)⁻¹ without dividing by the smallest
-    stretch (det Q = sign det F).  Inverted elements get the rotation variant Q (I − 2 v vᵀ),
-    v the stretch direction of the smallest s_k."""
-    C = _T(F) @ F
-    c1, c2, c3 = _sym_eigvals(C)
-    s1, s2 = (jnp.sqrt(jnp.maximum(c, 0.0)) for c in (c1, c2))
-    J = _det(F)
-    s3 = jnp.abs(J) / jnp.maximum(s1 * s2, 1e-300)
-    i1 = s1 + s2 + s3
-    i2 = s1 * s2 + s2 * s3 + s3 * s1
-    i3 = s1 * s2 * s3
-    U = (-(C @ C) + (i1**2 - i2)[..., None, None] * C + (i1 * i3)[..., None, None] * _I(C)) / (i1 * i2 - i3)[..., None, None]
-    M = C + (1.0 - i1)[..., None, None] * U + i2[..., None, None] * _I(C)  # U + cof U
-    sgn = jnp.where(J < 0, -1.0, 1.0)[..., None, None]
-    Q = (F + sgn * _cof(F)) @ (_T(_cof(M)) / _det(M)[..., None, None])
-    v = _sym_min_eigvec(C, c3)
-    refl = _I(v) - 2.0 * v[..., :, None] * v[..., None, :]
-    return jnp.where((J < 0)[..., None, None], Q @ refl, Q)
+
+def _cof_l(A):
+    """Cofactor matrix cof A = det(A) A⁻ᵀ of a nested-list 3×3."""
+    return [
+        [
+            A[(i + 1) % 3][(j + 1) % 3] * A[(i + 2) % 3][(j + 2) % 3] - A[(i + 1) % 3][(j + 2) % 3] * A[(i + 2) % 3][(j + 1) % 3]
+            for j in range(3)
+        ]
+        for i in range(3)
+    ]
+
+
+def _keep_l(L):
+    """:func:`_materialize` every entry of a nested list."""
+    return [[_materialize(a) for a in r] for r in L]
+
+
+def _sym6(S6):
+    s00, s11, s22, s01, s02, s12 = S6
+    return [[s00, s01, s02], [s01, s11, s12], [s02, s12, s22]]
+
+
+# β(u) = 2 cos(⅔ arccos s), s = (u + 1)/2 ∈ [0, 1]: least-squares Chebyshev fit of degree 18
+# written in the monomial basis of u (max error 1.6e-15 on [0, 1], checked in
+# tests/test_fem.py::test_polar_eigen_polynomial).  It replaces arccos and two cosines of the
+# trigonometric eigenvalue formula, which XLA evaluates with scalar (non-vectorised) code.
+def _beta_coefficients() -> np.ndarray:
+    from numpy.polynomial import chebyshev as C
+
+    s = 0.5 + 0.5 * np.cos(np.linspace(0.0, np.pi, 4001))
+    return C.cheb2poly(C.chebfit(2.0 * s - 1.0, 2.0 * np.cos(2.0 / 3.0 * np.arccos(s)), 18))
+
+
+_BETA = _beta_coefficients()
+
+
+def _sym_max_eigval(C6):
+    """Largest eigenvalue of symmetric 3×3 matrices given by their entries
+    (c00, c11, c22, c01, c02, c12).
+
+    Trigonometric form: q = tr C / 3, p² = ‖C − qI‖²_F / 6, r = det((C − qI)/p)/2 ∈ [−1, 1];
+    the eigenvalues are q + p β with β the roots of β³ − 3β = 2r, the largest
+    β₁ = 2 cos(arccos(r)/3) = 2 cos(⅔ arccos s), s = √((1 + r)/2), a polynomial in s
+    (:data:`_BETA`, |error| ≤ 1.6e-15), so l₁ = q + p β₁ is accurate to a few ε relative."""
+    c00, c11, c22, c01, c02, c12 = C6
+    tiny = jnp.finfo(c00.dtype).tiny
+    q = (c00 + c11 + c22) * (1.0 / 3.0)
+    a, b, c = c00 - q, c11 - q, c22 - q
+    p2 = (a * a + b * b + c * c + 2.0 * (c01 * c01 + c02 * c02 + c12 * c12)) * (1.0 / 6.0)
+    p = jnp.sqrt(p2)
+    detB = a * (b * c - c12 * c12) - c01 * (c01 * c - c12 * c02) + c02 * (c01 * c12 - b * c02)
+    r = jnp.clip(0.5 * detB / jnp.maximum(p2 * p, tiny), -1.0, 1.0)
+    u = 2.0 * jnp.sqrt(0.5 + 0.5 * r) - 1.0
+    beta = jnp.full_like(u, _BETA[-1])
+    for coef in _BETA[-2::-1].tolist():  # Python floats: NumPy scalars would promote float32
+        beta = beta * u + coef
+    return q + p * beta
+
+
+_POLAR_TAU = 1e-6  # ‖cof F‖ ≤ τ s_max²: F has (numerically) rank ≤ 1, R = I (see _polar_fix)
+_SYM_IJ = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def _polar_closed_form(f):
+    """Orthogonal polar factor of nested-list F in closed form: (Q, U6, C6, c_min, inv, flat).
+
+    With C = FᵀF, the largest stretch s₁ = √(max eig C) (:func:`_sym_max_eigval`), the other
+    two through s₂s₃ = |det F|/s₁ and s₂ + s₃ (no split needed), invariants i₁ = Σs,
+    i₂ = Σ s_is_j, i₃ = s₁s₂s₃ = |det F|, the stretch U = √C = [−C² + (i₁² − i₂) C + i₁i₃ I] / ((s₁+s₂)(s₂+s₃)(s₁+s₃))
+    (Cayley–Hamilton, Hoger & Carlson 1984) and the identity F ± κ cof F = Q (U + κ cof U),
+    cof U = C − i₁U + i₂I, κ = 1/s₁ (scale balance), give Q = (F ± κ cof F)(U + κ cof U)⁻¹
+    (sign of det F) without dividing by the smallest stretch; det Q = sign det F.  ``inv`` (det F < 0) and ``flat`` (s₂ ≤ τ s₁, rank ≤ 1) flag the elements that
+    :func:`_polar_fix` treats; U6, C6 are the entries (00, 11, 22, 01, 02, 12)."""
+    dtype = f[0][0].dtype
+    tiny = jnp.finfo(dtype).tiny
+    C6 = [_materialize(f[0][i] * f[0][j] + f[1][i] * f[1][j] + f[2][i] * f[2][j]) for i, j in _SYM_IJ]
+    C = _sym6(C6)
+    J = _det_l(f)
+    cf = _cof_l(f)
+    l1 = _sym_max_eigval(C6)
+    # the other two stretches only through s₂s₃ = |J|/s₁ and s₂ + s₃ = √(l₂ + l₃ + 2s₂s₃),
+    # l₂ + l₃ = (‖cof F‖² − J²/l₁)/l₁ (‖cof F‖² = Σ_{i<j} l_il_j): no cancellation, no split
+    cof2 = sum(cf[i][j] * cf[i][j] for i in range(3) for j in range(3))
+    flat = cof2 <= (_POLAR_TAU * l1) ** 2
+    il1 = 1.0 / jnp.where(flat, 1.0, l1)
+    s1 = jnp.sqrt(jnp.maximum(l1, 0.0))
+    p23 = jnp.abs(J) * s1 * il1
+    t23 = jnp.sqrt(jnp.maximum((cof2 - J * J * il1) * il1 + 2.0 * p23, 0.0))
+    i1 = s1 + t23
+    i2 = s1 * t23 + p23
+    den = 1.0 / jnp.where(flat, 1.0, t23 * (l1 + s1 * t23 + p23))  # (s1+s2)(s2+s3)(s1+s3)
+    al, be = (i1 * i1 - i2) * den, i1 * jnp.abs(J) * den
+    s3 = 2.0 * p23 / jnp.maximum(t23 + jnp.sqrt(jnp.maximum(t23 * t23 - 4.0 * p23, 0.0)), tiny)  # smaller root
+    # κ = 1/s₁ makes F + κ cof F = Q (U + κ cof U) dimensionally balanced (scale invariant)
+    kap = s1 * il1
+    U6, M6 = [], []
+    for i, j in _SYM_IJ:
+        cc = C[i][0] * C[0][j] + C[i][1] * C[1][j] + C[i][2] * C[2][j]
+        uij = al * C[i][j] - den * cc + (be if i == j else 0.0)
+        U6.append(uij)
+        M6.append(kap * C[i][j] + (1.0 - kap * i1) * uij + (kap * i2 if i == j else 0.0))
+    M = _sym6([_materialize(m) for m in M6])
+    cm = _cof_l(M)
+    dm = M[0][0] * cm[0][0] + M[0][1] * cm[0][1] + M[0][2] * cm[0][2]
+    idm = 1.0 / jnp.where(flat, 1.0, dm)
+    Minv = _sym6([_materialize(cm[i][j] * idm) for i, j in _SYM_IJ])
+    sg = jnp.where(J < 0, -kap, kap).astype(dtype)
+    G = [[f[i][j] + sg * cf[i][j] for j in range(3)] for i in range(3)]
+    Q = [[G[i][0] * Minv[0][j] + G[i][1] * Minv[1][j] + G[i][2] * Minv[2][j] for j in range(3)] for i in range(3)]
+    return Q, U6, C6, s3 * s3, J < 0, flat
+
+
+def _unit_min_eigvec_l(C, c_min):
+    """Unit eigenvector (3 arrays) of symmetric nested-list C for its smallest eigenvalue c_min.
+
+    A = C − c_min I: the longest column of adj(A) (the cross products of A's rows), refined by
+    one inverse-iteration step v ← adj(A) v (an error δ in c_min tilts the column by δ/gap,
+    the step squares that).  Where adj(A) ≈ 0 (rank A ≤ 1: a repeated smallest eigenvalue,
+    whose eigenspace is ⊥ A's rows) v = (row k of A) × e_{k+1}, k the largest diagonal entry
+    (A ⪰ 0, so that row is the longest and not parallel to e_{k+1}); A = 0 gives e_z."""
+    tr = C[0][0] + C[1][1] + C[2][2]
+    isc = 1.0 / jnp.maximum(tr, jnp.finfo(tr.dtype).tiny)  # work on A / tr C (scale free)
+    A = [[(C[i][j] - (c_min if i == j else 0.0)) * isc for j in range(3)] for i in range(3)]
+    adj = _cof_l(A)  # symmetric: columns = rows × rows
+    n = [adj[0][k] * adj[0][k] + adj[1][k] * adj[1][k] + adj[2][k] * adj[2][k] for k in range(3)]
+    b01 = n[0] >= n[1]
+    v = [jnp.where(b01, adj[i][0], adj[i][1]) for i in range(3)]
+    nv = jnp.maximum(n[0], n[1])
+    b2 = nv >= n[2]
+    v = [jnp.where(b2, v[i], adj[i][2]) for i in range(3)]
+    w = [adj[i][0] * v[0] + adj[i][1] * v[1] + adj[i][2] * v[2] for i in range(3)]
+    nw = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    d0, d1, d2 = A[0][0], A[1][1], A[2][2]
+    k0 = (d0 >= d1) & (d0 >= d2)
+    k1 = ~k0 & (d1 >= d2)
+    r = [jnp.where(k0, A[0][i], jnp.where(k1, A[1][i], A[2][i])) for i in range(3)]
+    # r × e_{k+1}: k=0 → r × e_y = (−r_z, 0, r_x); k=1 → r × e_z = (r_y, −r_x, 0); k=2 → r × e_x = (0, r_z, −r_y)
+    z = jnp.zeros_like(r[0])
+    u = [jnp.where(k0, -r[2], jnp.where(k1, r[1], z)), jnp.where(k0, z, jnp.where(k1, -r[0], r[2])), jnp.where(k0, r[0], jnp.where(k1, z, -r[1]))]
+    nu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    # ‖adj(A) v‖ ~ (λ₁λ₂)² with tr A ≤ 1: rank 2 unless λ₂ ≲ ε^(3/8) λ₁
+    use_w = nw > jnp.finfo(nw.dtype).eps ** 1.5
+    v = [jnp.where(use_w, w[i], u[i]) for i in range(3)]
+    nv = jnp.where(use_w, nw, nu)
+    ok = nv > jnp.finfo(nv.dtype).tiny
+    rv = jax.lax.rsqrt(jnp.where(ok, nv, 1.0))
+    return [jnp.where(ok, v[i] * rv, float(i == 2)) for i in range(3)]
+
+
+def _polar_fix(Q, C6, c_min, inv, flat):
+    """Rotation variant on inverted elements, R = Q (I − 2 v vᵀ) with v the stretch direction
+    of the smallest stretch (:func:`_unit_min_eigvec_l`; where s₂ = s₃ every unit v of that
+    eigenspace gives a maximiser of tr(RᵀF)), and R = I where F has rank ≤ 1 (``flat``, F ≈ 0
+    included: R is not defined there, any rotation keeps the energy finite)."""
+    v = _unit_min_eigvec_l(_sym6(C6), c_min)
+    Qv = [Q[i][0] * v[0] + Q[i][1] * v[1] + Q[i][2] * v[2] for i in range(3)]
+    return [[jnp.where(flat, float(i == j), jnp.where(inv, Q[i][j] - 2.0 * Qv[i] * v[j], Q[i][j])) for j in range(3)] for i in range(3)]
+
+
+def _polar_rotation_lists(f):
+    """R for nested-list F: :func:`_polar_closed_form`, plus :func:`_polar_fix` evaluated only
+    when some element is inverted or flat (``lax.cond``; under ``vmap`` both branches run)."""
+    Q, _, C6, c_min, inv, flat = _polar_closed_form(f)
+    return jax.lax.cond(jnp.any(inv | flat), lambda Q: _polar_fix(Q, C6, c_min, inv, flat), lambda Q: Q, Q)
+
+
+def _polar_dR(R, S6, df):
+    """dR = R [w]×,  (tr(S) I − S) w = axial(RᵀdF − dFᵀR)  (nested lists; S = RᵀF symmetric).
+
+    From RᵀF = S symmetric: the skew part of d(RᵀF) vanishes, and with dR = R W, W = [w]×,
+    that reads W S + S W = A − Aᵀ (A = RᵀdF), i.e. [(tr S I − S) w]× = A − Aᵀ.  M = tr S I − S
+    has eigenvalues s_i + s_j (signed); it is regularised by ε = 1e-12 (|tr S| + 1) for the
+    (rare) singular case s₂ + s₃ = 0 of strongly inverted elements."""
+    A = [[R[0][i] * df[0][j] + R[1][i] * df[1][j] + R[2][i] * df[2][j] for j in range(3)] for i in range(3)]
+    a = [A[2][1] - A[1][2], A[0][2] - A[2][0], A[1][0] - A[0][1]]
+    S = _sym6(S6)
+    t = S[0][0] + S[1][1] + S[2][2]
+    eps = 1e-12 * (jnp.abs(t) + 1.0)
+    M = [[(t + eps if i == j else 0.0) - S[i][j] for j in range(3)] for i in range(3)]
+    cm = _cof_l(M)
+    idm = 1.0 / (M[0][0] * cm[0][0] + M[0][1] * cm[0][1] + M[0][2] * cm[0][2])
+    w = [_materialize((cm[i][0] * a[0] + cm[i][1] * a[1] + cm[i][2] * a[2]) * idm) for i in range(3)]
+    # (R [w]×)_ij = Σ_k R_ik ε_kjl w_l... column-wise: dR[:,0] = R (0, w2, −w1), etc.
+    return [
+        [R[i][1] * w[2] - R[i][2] * w[1], R[i][2] * w[0] - R[i][0] * w[2], R[i][0] * w[1] - R[i][1] * w[0]]
+        for i in range(3)
+    ]
 
 
 @jax.custom_jvp
+def _polar_flat(f9):
+    """Polar rotation on a tuple of the 9 components of F (row-major); returns R's 9."""
+    f = [list(f9[3 * i : 3 * i + 3]) for i in range(3)]
+    R = _polar_rotation_lists(f)
+    return tuple(R[i][j] for i in range(3) for j in range(3))
+
+
+@_polar_flat.defjvp
+def _polar_flat_jvp(primals, tangents):
+    # R through the custom_jvp function itself, so that higher derivatives (jax.hessian of
+    # the energy) use this rule again instead of differentiating the closed form
+    (f9,), (df9,) = primals, tangents
+    f = [list(f9[3 * i : 3 * i + 3]) for i in range(3)]
+    df = [list(df9[3 * i : 3 * i + 3]) for i in range(3)]
+    R9 = _polar_flat(f9)
+    R = _keep_l([list(R9[3 * i : 3 * i + 3]) for i in range(3)])
+    S6 = [_materialize(R[0][i] * f[0][j] + R[1][i] * f[1][j] + R[2][i] * f[2][j]) for i, j in _SYM_IJ]  # S = RᵀF
+    dR = _polar_dR(R, S6, df)
+    return tuple(R[i][j] for i in range(3) for j in range(3)), tuple(dR[i][j] for i in range(3) for j in range(3))
+
+
+def _polar_l(f):
+    """Polar rotation of nested-list F (differentiable: exact JVP through :func:`_polar_dR`)."""
+    R9 = _polar_flat(tuple(f[i][j] for i in range(3) for j in range(3)))
+    return [list(R9[3 * i : 3 * i + 3]) for i in range(3)]
+
+
 def polar_rotation(F):
     """Rotation R ∈ SO(3) of the polar decomposition F = R S (batched over leading axes).
 
     For det F > 0 this is the usual orthogonal polar factor; for inverted elements
     (det F ≤ 0) it is the rotation maximising tr(RᵀF) (the "rotation variant" of the SVD,
     U diag(1,1,−1) Vᵀ with the smallest singular value flipped).  Computed in closed form
-    (Hoger–Carlson, no iteration, no SVD) plus an analytic reflection fix; its JVP is exact:
-    dR = R [w]×, (tr(S) I − S) w = axial(RᵀdF − dFᵀR), S = RᵀF.
+    (:func:`_polar_closed_form`: Hoger–Carlson, eigenvalues by a polynomial instead of
+    arccos/cos, no iteration, no SVD) and, only when some element is inverted, the reflection
+    Q (I − 2 v vᵀ) of :func:`_polar_fix`.  Its JVP is exact:
+    dR = R [w]×, (tr(S) I − S) w = axial(RᵀdF − dFᵀR), S = RᵀF.  Keeps the dtype of F.
     """
-    return _polar_rotation_primal(F)
-
-
-@polar_rotation.defjvp
-def _polar_rotation_jvp(primals, tangents):
-    (F,), (dF,) = primals, tangents
-    R = polar_rotation(F)
-    S = _T(R) @ F
-    S = 0.5 * (S + _T(S))
-    A = _T(R) @ dF
-    A = A - _T(A)  # skew = [a]× with a = axial
-    a = jnp.stack([A[..., 2, 1], A[..., 0, 2], A[..., 1, 0]], axis=-1)
-    M = _tr(S)[..., None, None] * _I(S) - S
-    # regularise the (rare) singular case s_i + s_j = 0 of strongly inverted elements
-    eps = 1e-12 * (jnp.abs(_tr(S)) + 1.0)
-    M = M + eps[..., None, None] * _I(M)
-    # closed-form 3×3 solve (M⁻¹ = cof(M)ᵀ / det M; batched LAPACK solves are slow on CPU)
-    w = jnp.einsum("...ji,...j->...i", _cof(M), a) / _det(M)[..., None]
-    W = jnp.stack(
-        [
-            jnp.stack([jnp.zeros_like(w[..., 0]), -w[..., 2], w[..., 1]], -1),
-            jnp.stack([w[..., 2], jnp.zeros_like(w[..., 0]), -w[..., 0]], -1),
-            jnp.stack([-w[..., 1], w[..., 0], jnp.zeros_like(w[..., 0])], -1),
-        ],
-        -2,
-    )
-    return R, R @ W
+    F = jnp.asarray(F)
+    shape = F.shape[:-2]
+    Ff = F.reshape((-1, 3, 3))
+    R = _polar_l(_comp(Ff))
+    return _stack33(R).reshape(shape + (3, 3))
 
 
 # ----------------------------------------------------------------------------------------
@@ -454,11 +630,49 @@ def _assemble(elem, body: TetBody):
     return jnp.zeros(body.rest.shape, elem.dtype).at[body.tets.reshape(-1)].add(elem.reshape(-1, 3))
 
 
+def _grad_n_t(body: TetBody):
+    """(4,3,T) component-major shape-function gradients (stored, or transposed on the fly)."""
+    return body.grad_n_t if body.grad_n_t is not None else jnp.moveaxis(body.grad_n, 0, -1)
+
+
+def _first_piola_corotational_l(f, mu, lam):
+    """Corotational P = ∂Ψ/∂F on nested-list F (the formula of :func:`first_piola`), using
+    tr(RᵀF) − 3 and P = 2μF + (λ(tr RᵀF − 3) − 2μ) R."""
+    R = _keep_l(_polar_l(f))
+    t = sum(R[i][j] * f[i][j] for i in range(3) for j in range(3))
+    k = _materialize(lam * (t - 3.0) - 2.0 * mu)
+    return [[2.0 * mu * f[i][j] + k * R[i][j] for j in range(3)] for i in range(3)]
+
+
 def gradient(x, body: TetBody, params: FEMParams):
-    """∂E/∂x [N] (the negative of the elastic nodal forces), shape (N,3): g_a = Σ_e V_e P_e ∇N_a."""
-    F = deformation_gradient(x, body)
-    P = first_piola(body.law, F, params.mu, params.lam)
-    ge = body.vol[:, None, None] * jnp.einsum("tcj,taj->tac", P, body.grad_n)
+    """∂E/∂x [N] (the negative of the elastic nodal forces), shape (N,3): g_a = Σ_e V_e P_e ∇N_a.
+
+    Corotational law: component-major evaluation (one (T,) array per component, see the notes
+    above :func:`_comp`): corner positions gathered per component, F_cj = Σ_{a≥1}
+    (x_a − x_0)_c ∇N_aj, P by :func:`_first_piola_corotational_l` (closed-form polar rotation),
+    per-corner forces V P ∇N_a stacked once into (T,4,3) and summed into the nodes by one
+    scatter-add (~2× faster than the batched path at r2).  Other laws: batched
+    :func:`first_piola` and ``einsum``.  Same values to rounding (tested)."""
+    _check_x(x, body)
+    if body.law != "corotational":
+        # the batched (T,3,3) path: as fast for the polynomial laws (measured at r2: stable
+        # neo-Hookean 1.15 vs 1.15–1.5 ms) and it compiles 3× faster
+        F = deformation_gradient(x, body)
+        P = first_piola(body.law, F, params.mu, params.lam)
+        return _assemble(body.vol[:, None, None] * jnp.einsum("tcj,taj->tac", P, body.grad_n), body)
+    B = _grad_n_t(body)
+    Bl = [[B[a, j] for j in range(3)] for a in range(4)]
+    tets = body.tets
+    xc = [x[:, c] for c in range(3)]
+    x0 = [xc[c][tets[:, 0]] for c in range(3)]
+    d = [[xc[c][tets[:, a]] - x0[c] for c in range(3)] for a in range(1, 4)]
+    f = _keep_l([[d[0][c] * Bl[1][j] + d[1][c] * Bl[2][j] + d[2][c] * Bl[3][j] for j in range(3)] for c in range(3)])
+    P = _first_piola_corotational_l(f, params.mu, params.lam)
+    VP = _keep_l([[P[c][j] * body.vol for j in range(3)] for c in range(3)])
+    ge = jnp.stack(
+        [jnp.stack([VP[c][0] * Bl[a][0] + VP[c][1] * Bl[a][1] + VP[c][2] * Bl[a][2] for c in range(3)], axis=-1) for a in range(4)],
+        axis=1,
+    )  # (T,4,3)
     return _assemble(ge, body)
 
 
@@ -569,7 +783,7 @@ def tangent_moduli(law: str, F, mu, lam):
         t3 = _bmm(F, Ft)[..., :, None, :, None] * e[None, :, None, :]  # (FFᵀ)_ik δ_jl
         return _t4(t1 + m2[..., None, None] * (t2 + t3)) + l2 * _outer9(F, F)
     if law == "corotational":
-        R = polar_rotation(F).astype(F.dtype)  # (polar_rotation itself promotes float32 to float64)
+        R = polar_rotation(F).astype(F.dtype)
         S = _T(R) @ F
         S = 0.5 * (S + _T(S))
         trS = _tr(S)
