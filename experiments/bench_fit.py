@@ -3,7 +3,7 @@ and compare, on the same model, data and start point, with scipy.optimize.least_
 finite-difference Jacobians (the classic approach).  One JSON object per line: wall time
 (compilation separately), simulator calls, final cost and RMS force error.
 
-    python experiments/bench_fit.py [--models mass-spring,fem-platen,fem-thigh] [--no-scipy]
+    python experiments/bench_fit.py [--models mass-spring,fem-platen,fem-thigh,lem,lem-sites] [--no-scipy]
 
 "Simulator calls" = evaluations of every site's force-depth path (a forward call solves
 S x (n_depths - 1) equilibria; an LM Jacobian call additionally solves one tangent system per
@@ -44,6 +44,7 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter):
     z0 = prob.z0()
     t0 = time.perf_counter()
     prob.residual_and_jacobian(z0)
+    prob.residual(z0)  # LM's trial points use the forward-only residual: compile it too
     compile_j = time.perf_counter() - t0
     prob.calls = {"residual": 0, "jacobian": 0, "gradient": 0}
     t0 = time.perf_counter()
@@ -51,8 +52,10 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter):
     wall = time.perf_counter() - t0
     r = info["r"][: prob.n_data] * float(prob.data.sigma[0])
     out = {"case": name, "model": model_name, "method": "tissuejax LM (jacfwd through the solves)", "params": len(z0), "samples": prob.n_data,
-           "wall_s": round(wall, 3), "compile_s": round(compile_j, 3), "simulator_calls": prob.calls["jacobian"], "iterations": info["iterations"],
-           "final_cost": info["cost"], "rms_N": float(np.sqrt(np.mean(r**2))), "status": info["status"], "machine": machine()}
+           "wall_s": round(wall, 3), "compile_s": round(compile_j, 3), "simulator_calls": prob.calls["jacobian"] + prob.calls["residual"],
+           "jacobian_calls": prob.calls["jacobian"], "forward_calls": prob.calls["residual"], "rejected_trials": info.get("rejected_trials"), "iterations": info["iterations"],
+           "final_cost": info["cost"], "rms_N": float(np.sqrt(np.mean(r**2))), "status": info["status"],
+           "cost_history": info["history"], "elapsed_s": [round(t, 3) for t in info["elapsed"]], "machine": machine()}
     print(json.dumps(out), flush=True)
     if not scipy_too:
         return
@@ -70,7 +73,12 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter):
            "wall_s": round(wall_s, 3), "compile_s": round(compile_r, 3), "simulator_calls": prob.calls["residual"] - 1, "iterations": int(sol.njev),
            "final_cost": float(sol.cost), "rms_N": float(np.sqrt(np.mean(rs**2))), "status": sol.message, "machine": machine()}
     print(json.dumps(ref), flush=True)
-    print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "cost_ratio_ours_over_scipy": info["cost"] / max(float(sol.cost), 1e-300)}), flush=True)
+    # when did our LM first reach scipy's final cost (the "same or lower residual")?
+    reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= float(sol.cost)]
+    t_reach = reach[0] if reach else None
+    print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "cost_ratio_ours_over_scipy": info["cost"] / max(float(sol.cost), 1e-300),
+                      "ours_s_to_reach_scipy_final_cost": None if t_reach is None else round(t_reach, 3),
+                      "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2), "target": 10.0}), flush=True)
 
 
 def main(argv=None):
@@ -88,13 +96,15 @@ def main(argv=None):
             run_case("EF30_25T_A1.csv (platens)", rec, "fem", {"n_depths": 24}, not args.no_scipy, args.max_iter)
         elif m == "fem-thigh":
             run_case("thigh_indentation.h5", thigh, "fem", {"E_mode": "sites"}, not args.no_scipy, args.max_iter)
-        elif m == "lem":
+        elif m in ("lem", "lem-sites"):
+            # LEM sector per site (anchored columns on the femur, box punch for the probe face,
+            # QLV Prony layer): E homogeneous ("lem") or per site ("lem-sites"), tension k_T
             ok, why = I.lem_available()
             if not ok:
-                print(json.dumps({"case": "thigh_indentation.h5", "model": "lem", "skipped": why}), flush=True)
+                print(json.dumps({"case": "thigh_indentation.h5", "model": m, "skipped": why}), flush=True)
                 continue
             try:
-                run_case("thigh_indentation.h5", thigh, "lem", {}, not args.no_scipy, args.max_iter)
+                run_case("thigh_indentation.h5", thigh, "lem", {"E_mode": "sites"} if m == "lem-sites" else {}, not args.no_scipy, args.max_iter)
             except I.ModelError as err:
                 print(json.dumps({"case": "thigh_indentation.h5", "model": "lem", "skipped": str(err)}), flush=True)
     return 0

@@ -3,6 +3,7 @@ shared CLI module only registers it; nothing heavy is imported until the command
 
     tissuejax fit                                  # the shipped thigh recording, mass-spring model
     tissuejax fit --model fem [--set E_mode=sites] # FEM (E per region or per site, QLV viscosity)
+    tissuejax fit --model lem [--set E_mode=sites] # LEM elasticities + surface tension (QLV Prony layer)
     tissuejax fit --data my.h5 | my.csv [geometry options] [--out DIR]
 
 Writes ``DIR/fit.json`` (all results) and ``DIR/fit.png`` (measured vs fitted per site), prints
@@ -34,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", type=float, default=0.0, help="smoothness prior weight gamma for parameters varying around the sites")
     p.add_argument("--max-iter", type=int, default=40, help="maximum optimiser iterations (LM) / L-BFGS steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", metavar="OPTION=VALUE", help="model option, e.g. E_mode=sites, prony=1, nu=0.49, law=neohookean, friction=bonded (repeatable)")
+    p.add_argument("--set", action="append", metavar="OPTION=VALUE", help="model option, e.g. E_mode=sites, prony=1, nu=0.49, law=neohookean, friction=bonded; LEM: spacing=0.004, fit_tension=false, families=xyz (repeatable)")
     p.add_argument("--init", action="append", metavar="PARAM=VALUE", help="start value of a parameter in SI units (repeatable)")
     g = p.add_argument_group("CSV import (geometry and columns)")
     g.add_argument("--geometry", default=None, help="a small TOML file with protocol, [probe], [specimen], [site], [columns], [units]")

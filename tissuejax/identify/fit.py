@@ -122,8 +122,10 @@ def _compiled(model: Model, params, pairs: np.ndarray, smooth: float) -> dict:
 
     fns = {
         "residual": jax.jit(residual),
-        # one compiled function gives the Jacobian (forward mode) and the residual together
-        "jac": jax.jit(jax.jacfwd(lambda z, D: (residual(z, D), residual(z, D)), has_aux=True)),
+        # one compiled function gives the Jacobian (forward mode) and the residual together; the
+        # residual is traced once and returned twice (two traced copies doubled the primal work,
+        # and their independent LEM active-set while loops could wedge XLA CPU's thread pool)
+        "jac": jax.jit(jax.jacfwd(lambda z, D: (lambda r: (r, r))(residual(z, D)), has_aux=True)),
         "vg": jax.jit(jax.value_and_grad(lambda z, D: 0.5 * jnp.sum(residual(z, D) ** 2))),
         "pred": jax.jit(lambda z, D: _predict_arrays(model, D, to_physical(params, z))),
         "loss": lambda z, D: 0.5 * jnp.sum(residual(z, D) ** 2),
@@ -213,9 +215,14 @@ def _progress(msg: str, show: bool) -> None:
 
 def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1e-3, xtol: float = 1e-6, ftol: float = 1e-6,
                         max_step: float = 1.0, progress: bool = True, tag: str = "") -> tuple[np.ndarray, dict]:
-    """Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).  Every
-    trial point is evaluated with the residual *and* its Jacobian in one forward-mode pass (one
-    compiled function; an accepted trial already carries the next Jacobian)."""
+    r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
+
+    Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
+    of the unconstrained parameters).  A trial that lowers the cost is accepted (μ ← μ/10),
+    else μ ← 10 μ.  (Nielsen's gain-ratio rule was tried: on the thigh fit it crept, 40
+    iterations without reaching the ×10/÷10 rule's final cost.)  A trial costs one forward
+    evaluation (``prob.residual``); the forward-mode Jacobian (``prob.residual_and_jacobian``,
+    ≈ 5–8 forward evaluations for 19 parameters) is computed only at accepted points."""
     z = np.asarray(z0, float)
     r, J = prob.residual_and_jacobian(z)
     f = 0.5 * float(r @ r)
@@ -223,7 +230,10 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         raise FloatingPointError("the residual at the start point is not finite; check the start values and the recording")
     mu = mu0
     hist = [f]
+    t_start = time.perf_counter()
+    elapsed = [0.0]  # wall time [s] at which each cost in ``hist`` was reached (after the start point)
     status = "max_iter"
+    rejected = 0
     _progress(f"  {tag}LM   0: cost {f:.6e}", progress)
     for it in range(max_iter):
         A = J.T @ J
@@ -240,11 +250,15 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
             # parameter running off to a bound (a vanishing damping) must not freeze the others
             step = np.clip(step, -max_step, max_step)
             z_try = z + step
-            r_try, J_try = prob.residual_and_jacobian(z_try)
+            r_try = prob.residual(z_try)
             f_try = 0.5 * float(r_try @ r_try)
-            if np.isfinite(f_try) and f_try < f and np.all(np.isfinite(J_try)):
-                accepted = True
-                break
+            if np.isfinite(f_try) and f_try < f:
+                r_try, J_try = prob.residual_and_jacobian(z_try)
+                if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
+                    mu = max(mu / 10, 1e-12)
+                    accepted = True
+                    break
+            rejected += 1
             mu *= 10
         if not accepted:
             status = "no_decrease"
@@ -252,8 +266,8 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         rel_dec = (f - f_try) / max(f, 1e-300)
         rel_step = np.linalg.norm(step) / max(np.linalg.norm(z_try), 1.0)
         z, r, f, J = z_try, r_try, f_try, J_try
-        mu = max(mu / 10, 1e-12)
         hist.append(f)
+        elapsed.append(time.perf_counter() - t_start)
         _progress(f"  {tag}LM {it + 1:3d}: cost {f:.6e}  rel. decrease {rel_dec:.2e}  step {rel_step:.2e}  mu {mu:.1e}", progress)
         if rel_step < xtol:
             status = "xtol"
@@ -261,7 +275,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         if rel_dec < ftol:
             status = "ftol"
             break
-    return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "J": J, "r": r}
+    return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "elapsed": elapsed, "J": J, "r": r, "rejected_trials": rejected}
 
 
 def adam_lbfgs(prob: Problem, z0, *, adam_steps: int = 30, lbfgs_steps: int = 40, lr: float = 0.05, gtol: float = 1e-8,

@@ -219,7 +219,7 @@ class MassSpringThigh(Model):
 
     Each site is solved on the patch |θ − θ_site| ≤ ``half_angle``, |z − z_site| ≤
     ``half_length`` of the surface (its rim held: the membrane continues beyond it), all sites in
-    one ``vmap`` (same patch rotated; each site's nodes take the parameter field at their
+    one ``lax.map`` (same patch rotated; each site's nodes take the parameter field at their
     absolute angles).  Node spacing must stay below the probe width (node-based contact).
 
     Statics give F_e(δ) per site.  Damping enters to first order: with the quasi-static nodal
@@ -230,6 +230,9 @@ class MassSpringThigh(Model):
 
     name = "mass-spring"
     viscosity = "damping"
+    # sites one after the other (lax.map): under vmap every site's Newton and CG loops (and the
+    # Jacobian's tangent solves) run in lock-step to the slowest site; measured 20-25 % faster
+    site_batching = "map"
 
     def __init__(self, rec: Recording, *, n_theta: int = 20, n_z: int = 16, half_angle: float = np.deg2rad(27.0),
                  half_length: float = 0.04, n_depths: int = 12, contact_stiffness: float = 1e8, contact_eps: float = 2e-4,
@@ -351,6 +354,8 @@ class MassSpringThigh(Model):
             Xall = jnp.concatenate([self.X[None], X])
             return jnp.concatenate([jnp.zeros((1,), F.dtype), F]), self._damping(Xall, depths, p)
 
+        if self.site_batching == "map":  # one site after the other: no lock-step of the sites' Newton/CG loops
+            return jax.lax.map(lambda a: one_site(*a), (kvf, dmf, cp, dd, ax, grid))
         return jax.vmap(one_site)(kvf, dmf, cp, dd, ax, grid)
 
 
@@ -625,11 +630,8 @@ def make_model(name: str, rec: Recording, **options) -> Model:
         ok, why = lem_available()
         if not ok:
             raise ModelError(f"the LEM model is not available: {why}")
-        try:
-            from .lem_model import LEMModel  # the adapter (tissuejax.lem → Model); see ARCHITECTURE notes
-        except ImportError:
-            raise ModelError("tissuejax.lem is importable, but the identification adapter for it (tissuejax/identify/lem_model.py) "
-                             "is not written yet; use --model fem or mass-spring") from None
+        from .lem_model import LEMModel  # the adapter (tissuejax.lem → Model), imported only when asked for
+
         register_model("lem", LEMModel)
     if name not in MODELS:
         raise ModelError(f"unknown model {name!r}; choose one of {sorted(set(MODELS) | {'lem'})}")
