@@ -23,7 +23,8 @@ Physics (JAX, jitted once before the loop starts)
     publish it (thread backend: ``self.snapshot = snapshot``, one reference assignment, atomic
     under the GIL; process backend: the snapshot seqlock) so the haptic thread never sees a
     half-built model; sleep to the next period (a step slower than the
-    period starts the next one at once; the achieved rate is reported).  Before building the
+    period starts the next one at once and the schedule catches up, up to one period of lag;
+    the achieved rate is reported).  Before building the
     new snapshot, the previous one is evaluated at the new position: that is the local model's
     prediction error against the full model at the same probe position.
 
@@ -417,8 +418,10 @@ class HapticLoop:
             now = time.perf_counter()
             if now < next_t:
                 self._stop.wait(next_t - now)
-            else:
+            elif now - next_t > period:  # more than one period behind: drop the debt (no bursts)
                 next_t = now
+            # else: a step that overran by less than a period starts the next at once and the
+            # schedule catches up, so the average rate holds when the mean step fits the period
 
     # -- haptic thread -------------------------------------------------------------------
     def _haptic_main(self, rec: dict, n_slots: int, renderer: Renderer, latest: Callable[[], Any], publish: Callable[[np.ndarray, float], None], cpus) -> None:

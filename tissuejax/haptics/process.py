@@ -401,8 +401,9 @@ def _child_main(recipe: PhysicsRecipe, shm_name: str, planes: int, options: Loop
                 if rem <= 0 or int(ctrl[0]) != _shm.RUNNING:
                     break
                 time.sleep(min(rem, 0.002))
-            if rem < 0:
+            if rem < -period:  # more than one period behind: drop the debt (no bursts)
                 next_t = time.perf_counter()
+            # a step that overran by less than a period: the schedule catches up (average rate holds)
             if os.getppid() != ppid:
                 return  # orphaned: nobody to report to
         stage = "sending the log"
