@@ -85,6 +85,7 @@ def test_modified_newton_converges_linearly_and_to_the_same_answer():
 
 
 # ------------------------------------------------------------------------------ inner solvers
+@pytest.mark.slow  # 22 s; SOR, CG and direct stay covered by the Newton-level agreement tests below
 def test_sor_cg_direct_equal_dense_solve():
     mesh, system, params = _beam((4, 2, 2))
     x = jnp.asarray(mesh.nodes) + 1e-3 * jnp.asarray(np.random.default_rng(0).standard_normal((mesh.n_nodes, 3)))
