@@ -61,8 +61,9 @@ def base_record(**kw):
 
 def options_from(args) -> NewtonOptions:
     return NewtonOptions(
-        method=args.method, linear=args.linear, precond=args.precond, rtol=args.rtol, atol=0.0,
+        method=args.method, linear=args.linear, precond=args.precond, operator=args.operator, rtol=args.rtol, atol=0.0,
         lin_rtol=args.lin_rtol, forcing=args.forcing, max_iter=args.max_iter, lin_maxiter=args.lin_maxiter,
+        lu_refresh_iters=args.lu_refresh, lu_corotate=not args.no_corotate,
     )
 
 
@@ -134,9 +135,12 @@ def main(argv=None):
     ap.add_argument("--method", default="newton")
     ap.add_argument("--linear", default="cg")
     ap.add_argument("--precond", default="block_jacobi")
+    ap.add_argument("--operator", default="assembled", choices=["assembled", "matrix_free"], help="CG operator: assembled tangent blocks, or Hessian-vector products (with --precond lu the tangent is assembled only when the lagged factor is refreshed)")
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--lin-rtol", type=float, default=1e-3)
     ap.add_argument("--forcing", action="store_true")
+    ap.add_argument("--lu-refresh", type=int, default=20, help="refactor the lagged LU when the last CG solve took more iterations than this")
+    ap.add_argument("--no-corotate", action="store_true", help="apply the lagged LU without the node rotations (plain lagged factor)")
     ap.add_argument("--max-iter", type=int, default=30)
     ap.add_argument("--lin-maxiter", type=int, default=2000)
     ap.add_argument("--load-steps", type=int, default=1)

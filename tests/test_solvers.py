@@ -393,6 +393,7 @@ def test_matrix_free_and_sor_newton_reach_the_direct_answer():
         NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60),
         NewtonOptions(linear="cg", precond="jacobi", rtol=1e-9, forcing=True, max_iter=40),
         NewtonOptions(linear="cg", precond="lu", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
+        NewtonOptions(linear="cg", precond="lu", operator="matrix_free", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
     ):
         out = static.solve_static(system, params, x0, options=opts)
         np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)
@@ -422,3 +423,95 @@ def test_lazy_cond_is_lazy_under_vmap():
     np.testing.assert_array_equal(np.asarray(out), np.asarray(v))
     assert not calls, "no member needs the branch: it must not run under vmap"
     assert float(jax.jit(f)(True, 2.0)) == 20.0 and float(jax.jit(f)(False, 2.0)) == 2.0
+
+
+# ------------------------------------------------------------------------------ corotated LU
+def _rotation(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_node_rotations_recover_a_rigid_rotation():
+    """Shape matching over the pattern's one-rings: x = Q X + t gives R_i = Q at every node and
+    x = X gives I."""
+    mesh, system, params = _beam((4, 2, 2))
+    X = jnp.asarray(mesh.nodes)
+    Q = _rotation([1.0, 2.0, 0.5], 0.9)
+    R = np.asarray(linear.node_rotations(system.pattern, X @ Q.T + 0.3, X))
+    np.testing.assert_allclose(R, np.broadcast_to(Q, R.shape), atol=1e-6)
+    R0 = np.asarray(linear.node_rotations(system.pattern, X, X))
+    np.testing.assert_allclose(R0, np.broadcast_to(np.eye(3), R0.shape), atol=1e-6)
+
+
+def test_corotated_lu_is_exact_for_a_rigidly_rotated_body():
+    """A factor of K(X) applied as R (LU)⁻¹ Rᵀ inverts K(Q X) = Q K(X) Qᵀ (isotropic elastic
+    body, no Dirichlet rows): P⁻¹ K(QX) v = v to the float32 accuracy of the factor, while the
+    plain lagged factor is off by O(1)."""
+    mesh = tj.mesh.beam((4, 2, 2))
+    body = fem.make_body(mesh, "stable_neohookean")
+    p = fem.make_params(mesh, E=50e3, nu=0.45, rho=1000.0)
+    m = np.asarray(fem.lumped_mass(body, p.rho))
+    system = S.make_system([terms.fem_term("beam", body)], m, np.zeros(mesh.n_nodes, bool))
+    params = {"beam": p}
+    X = jnp.asarray(mesh.nodes)
+    c = 3600.0 * system.mass  # M/h² keeps the free body's matrix non-singular
+    Q = jnp.asarray(_rotation([0.3, 1.0, -0.2], 1.1))
+    xq = X @ Q.T
+
+    def tangent(x):
+        return S.hessian_values(system, params, x, project=False, diag=c)
+
+    handle = linear.lu_factor(system.pattern, tangent(X), X)
+    np.testing.assert_allclose(np.asarray(linear.lu_reference(handle, xq)), np.asarray(X))
+    v = jax.random.normal(jax.random.PRNGKey(3), X.shape)
+    Av = sparse.matvec(system.pattern, tangent(xq), v)
+    R = linear.node_rotations(system.pattern, xq, X)
+    warped = linear.lu_preconditioner(handle, R)(Av)
+    plain = linear.lu_preconditioner(handle)(Av)
+    err = lambda u: float(jnp.linalg.norm(u - v) / jnp.linalg.norm(v))  # noqa: E731
+    assert err(warped) < 1e-3, err(warped)
+    assert err(plain) > 0.1, err(plain)
+
+
+def test_cg_applies_the_preconditioner_once_per_iteration():
+    """The last CG iteration does not apply the preconditioner it would not use: k iterations
+    cost k applications (one for the start residual, k − 1 inside the loop)."""
+    mesh, system, params = _beam((4, 2, 2))
+    x = jnp.asarray(mesh.nodes)
+    vals = sparse.apply_dirichlet(system.pattern, S.hessian_values(system, params, x, project=True, diag=10.0 * system.mass), system.fixed)
+    Pj = linear.make_preconditioner("jacobi", system.pattern, vals)
+    b = S.free_mask(system) * jax.random.normal(jax.random.PRNGKey(0), x.shape)
+    calls = []
+
+    def P(r):
+        jax.debug.callback(lambda: calls.append(1))
+        return Pj(r)
+
+    u, info = jax.jit(lambda b: linear.cg(lambda v: sparse.matvec(system.pattern, vals, v), b, None, P, rtol=1e-8, maxiter=500))(b)
+    jax.block_until_ready(u)
+    k = int(info.iterations)
+    assert k > 3 and float(info.residual) <= 1e-8
+    assert len(calls) == k, (len(calls), k)
+
+
+def test_matrix_free_lu_newton_assembles_only_to_refactor():
+    """operator='matrix_free' with precond='lu': the implicit beam steps keep one lagged factor
+    (corotated), every Newton iteration converges and the answer equals the direct solve."""
+    mesh, system, params = _beam((4, 2, 2))
+    x0 = jnp.asarray(mesh.nodes)
+    direct = dynamic.ImplicitOptions(alpha=6.0, newton=NewtonOptions(linear="direct", rtol=1e-10, atol=0.0, max_iter=30))
+    lu = dynamic.ImplicitOptions(alpha=6.0, newton=NewtonOptions(linear="cg", precond="lu", operator="matrix_free", lin_rtol=1e-6, rtol=1e-10, atol=0.0, max_iter=30))
+    step_d = jax.jit(lambda s: dynamic.implicit_step(direct, system, params, s, 1 / 60))
+    step_l = jax.jit(lambda s, f: dynamic.implicit_step(lu, system, params, s, 1 / 60, factor=f))
+    sd = sl = dynamic.initial_state(x0)
+    f = jnp.asarray(-1, jnp.int32)
+    handles = set()
+    for _ in range(5):
+        sd, _ = step_d(sd)
+        sl, info = step_l(sl, f)
+        f = info.factor
+        handles.add(int(f))
+        assert bool(info.converged)
+    np.testing.assert_allclose(np.asarray(sl.x), np.asarray(sd.x), atol=1e-9)
+    assert len(handles) <= 2, handles  # the corotated factor is reused across steps

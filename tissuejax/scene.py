@@ -242,6 +242,7 @@ TRAJECTORY_KEYS = {
 NEWTON_KEYS = (
     "method", "refresh", "linear", "precond", "operator", "rtol", "atol", "max_iter",
     "lin_rtol", "lin_maxiter", "forcing", "omega", "omega_min", "line_search", "project", "sor_omega",
+    "lu_refresh_iters", "lu_corotate",
 )
 SOLVER_KEYS = {
     "static": ("type",) + NEWTON_KEYS + ("load_steps", "halvings"),
@@ -1027,6 +1028,7 @@ def _newton_options(t: _Table, defaults: Mapping[str, Any]) -> newton.NewtonOpti
         "rtol": _real("[0, inf)"), "atol": _real("[0, inf)"), "max_iter": _integer(1), "lin_rtol": _real("(0, 1)"),
         "lin_maxiter": _integer(1), "forcing": _boolean, "omega": _real("(0, 1]"), "omega_min": _real("(0, 1]"),
         "line_search": _boolean, "project": _projection, "sor_omega": _real("(0, 2)"),
+        "lu_refresh_iters": _integer(0), "lu_corotate": _boolean,
     }
     kw = dict(defaults)
     kw.update({k: t.get(k, c) for k, c in convs.items() if t.has(k)})
@@ -1815,6 +1817,8 @@ def build(scene: Scene) -> Built:
 
 
 def _check_assembled(scene: Scene, system: sysm.System, options: newton.NewtonOptions | None) -> None:
+    if options is not None and options.precond == "lu" and not system.assembled:
+        raise SceneError("solver: precond = \"lu\" factors the assembled tangent, but a term has no Hessian hook; use another preconditioner (e.g. \"none\" with operator = \"matrix_free\")")
     if options is not None and options.operator == "assembled" and not system.assembled:
         raise SceneError("solver: a term has no Hessian hook, so the tangent cannot be assembled; set solver.operator = \"matrix_free\" (with linear = \"cg\")")
 

@@ -676,17 +676,71 @@ def gradient(x, body: TetBody, params: FEMParams):
     return _assemble(ge, body)
 
 
+def _deformation_gradient_l(x, body: TetBody):
+    """F_cj = Σ_{a≥1} (x_a − x_0)_c ∇N_aj as nested lists of (T,) arrays (component-major)."""
+    B = _grad_n_t(body)
+    tets = body.tets
+    xc = [x[:, c] for c in range(3)]
+    x0 = [xc[c][tets[:, 0]] for c in range(3)]
+    d = [[xc[c][tets[:, a]] - x0[c] for c in range(3)] for a in range(1, 4)]
+    return [[d[0][c] * B[1, j] + d[1][c] * B[2, j] + d[2][c] * B[3, j] for j in range(3)] for c in range(3)]
+
+
+def _psi_l(law: str, f, mu, lam):
+    """Ψ of :func:`psi` on a nested-list F of (T,) arrays (same formulas, same guards)."""
+    sq = lambda A: sum(A[i][j] * A[i][j] for i in range(3) for j in range(3))  # noqa: E731
+    if law == "linear":
+        eps = [[0.5 * (f[i][j] + f[j][i]) - (1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
+        tre = eps[0][0] + eps[1][1] + eps[2][2]
+        return mu * sq(eps) + 0.5 * lam * tre**2
+    if law == "stvk":
+        E = [[0.5 * (sum(f[k][i] * f[k][j] for k in range(3)) - (1.0 if i == j else 0.0)) for j in range(3)] for i in range(3)]
+        trE = E[0][0] + E[1][1] + E[2][2]
+        return mu * sq(E) + 0.5 * lam * trE**2
+    if law == "corotational":
+        R = _keep_l(_polar_l(f))
+        t = sum(R[i][j] * f[i][j] for i in range(3) for j in range(3)) - 3.0
+        D = [[f[i][j] - R[i][j] for j in range(3)] for i in range(3)]
+        return mu * sq(D) + 0.5 * lam * t**2
+    J = _det_l(f)
+    Ic = sq(f)
+    if law == "stable_neohookean":
+        lh = lam + mu
+        return 0.5 * mu * (Ic - 3.0) + 0.5 * lh * (J - 1.0 - mu / lh) ** 2 - 0.5 * mu**2 / lh
+    if law == "neohookean":
+        if _guard.at_trial_point():  # a line-search trial point: +inf where undefined (rejected)
+            ok = J > 0
+            lnJ = jnp.log(jnp.where(ok, J, 1.0))
+            return jnp.where(ok, 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2, jnp.inf)
+        J = eqx.error_if(
+            J,
+            jnp.any(J <= 0),
+            "classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where "
+            "mu/2(I1-3) - mu ln J + lam/2 (ln J)^2 is undefined; use law='stable_neohookean', "
+            "smaller load steps or a smaller time step",
+        )
+        lnJ = jnp.log(J)
+        return 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
+    raise ValueError(f"unknown FEM law {law!r}; valid laws: {list(LAWS)}")
+
+
 def _energy(x, body: TetBody, params: FEMParams):
     """Elastic energy E(x) = Σ_e V_e Ψ(F_e) [J] of the body's ``law``.
 
     ``-jax.grad(energy)`` gives the nodal forces [N] through the hand-written stress path
     (:func:`gradient`); ``jax.jvp`` of that gradient gives exact Hessian–vector products;
-    derivatives with respect to ``params`` (and the rest geometry) are exact.
+    derivatives with respect to ``params`` (and the rest geometry) are exact.  The value is
+    computed component-major (one (T,) array per entry of F: 1.5 → 0.5 ms for the stable
+    neo-Hookean at r2, one core) and equals :func:`energy_reference` to rounding (tested).
     """
-    return energy_reference(x, body, params)
+    _check_x(x, body)
+    f = _keep_l(_deformation_gradient_l(x, body))  # buffers: each entry is read by several sums
+    return jnp.sum(body.vol * _psi_l(body.law, f, params.mu, params.lam))
 
 
-energy = with_fast_gradient(_energy, gradient)
+# the value from the component-major _energy, x-derivatives from ``gradient``, and derivatives
+# with respect to params and the rest geometry (grad_n, vol) from energy_reference
+energy = with_fast_gradient(energy_reference, gradient, value=_energy)
 energy.__doc__ = _energy.__doc__
 
 

@@ -17,7 +17,14 @@ stiffness, plus M/h² in dynamics), on vectors shaped like the positions (N,3).
   and 0 < ω < 2.
 * ``"lu"`` preconditioner — a host-side SuperLU factorisation kept by handle (:func:`lu_factor`,
   :func:`lu_preconditioner`) and refreshed only when CG needs too many iterations, so one
-  factorisation preconditions many Newton iterations and time steps.
+  factorisation preconditions many Newton iterations and time steps.  **Corotated** (stiffness
+  warping): the factor of K(x_f), built at positions x_f, is applied at positions x as
+  P⁻¹ = R (LU)⁻¹ Rᵀ with R = blockdiag(R_i) the node rotations of :func:`node_rotations`
+  (polar factor of the one-ring shape-matching matrix A_i = Σ_j (x_j − x_i)(x_f,j − x_f,i)ᵀ).
+  An isotropic elastic body rigidly rotated by Q has K(Q x) = Q K(x) Qᵀ, so the warped factor
+  follows bending and swinging that would otherwise make the lagged factor useless.  Measured on
+  the r2 beam (factor at rest, tangent of the sagged beam, random right-hand side, CG to a relative
+  residual of 0.1 / 1e-3): 29 / 112 iterations plain, 3 / 7 corotated.
 * :func:`direct` — sparse LU (SuperLU through SciPy, minimum-degree ordering) on the host via
   ``jax.pure_callback``: exact and robust for small and medium systems; it works under ``jit``
   and ``vmap`` (one factorisation per distinct matrix, all right-hand sides of a batch solved
@@ -39,7 +46,8 @@ import numpy as np
 
 from . import sparse
 
-__all__ = ["CGInfo", "cg", "make_preconditioner", "SORPlan", "sor_plan", "sor", "direct", "PRECONDITIONERS"]
+__all__ = ["CGInfo", "cg", "make_preconditioner", "SORPlan", "sor_plan", "sor", "direct", "PRECONDITIONERS",
+           "lu_factor", "lu_reference", "lu_preconditioner", "node_rotations"]
 
 PRECONDITIONERS = ("none", "jacobi", "block_jacobi", "amg", "lu")
 
@@ -54,6 +62,23 @@ class CGInfo(NamedTuple):
 
 def _dot(a, b):
     return jnp.sum(a * b)
+
+
+def lazy_cond(pred, fn, default):
+    r"""``fn()`` if ``pred`` else ``default`` (same PyTree), evaluated lazily even under ``vmap``.
+
+    ``lax.cond`` with a batched predicate becomes a ``select`` under ``jax.vmap``: both branches
+    run for every member.  A ``while_loop`` of zero or one trip does not: under ``vmap`` its body
+    runs only if *some* member's predicate is true, and members whose predicate is false keep
+    their carry.  Unbatched it costs what ``lax.cond`` costs.  Only for solver internals that
+    are never differentiated through (the solvers attach implicit derivatives).  Measured on a
+    vmapped chunk of static indentation solves: the PSD re-solve of ``project="auto"`` ran in
+    every Newton iteration of every member under ``lax.cond``."""
+
+    def body(c):
+        return jnp.zeros_like(c[0]), fn()
+
+    return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), default))[1]
 
 
 def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e-6, atol=0.0, maxiter: int = 200):
@@ -83,7 +108,10 @@ def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e
         alpha_first = rz / jnp.maximum(jnp.abs(pAp), tiny + 1e-30 * rz)
         u_new = jnp.where(bad, jnp.where(k == 0, u + alpha_first * p, u), u + alpha * p)
         r_new = jnp.where(bad, r, r - alpha * Ap)
-        z_new = precond(r_new)
+        # the loop is about to exit: skip the last preconditioner application (one host
+        # triangular solve per inner solve with the LU preconditioner)
+        last = (k + 1 >= maxiter) | ~(jnp.sqrt(_dot(r_new, r_new)) > stop) | bad
+        z_new = lazy_cond(~last, lambda: precond(r_new), jnp.zeros_like(r_new))
         rz_new = _dot(r_new, z_new)
         beta = rz_new / jnp.where(rz == 0, 1.0, rz)
         p_new = z_new + beta * p
@@ -245,14 +273,14 @@ _NEXT = [1]
 _KEEP = 8  # factorisations kept alive (oldest evicted)
 
 
-def _host_factor(row, col, values, n_nodes):
+def _host_factor(row, col, values, n_nodes, x_ref):
     # float32 factors: half the memory traffic per triangular solve; CG runs in the caller's
     # precision, so only the preconditioner is single precision
     lu = _host_lu(row, col, values, int(np.asarray(n_nodes)), np.float32)
     h = _NEXT[0]
     _NEXT[0] += 1
     if lu is not None:
-        _FACTORS[h] = lu
+        _FACTORS[h] = (lu, np.array(x_ref))
         for old in sorted(_FACTORS)[:-_KEEP]:
             del _FACTORS[old]
     return np.asarray(h if lu is not None else -1, np.int32)
@@ -260,24 +288,68 @@ def _host_factor(row, col, values, n_nodes):
 
 def _host_factor_solve(handle, r):
     r = np.asarray(r)
-    lu = _FACTORS.get(int(np.asarray(handle)))
-    if lu is None:  # evicted or singular: identity (CG then still converges, slowly)
+    entry = _FACTORS.get(int(np.asarray(handle)))
+    if entry is None:  # evicted or singular: identity (CG then still converges, slowly)
         return r
-    return lu.solve(r.reshape(-1).astype(np.float32)).reshape(r.shape).astype(r.dtype)
+    return entry[0].solve(r.reshape(-1).astype(np.float32)).reshape(r.shape).astype(r.dtype)
 
 
-def lu_factor(pattern, values) -> jax.Array:
+def _host_factor_reference(handle, x):
+    entry = _FACTORS.get(int(np.asarray(handle)))
+    x = np.asarray(x)
+    if entry is None or entry[1].shape != x.shape:  # no factor: no rotation (R = I)
+        return x
+    return entry[1].astype(x.dtype)
+
+
+def lu_factor(pattern, values, x_ref=None) -> jax.Array:
     """Factor the assembled matrix on the host (SciPy SuperLU) and return an int32 handle
-    (−1 if singular) usable inside ``jit``: :func:`lu_preconditioner` applies it."""
-    return jax.pure_callback(_host_factor, jax.ShapeDtypeStruct((), jnp.int32), pattern.row, pattern.col, values, jnp.asarray(pattern.n_nodes), vmap_method="sequential")
+    (−1 if singular) usable inside ``jit``: :func:`lu_preconditioner` applies it.  ``x_ref``
+    (N,3) [m]: the positions the matrix was assembled at, kept with the factor for the
+    corotated application (:func:`lu_reference`); default zeros (no rotation information)."""
+    if x_ref is None:
+        x_ref = jnp.zeros((pattern.n_nodes, 3), values.dtype)
+    return jax.pure_callback(_host_factor, jax.ShapeDtypeStruct((), jnp.int32), pattern.row, pattern.col, values,
+                             jnp.asarray(pattern.n_nodes), x_ref, vmap_method="sequential")
 
 
-def lu_preconditioner(handle) -> Callable:
+def lu_reference(handle, x) -> jax.Array:
+    """The positions (N,3) stored with factor ``handle`` (``x`` itself when the handle is −1 or
+    evicted, so the rotations are the identity)."""
+    return jax.pure_callback(_host_factor_reference, jax.ShapeDtypeStruct(x.shape, x.dtype), handle, x, vmap_method="sequential")
+
+
+def node_rotations(pattern, x, x_ref) -> jax.Array:
+    r"""Rotation R_i (N,3,3) of each node's one-ring from ``x_ref`` to ``x``: the polar factor of
+    A_i = Σ_j (x_j − x_i)(x_ref,j − x_ref,i)ᵀ over the off-diagonal blocks (i, j) of the
+    sparsity pattern (shape matching, Müller et al. 2005).  R_i = I when x = x_ref (A_i is then
+    symmetric positive semi-definite).  A node without neighbours gets I."""
+    from ..models.fem import polar_rotation  # closed form, no SVD, no iteration
+
+    row, col = pattern.row, pattern.col
+    dx = x[col] - x[row]
+    dr = x_ref[col] - x_ref[row]
+    A = jax.ops.segment_sum(dx[:, :, None] * dr[:, None, :], row, num_segments=pattern.n_nodes)
+    # a node whose neighbours do not span 3-D (or no neighbours) keeps a well-defined polar factor
+    scale = jnp.maximum(jnp.max(jnp.abs(A), axis=(1, 2), keepdims=True), jnp.finfo(x.dtype).tiny)
+    eye = jnp.eye(3, dtype=x.dtype)
+    return polar_rotation(A / scale + 1e-9 * eye)
+
+
+def lu_preconditioner(handle, rotations=None) -> Callable:
     """P⁻¹ r = (LU)⁻¹ r with a (possibly lagged) factorisation from :func:`lu_factor`: an exact
-    solve for the matrix it was built from, an excellent preconditioner for nearby ones."""
+    solve for the matrix it was built from, an excellent preconditioner for nearby ones.  With
+    ``rotations`` (N,3,3) from :func:`node_rotations`: P⁻¹ r = R (LU)⁻¹ (Rᵀ r) (corotated)."""
+
+    def solve(r):
+        return jax.pure_callback(_host_factor_solve, jax.ShapeDtypeStruct(r.shape, r.dtype), handle, r, vmap_method="sequential")
+
+    if rotations is None:
+        return solve
 
     def apply(r):
-        return jax.pure_callback(_host_factor_solve, jax.ShapeDtypeStruct(r.shape, r.dtype), handle, r, vmap_method="sequential")
+        z = solve(jnp.einsum("nji,nj->ni", rotations, r))
+        return jnp.einsum("nij,nj->ni", rotations, z)
 
     return apply
 

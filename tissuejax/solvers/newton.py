@@ -65,7 +65,13 @@ class NewtonOptions:
     residual; with ``forcing=True`` the Eisenstat–Walker forcing term
     η_k = clip(0.9 (‖R_k‖/‖R_{k−1}‖)², lin_rtol, 0.1) is used instead, so early iterations do
     less inner work).  omega: first trial step (seed's relaxation weight, default 1);
-    omega_min: smallest step of the halving line search (SPEC: 1/16)."""
+    omega_min: smallest step of the halving line search (SPEC: 1/16).
+    ``precond="lu"``: a lagged host LU factor of the tangent, refactored when the previous CG
+    solve needed more than ``lu_refresh_iters`` iterations, applied corotated
+    (``lu_corotate``: P⁻¹ = R (LU)⁻¹ Rᵀ with the node rotations from the positions the factor
+    was built at, :func:`~tissuejax.solvers.linear.node_rotations`).  With
+    ``operator="matrix_free"`` CG uses exact Hessian–vector products and the tangent is assembled
+    only when the factor is refreshed (measured at the r2 beam: S1 2.3 → 0.9 s, S2 10 → 3.4 s)."""
 
     method: str = "newton"
     refresh: int = 5
@@ -86,6 +92,7 @@ class NewtonOptions:
     armijo: float = 1e-4
     tangent_rtol: float = 1e-10
     lu_refresh_iters: int = 20
+    lu_corotate: bool = True
 
     def __post_init__(self):
         checks = [
@@ -173,21 +180,7 @@ def _operator(opts, system, params, load, quad, x, values):
 
 
 
-def _lazy_cond(pred, fn, default):
-    r"""``fn()`` if ``pred`` else ``default`` (same PyTree), evaluated lazily even under ``vmap``.
-
-    ``lax.cond`` with a batched predicate becomes a ``select`` under ``jax.vmap``: both branches
-    run for every member.  A ``while_loop`` of zero or one trip does not: under ``vmap`` its body
-    runs only if *some* member's predicate is true, and members whose predicate is false keep
-    their carry.  Unbatched it costs what ``lax.cond`` costs.  Only for the solver's internals,
-    which are never differentiated through (:func:`minimize` attaches the implicit derivative).
-    Measured on a vmapped chunk of static indentation solves: the PSD re-solve of
-    ``project="auto"`` ran in every Newton iteration of every member under ``lax.cond``."""
-
-    def body(c):
-        return jnp.zeros_like(c[0]), fn()
-
-    return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), default))[1]
+_lazy_cond = linear.lazy_cond  # (defined with the inner solvers; see its docstring)
 
 
 def _inner_solve(opts, system, values, matvec, b, amg, plan, rtol, P=None):
@@ -217,6 +210,7 @@ class _State(NamedTuple):
     last_inner: jax.Array
     g: jax.Array
     phi: jax.Array
+    x_ref: Any  # positions the lagged LU factor was assembled at (corotated LU), else None
 
 
 def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, amg, plan, factor=None):
@@ -250,8 +244,13 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         last_inner=jnp.asarray(0, jnp.int32),
         g=g0,
         phi=_phi(system, params, load, quad, x),
+        x_ref=None,
     )
-    use_lu = assembled and opts.linear == "cg" and opts.precond == "lu"
+    use_lu = opts.linear == "cg" and opts.precond == "lu"
+    # matrix-free CG with a lagged LU: the tangent is assembled only when the factor is refreshed
+    lu_mf = use_lu and not assembled
+    if use_lu and opts.lu_corotate:  # one host look-up per solve; refreshed factors update it
+        st = st._replace(x_ref=x if factor is None else linear.lu_reference(st.factor, x))
 
     def cond(s: _State):
         return (s.k < n) & ~s.done
@@ -279,18 +278,26 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         P = None
         if use_lu:  # (re)factor only when there is none or the lagged one needed too many CG iterations
             need = ((s.factor < 0) | (s.last_inner > opts.lu_refresh_iters)) & ~idle
-            handle = _lazy_cond(need, lambda: linear.lu_factor(system.pattern, values), s.factor)
-            P = linear.lu_preconditioner(handle)
+            if lu_mf:
+                factor_fn = lambda: linear.lu_factor(system.pattern, _values(system, params, quad, x, opts.project is True), x)
+            else:
+                factor_fn = lambda: linear.lu_factor(system.pattern, values, x)
+            handle = _lazy_cond(need, factor_fn, s.factor)
+            x_ref = jnp.where(need, x, s.x_ref) if opts.lu_corotate else None
+            rot = linear.node_rotations(system.pattern, x, x_ref) if opts.lu_corotate else None
+            P = linear.lu_preconditioner(handle, rot)
+        else:
+            x_ref = s.x_ref
         d, info = _inner_solve(opts, system, values, matvec, -g, amg, plan, eta, P)
         d = free * d
         slope = jnp.sum(g * d)
         bad_dir = ~(slope < 0) | ~jnp.all(jnp.isfinite(d))
-        if assembled and opts.project == "auto":
+        if (assembled or lu_mf) and opts.project == "auto":
             # the exact tangent was indefinite (CG met negative curvature, or the step is not a
             # descent direction): redo this iteration with PSD-projected element Hessians
             def projected():
                 vp = _values(system, params, quad, x, True)
-                dp, ip = _inner_solve(opts, system, vp, _operator(opts, system, params, load, quad, x, vp), -g, amg, plan, eta, P)
+                dp, ip = _inner_solve(opts, system, vp, lambda v: sparse.matvec(system.pattern, vp, v), -g, amg, plan, eta, P)
                 return free * dp, ip
 
             redo = (info.negative_curvature | bad_dir) & ~idle
@@ -350,7 +357,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             hist=s.hist.at[s.k + 1].set(r_new), inner=s.inner.at[s.k].set(info.iterations),
             steps=s.steps.at[s.k].set(a), neg=s.neg + info.negative_curvature.astype(jnp.int32) + bad_dir.astype(jnp.int32),
             status=status, done=conv | ~finite | (~ls_ok & opts.line_search),
-            factor=handle, last_inner=info.iterations, g=g_keep, phi=phi_keep,
+            factor=handle, last_inner=info.iterations, g=g_keep, phi=phi_keep, x_ref=x_ref,
         )
 
     s = jax.lax.while_loop(cond, body, st)
@@ -389,7 +396,7 @@ def _attach_jvp(opts, primals, tangents):
 
     b = -free * rhs - free * hv(dx_fixed)
 
-    if opts.operator == "assembled":
+    if opts.operator == "assembled" or opts.precond == "lu":
         # not stop-gradient: custom_linear_solve differentiates the matvec (the tangent's own
         # dependence on x* and θ) for higher-order derivatives; the solve itself is never unrolled
         values = _values(system, params, quad, x, project=False)
@@ -421,8 +428,8 @@ def minimize(opts: NewtonOptions, system, params, x_fixed, x_start, load=1.0, qu
     ``amg`` (a lagged AMG hierarchy), ``plan`` (an SOR plan) and ``factor`` (the handle of a
     lagged LU factorisation, ``info.factor`` of a previous solve, for ``precond="lu"``) are
     solver data, not differentiated."""
-    if opts.operator == "assembled" and not system.assembled:
-        raise ValueError("NewtonOptions(operator='assembled') needs Hessian hooks on every non-linear term; use operator='matrix_free'")
+    if (opts.operator == "assembled" or opts.precond == "lu") and not system.assembled:
+        raise ValueError("NewtonOptions(operator='assembled') and precond='lu' need Hessian hooks on every non-linear term; use operator='matrix_free' with another preconditioner")
     if opts.linear == "sor" and plan is None:
         raise ValueError("linear='sor' needs an SOR plan: linear.sor_plan(system.pattern)")
     sg = jax.lax.stop_gradient
