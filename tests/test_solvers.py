@@ -393,8 +393,7 @@ def test_matrix_free_and_sor_newton_reach_the_direct_answer():
         NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60),
         NewtonOptions(linear="cg", precond="jacobi", rtol=1e-9, forcing=True, max_iter=40),
         NewtonOptions(linear="cg", precond="lu", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
-        NewtonOptions(linear="cg", precond="lu", operator="matrix_free", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
-    ):
+    ):  # matrix-free CG with the lagged LU: test_matrix_free_lu_newton_assembles_only_to_refactor
         out = static.solve_static(system, params, x0, options=opts)
         np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)
 
@@ -515,3 +514,26 @@ def test_matrix_free_lu_newton_assembles_only_to_refactor():
         assert bool(info.converged)
     np.testing.assert_allclose(np.asarray(sl.x), np.asarray(sd.x), atol=1e-9)
     assert len(handles) <= 2, handles  # the corotated factor is reused across steps
+
+
+def test_lu_solve_derivative_reuses_its_factor_and_matches_direct():
+    """The implicit derivative of a solve with precond='lu' runs CG preconditioned by the
+    solve's own (corotated) factor: the forward derivative of the tip with respect to (μ, λ)
+    equals that of the direct solve (itself Taylor-tested above)."""
+    mesh, system, params = _beam((4, 2, 2))
+    x0 = jnp.asarray(mesh.nodes)
+    lu = NewtonOptions(linear="cg", precond="lu", operator="matrix_free", lin_rtol=1e-6, rtol=1e-11, atol=0.0, max_iter=40, tangent_rtol=1e-11)
+
+    def tip_of(scale, opts):
+        p = dict(params)
+        p["beam"] = params["beam"]._replace(mu=params["beam"].mu * scale[0], lam=params["beam"].lam * scale[1])
+        x, _ = static.equilibrium(system, p, x0, options=opts)
+        return tip(mesh, x)
+
+    theta = jnp.array([1.0, 1.0])
+    d = jnp.array([0.7, -0.4])
+    lu_tip = lambda t: tip_of(t, lu)  # noqa: E731
+    jf = jax.jit(lambda t: jax.jvp(lu_tip, (t,), (d,))[1])(theta)  # reverse mode transposes this rule
+    g_direct = jax.jit(jax.grad(lambda t: tip_of(t, DIRECT)))(theta)
+    assert float(jnp.linalg.norm(g_direct)) > 1e-4  # the tip moves with the stiffness
+    np.testing.assert_allclose(float(jf), float(g_direct @ d), rtol=1e-7)

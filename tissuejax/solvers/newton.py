@@ -376,17 +376,17 @@ def _residual(system, params, x_fixed, load, quad, x):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _attach(opts, x_star, system, params, x_fixed, load, quad):
+def _attach(opts, x_star, system, params, x_fixed, load, quad, factor):
     return x_star
 
 
 @_attach.defjvp
 def _attach_jvp(opts, primals, tangents):
-    x_star, system, params, x_fixed, load, quad = primals
-    _, d_sys, d_params, d_xf, d_load, d_quad = tangents
+    x_star, system, params, x_fixed, load, quad, factor = primals
+    _, d_sys, d_params, d_xf, d_load, d_quad, _ = tangents
     # re-attach the implicit derivative to x* inside the rule, so a derivative of this tangent
     # (second order: e.g. d/dθ of a contact stiffness dF/dδ) sees x*'s own dependence on θ
-    x = _attach(opts, x_star, system, params, x_fixed, load, quad)
+    x = _attach(opts, x_star, system, params, x_fixed, load, quad, factor)
     free = sysm.free_mask(system, x.dtype)
     _, rhs = jax.jvp(lambda s, p, xf, l, q: _residual(s, p, xf, l, q, x), (system, params, x_fixed, load, quad), (d_sys, d_params, d_xf, d_load, d_quad))
     dx_fixed = -(1.0 - free) * rhs
@@ -396,7 +396,7 @@ def _attach_jvp(opts, primals, tangents):
 
     b = -free * rhs - free * hv(dx_fixed)
 
-    if opts.operator == "assembled" or opts.precond == "lu":
+    if opts.operator == "assembled":
         # not stop-gradient: custom_linear_solve differentiates the matvec (the tangent's own
         # dependence on x* and θ) for higher-order derivatives; the solve itself is never unrolled
         values = _values(system, params, quad, x, project=False)
@@ -410,7 +410,17 @@ def _attach_jvp(opts, primals, tangents):
             return free * hv(free * v) + (1.0 - free) * v
 
     def solve(mv, rhs_):
-        if (opts.linear == "direct" or opts.precond == "lu") and values is not None:
+        if opts.linear == "cg" and opts.precond == "lu":
+            # the solve's own lagged factor (corotated to x*) preconditions CG: a few host
+            # triangular solves instead of a fresh factorisation per derivative
+            sg = jax.lax.stop_gradient
+            xs = sg(x)
+            # no factor yet (the solve converged before building one): factor the PSD tangent once
+            handle = _lazy_cond(factor < 0, lambda: linear.lu_factor(system.pattern, sg(_values(system, params, quad, xs, True)), xs), factor)
+            rot = linear.node_rotations(system.pattern, xs, linear.lu_reference(handle, xs)) if opts.lu_corotate else None
+            P = linear.lu_preconditioner(handle, rot)
+            return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
+        if opts.linear == "direct" and values is not None:
             return linear.direct(system.pattern, values, rhs_)[0]
         P = linear.make_preconditioner("block_jacobi", system.pattern, values) if values is not None else None
         return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
@@ -435,5 +445,6 @@ def minimize(opts: NewtonOptions, system, params, x_fixed, x_start, load=1.0, qu
     sg = jax.lax.stop_gradient
     load = jnp.asarray(load, x_start.dtype)
     x_sol, info = _newton(opts, sg(system), sg(params), sg(x_fixed), sg(x_start), sg(load), sg(quad), sg(amg), plan, factor)
-    x = _attach(opts, x_sol, system, params, x_fixed, load, quad)
+    handle = info.factor if info.factor is not None else jnp.asarray(-1, jnp.int32)
+    x = _attach(opts, x_sol, system, params, x_fixed, load, quad, handle)
     return x, info
