@@ -110,3 +110,15 @@ def test_regression_explicit_auto_step_accounts_for_later_contact():
     # it equals the bound with the tool at its deepest keyframe (the end of the linear path)
     p_end = touching.params_at(float(np.asarray(touching.tools[0].trajectory.times)[-1]))
     assert touching.h_stable == pytest.approx(float(dynamic.stable_time_step(touching.system, p_end, touching.x_rest)), rel=1e-9)
+
+
+def test_regression_tool_faster_than_the_mesh_warns():
+    """Found by the study: a sphere driven 2 mm in 2 µs (1000 m/s) with explicit steps crossed
+    the whole indentation within one step and recorded 0 N without a word.  The scene now warns
+    (naming the travel per step, the element size and a time step that resolves the contact)
+    and the case ends as "clear warning"."""
+    rec = stability.run_case("tool_speed", "fem_stable_neohookean", "explicit", 1000.0)
+    assert rec.outcome == "clear warning", (rec.outcome, rec.detail)
+    assert "per time step" in rec.detail and "solver.dt <=" in rec.detail
+    # the suggested step resolves the contact: 0.25 h / v = 0.25 * 5 mm / 1000 m/s
+    assert "1.25e-06 s" in rec.detail, rec.detail

@@ -1838,6 +1838,7 @@ def _build_solver(scene: Scene, common: dict) -> Built:
         opts = dynamic.ImplicitOptions(alpha=s.alpha, beta=s.beta, baraff_witkin=s.baraff_witkin, newton=s.newton)
         amg, plan = static.prepare(system, _jit_params_at(drive, params, jnp.zeros((), dtype), jnp.ones((), dtype)), x_rest, s.newton)
         n = max(1, int(round(s.duration / s.dt)))
+        _check_tool_travel(common["tools"], common["mesh"], s.dt)
         step = _bind(_implicit_fn(opts), system, drive, amg, plan)
         return Built(**common, state0=state0, step=step, dt=s.dt, n_steps=n, amg=amg, plan=plan)
     if s.type == "explicit":
@@ -1851,6 +1852,7 @@ def _build_solver(scene: Scene, common: dict) -> Built:
             pk = _jit_params_at(drive, params, jnp.asarray(t_key, dtype), jnp.ones((), dtype))
             h_stable = min(h_stable, float(_jit_stable_time_step(system, pk, x_rest)))
         dt = s.safety * h_stable if s.dt_auto else s.dt
+        _check_tool_travel(common["tools"], common["mesh"], dt)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore" if s.scheme == "symplectic" else "default")
@@ -1863,6 +1865,44 @@ def _build_solver(scene: Scene, common: dict) -> Built:
     # ode: diffrax integrates in one call; frames every dt
     n = max(1, int(round(s.duration / s.dt)))
     return Built(**common, state0=state0, dt=s.dt, n_steps=n)
+
+
+def tool_travel_per_step(tool: "BuiltTool", dt: float) -> tuple[float, float]:
+    """(travel [m], v_max [m/s]): the largest distance the tool's trajectory covers within one
+    time step ``dt`` [s], min(v_max·dt, path length), with v_max its fastest keyframe segment."""
+    times = np.asarray(tool.trajectory.times, float)
+    pos = np.asarray(tool.trajectory.positions, float)
+    if times.size < 2:
+        return 0.0, 0.0
+    seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    dur = np.diff(times)
+    vmax = float(np.max(np.where(dur > 0, seg / np.where(dur > 0, dur, 1.0), 0.0)))
+    return min(vmax * float(dt), float(np.sum(seg))), vmax
+
+
+def _check_tool_travel(built_tools, mesh, dt: float) -> None:
+    """Warn when a tool moves farther in one time step than a quarter of the smallest mesh edge
+    at its contact candidates: the penalty contact is then not resolved (nodes are skipped over
+    or thrown in one step; found by the stability study: 2 mm in one explicit step recorded 0 N),
+    and the recorded tool force means nothing.  The quarter is a heuristic margin."""
+    if not built_tools:
+        return
+    X = np.asarray(mesh.nodes)
+    E = np.asarray(mesh.edges)
+    lengths = np.linalg.norm(X[E[:, 0]] - X[E[:, 1]], axis=1)
+    for bt in built_tools:
+        near = np.zeros(X.shape[0], bool)
+        near[np.asarray(bt.nodes)] = True
+        sel = near[E[:, 0]] | near[E[:, 1]]
+        h = float(np.min(lengths[sel])) if np.any(sel) else float(np.min(lengths))
+        d, vmax = tool_travel_per_step(bt, dt)
+        if d > 0.25 * h:
+            warnings.warn(
+                f"tool {bt.name!r} moves up to {d:.3g} m per time step (dt = {dt:.3g} s), more than a quarter of the "
+                f"smallest element edge at its contact nodes ({h:.3g} m): the contact is not resolved and the recorded "
+                f"tool force is meaningless; use solver.dt <= {0.25 * h / vmax:.3g} s or a slower trajectory",
+                RuntimeWarning, stacklevel=3,
+            )
 
 
 # ========================================================================================

@@ -268,7 +268,7 @@ def summary(rows: Sequence[dict], meta: dict) -> str:
 
 # ------------------------------------------------------------------------------------------ stability
 STAB_COLUMNS = ["case", "value", "model", "solver", "outcome", "metric", "wall_s", "detail"]
-_OUTCOME_COLORS = {"converged": "#2ca02c", "bounded": "#98df8a", "energy decays": "#1f77b4", "locking": "#ff7f0e", "clear error": "#bcbd22",
+_OUTCOME_COLORS = {"converged": "#2ca02c", "bounded": "#98df8a", "energy decays": "#1f77b4", "locking": "#ff7f0e", "clear error": "#bcbd22", "clear warning": "#dbdb8d",
                    "divergence detected": "#9467bd", "SILENT NaN": "#d62728", "silently wrong": "#8c564b"}
 
 

@@ -13,6 +13,8 @@ blow-up detection with the last good state saved) or, where a scene cannot expre
 ``locking``        converged, but the tip deflection at this ν is < 0.5 × the one at ν = 0.3
                    (linear tetrahedra: VALIDATION §2.3).
 ``clear error``    the library raised an error that names the problem (the message is kept).
+``clear warning``  the run completed, but the library warned that its answer means nothing
+                   (e.g. a tool moving farther per step than an element; the warning is kept).
 ``divergence detected``  the run stopped with status "diverged" and a message (SolverError),
                    the last good state saved.
 ``SILENT NaN``     non-finite values returned without an error — a library bug.
@@ -49,7 +51,7 @@ from ..solvers.newton import NewtonOptions
 
 __all__ = ["OUTCOMES", "Record", "run_case", "review", "cases", "run_stability", "QUICK_CASES", "FULL_MODELS"]
 
-OUTCOMES = ("converged", "bounded", "energy decays", "locking", "clear error", "divergence detected", "SILENT NaN", "silently wrong")
+OUTCOMES = ("converged", "bounded", "energy decays", "locking", "clear error", "clear warning", "divergence detected", "SILENT NaN", "silently wrong")
 FULL_MODELS = ("ms_linear", "ms_nonlinear", "fem_linear", "fem_stvk", "fem_corotational", "fem_neohookean", "fem_stable_neohookean")
 _LAW = {"ms_linear": ("springs", "relative"), "ms_nonlinear": ("springs", "hyperbolic"), "fem_linear": ("fem", "linear"), "fem_stvk": ("fem", "stvk"),
         "fem_corotational": ("fem", "corotational"), "fem_neohookean": ("fem", "neohookean"), "fem_stable_neohookean": ("fem", "stable_neohookean")}
@@ -139,15 +141,20 @@ def tool_scene(model: str, solver: str, speed: float) -> dict:
     }
 
 
+_LAST_WARNINGS: list[str] = []  # RuntimeWarnings of the last _run_scene (kept in the records that use them)
+
+
 def _run_scene(raw: dict) -> tuple[str, str, dict | None, float]:
     """(status, message, results dict | None, wall_s) of a scene dict; a raised error becomes
     ("error", "<Type>: message")."""
     t0 = time.perf_counter()
+    _LAST_WARNINGS.clear()
     with tempfile.TemporaryDirectory(prefix="tj_stab_") as d:
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
                 summ = tscene.run_scene(tscene.parse_scene(raw, default_name=raw["scene"]["name"]), d, progress=False)
+            _LAST_WARNINGS.extend(str(w.message) for w in caught if issubclass(w.category, RuntimeWarning))
         except Exception as err:  # noqa: BLE001 — the case records it
             return "error", f"{type(err).__name__}: {_first_line(err)}", None, time.perf_counter() - t0
         res = None
@@ -438,6 +445,9 @@ def case_tool_speed(model, solver, speed) -> Record:
         F = float(np.max(np.abs(np.asarray(res["tool_forces"])[:, 0, 2])))
         if out in ("converged", "bounded"):
             det += f"; peak tool force {F:.3g} N"
+    travel = [m for m in _LAST_WARNINGS if "per time step" in m]
+    if travel and out in ("converged", "bounded", "energy decays"):
+        out, det = "clear warning", travel[0] + "; " + det
     return Record("tool_speed", f"{speed:g} m/s", model, solver, out, det, F, w)
 
 
