@@ -550,23 +550,26 @@ def psi(law: str, F, mu, lam):
         Ic = jnp.sum(F * F, axis=(-1, -2))
         return 0.5 * mu * (Ic - 3.0) + 0.5 * lh * (J - 1.0 - mu / lh) ** 2 - 0.5 * mu**2 / lh
     if law == "neohookean":
-        J = _det(F)
-        if _guard.at_trial_point():  # a line-search trial point: +inf where undefined (rejected)
-            ok = J > 0
-            lnJ = jnp.log(jnp.where(ok, J, 1.0))
-            Ic = jnp.sum(F * F, axis=(-1, -2))
-            return jnp.where(ok, 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2, jnp.inf)
-        J = eqx.error_if(
-            J,
-            jnp.any(J <= 0),
-            "classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where "
-            "mu/2(I1-3) - mu ln J + lam/2 (ln J)^2 is undefined; use law='stable_neohookean', "
-            "smaller load steps or a smaller time step",
-        )
-        lnJ = jnp.log(J)
-        Ic = jnp.sum(F * F, axis=(-1, -2))
-        return 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
+        return _psi_neohookean(_det(F), jnp.sum(F * F, axis=(-1, -2)), mu, lam)
     raise ValueError(f"unknown FEM law {law!r}; valid laws: {list(LAWS)}")
+
+
+def _psi_neohookean(J, Ic, mu, lam):
+    """Classic neo-Hookean μ/2(I₁−3) − μ ln J + λ/2 (ln J)² from J and I₁, with its guard: +inf at
+    a line-search trial point where J ≤ 0 (rejected), a clear error at an accepted state."""
+    if _guard.at_trial_point():
+        ok = J > 0
+        lnJ = jnp.log(jnp.where(ok, J, 1.0))
+        return jnp.where(ok, 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2, jnp.inf)
+    J = eqx.error_if(
+        J,
+        jnp.any(J <= 0),
+        "classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where "
+        "mu/2(I1-3) - mu ln J + lam/2 (ln J)^2 is undefined; use law='stable_neohookean', "
+        "smaller load steps or a smaller time step",
+    )
+    lnJ = jnp.log(J)
+    return 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
 
 
 def first_piola(law: str, F, mu, lam):
@@ -708,19 +711,7 @@ def _psi_l(law: str, f, mu, lam):
         lh = lam + mu
         return 0.5 * mu * (Ic - 3.0) + 0.5 * lh * (J - 1.0 - mu / lh) ** 2 - 0.5 * mu**2 / lh
     if law == "neohookean":
-        if _guard.at_trial_point():  # a line-search trial point: +inf where undefined (rejected)
-            ok = J > 0
-            lnJ = jnp.log(jnp.where(ok, J, 1.0))
-            return jnp.where(ok, 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2, jnp.inf)
-        J = eqx.error_if(
-            J,
-            jnp.any(J <= 0),
-            "classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where "
-            "mu/2(I1-3) - mu ln J + lam/2 (ln J)^2 is undefined; use law='stable_neohookean', "
-            "smaller load steps or a smaller time step",
-        )
-        lnJ = jnp.log(J)
-        return 0.5 * mu * (Ic - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
+        return _psi_neohookean(J, Ic, mu, lam)
     raise ValueError(f"unknown FEM law {law!r}; valid laws: {list(LAWS)}")
 
 
