@@ -384,18 +384,30 @@ def test_bad_inputs_are_clear_errors():
         NewtonOptions(operator="matrix_free", linear="sor")
 
 
-def test_matrix_free_and_sor_newton_reach_the_direct_answer():
+def _reaches_the_direct_answer(*options):
     mesh, system, params = _beam((4, 2, 2))
     x0 = jnp.asarray(mesh.nodes)
     ref = static.solve_static(system, params, x0, options=DIRECT).x
-    for opts in (
-        NewtonOptions(operator="matrix_free", precond="none", rtol=1e-9, max_iter=40),
-        NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60),
-        NewtonOptions(linear="cg", precond="jacobi", rtol=1e-9, forcing=True, max_iter=40),
-        NewtonOptions(linear="cg", precond="lu", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
-    ):  # matrix-free CG with the lagged LU: test_matrix_free_lu_newton_assembles_only_to_refactor
+    for opts in options:
         out = static.solve_static(system, params, x0, options=opts)
         np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)
+
+
+def test_matrix_free_and_sor_newton_reach_the_direct_answer():
+    _reaches_the_direct_answer(
+        NewtonOptions(operator="matrix_free", precond="none", rtol=1e-9, max_iter=40),
+        NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60),
+    )
+
+
+@pytest.mark.slow
+def test_forcing_and_assembled_lu_newton_reach_the_direct_answer():
+    """Eisenstat–Walker forcing with Jacobi CG, and CG with the (assembled) lagged LU; the
+    matrix-free lagged LU is in test_matrix_free_lu_newton_assembles_only_to_refactor."""
+    _reaches_the_direct_answer(
+        NewtonOptions(linear="cg", precond="jacobi", rtol=1e-9, forcing=True, max_iter=40),
+        NewtonOptions(linear="cg", precond="lu", lin_rtol=1e-3, rtol=1e-9, max_iter=40),
+    )
 
 
 def test_lazy_cond_is_lazy_under_vmap():
