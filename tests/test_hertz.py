@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import tissuejax as tj
 from tissuejax import terms, tools
@@ -72,6 +73,7 @@ def top_areas(mesh):
     return nodes, w[nodes]
 
 
+@pytest.mark.slow  # 36 s: the default suite must stay under 10 min on a 2-core machine; run with -m slow
 def test_sphere_indentation_matches_hertz():
     mesh = graded_block()
     X = mesh.nodes

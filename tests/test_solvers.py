@@ -196,6 +196,7 @@ def test_implicit_bounded_where_symplectic_diverges_at_20hz():
     assert amps[-1] < 0.95 * max(amps)  # and numerically damped toward equilibrium
 
 
+@pytest.mark.slow  # 15 s; run with -m slow
 def test_stable_time_step_within_factor_two():
     mesh, system, params, x0 = _oscillator()
     vals = sparse.apply_dirichlet(system.pattern, S.hessian_values(system, params, x0, project=True), system.fixed)
@@ -331,6 +332,7 @@ def test_implicit_rollout_gradient_taylor_with_checkpoint():
     assert errs[1] < errs[0] / 3 and errs[2] < errs[1] / 3, errs
 
 
+@pytest.mark.slow  # 13 s; vmapped static solves are also checked in tests/test_batch.py
 def test_vmap_static_solve_over_parameter_batch():
     mesh, system, params = _beam((4, 2, 2))
     x0 = jnp.asarray(mesh.nodes)
@@ -380,6 +382,8 @@ def test_bad_inputs_are_clear_errors():
         static.solve_static(system, {"beam": params["beam"]}, x0)
     with pytest.raises(ValueError, match="method"):
         NewtonOptions(method="quasi")
+    with pytest.raises(ValueError, match="lu_refresh_iters"):
+        NewtonOptions(precond="lu", lu_refresh_iters=-1)
     with pytest.raises(ValueError, match="matrix_free"):
         NewtonOptions(operator="matrix_free", linear="sor")
 
@@ -528,6 +532,7 @@ def test_matrix_free_lu_newton_assembles_only_to_refactor():
     assert len(handles) <= 2, handles  # the corotated factor is reused across steps
 
 
+@pytest.mark.slow  # 16 s; run with -m slow
 def test_lu_solve_derivative_reuses_its_factor_and_matches_direct():
     """The implicit derivative of a solve with precond='lu' runs CG preconditioned by the
     solve's own (corotated) factor: the forward derivative of the tip with respect to (μ, λ)

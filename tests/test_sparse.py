@@ -76,7 +76,7 @@ def fem_setup(beam):
 
 # ----------------------------------------------------------------------------------------
 # FEM: moduli, element Hessians, assembled matrix
-@pytest.mark.parametrize("law", fem.LAWS)
+@pytest.mark.parametrize("law", [pytest.param(law, marks=pytest.mark.slow) if law == "corotational" else law for law in fem.LAWS])  # corotational: 10 s
 def test_element_hessians_match_jax_hessian_per_element(law, beam, fem_setup):
     """H_e = V Gᵀ (∂P/∂F) G against autodiff of the element energy, on a compressed state
     with inverted elements (the neo-Hookean, undefined there, on the mildly perturbed one);

@@ -106,6 +106,7 @@ class NewtonOptions:
             (0 < self.omega_min <= self.omega <= 1, f"need 0 < omega_min <= omega <= 1, got omega={self.omega}, omega_min={self.omega_min}"),
             (self.rtol >= 0 and self.atol >= 0 and self.lin_rtol > 0, "tolerances must be non-negative (lin_rtol > 0)"),
             (self.project in (True, False, "auto"), f"project must be True, False or 'auto', got {self.project!r}"),
+            (self.lu_refresh_iters >= 0, f"lu_refresh_iters must be >= 0 (refactor after a CG solve longer than this), got {self.lu_refresh_iters}"),
         ]
         for ok, msg in checks:
             if not ok:
