@@ -284,6 +284,7 @@ def test_classic_neohookean_line_search_backtracks_past_an_inverting_trial_step(
     np.testing.assert_allclose(np.asarray(g)[3], forces[3], atol=1e-8)  # ∇E_int = f at equilibrium
 
 
+@pytest.mark.slow  # 15 s; implicit derivatives of static solves stay in the default run through tests/test_identify.py (loss gradient vs finite differences)
 def test_static_solution_gradient_taylor():
     mesh, system, params = _beam()
     x0 = jnp.asarray(mesh.nodes)

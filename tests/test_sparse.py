@@ -169,6 +169,7 @@ _iso_j = jax.jit(fem._project_isotropic)
 _eigh_j = jax.jit(fem._project_eigh)
 
 
+@pytest.mark.slow  # 8 s; run with -m slow
 def test_projected_moduli_all_isotropic_laws_and_degenerate_states():
     """Random (incl. inverted) F plus repeated / zero singular values, reflections,
     rotations: analytic == eigh clamp, PSD, no NaN, for every isotropic law; float32 for the
