@@ -131,7 +131,9 @@ def main() -> None:
          per_scenario_bytes_estimate=sv["per_scenario_bytes"], xla_chunk_bytes=sv["xla_bytes"], peak_rss_mb=round(rss_mb(), 1), rss_before_mb=round(r0, 1))
     res = {"vmap": tv}
     if not args.no_loop:
-        warm1 = batch.load_sweep(sweep_text(1, args.res, "1"))
+        # warm-up with a chunk's worth of scenarios: with one scenario no parameter varies, the
+        # varying-leaf split differs and the measured sweep would compile again
+        warm1 = batch.load_sweep(sweep_text(probe_chunk, args.res, str(probe_chunk)))
         sl, cl, tl = timed_sweep(sw, tmp / "loop.h5", warm1, loop=True, chunk=probe_chunk)
         res["loop"] = tl
         emit(bench="batch", path="loop", n=sw.n_scenarios, completed=sl["completed"], failed=sl["failed"], compile_s=round(cl, 2),

@@ -59,7 +59,16 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   even so every batched iteration computes every member, so on a CPU — where a single
   solve's array operations are already vectorised — the vmapped chunk does not beat the loop
   (``experiments/bench_batch.py``); it pays off where one member's arrays are too small to
-  fill the machine (GPU).  A member that does not converge at some point is
+  fill the machine (GPU).  Measured on the small slab sweep (chunk of 8, 8 load points): a
+  member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
+  iteration; the chunk runs 5–9 Newton iterations per point (its slowest member's) with
+  130–390 CG iterations each, ≈ 6× one member's CG work, while one batched CG iteration
+  costs 56 µs per member against 100 µs alone (the batch-first block matvec: 54 µs per member
+  against 65 µs; a batch-last layout measured 19–23 µs).  A lock-step prototype (every member
+  its own Newton/CG iterations, Newton updates for a few members per tick, batch-last CG
+  state) removed the waiting but its per-member Newton updates (scatter of the tangent
+  blocks into the batch-last state) ran the chunk in 5.6 s against 1.64 s for the loop (0.29×),
+  so it was not kept.  A member that does not converge at some point is
   re-run alone on the per-scenario path (which halves failed steps).
 * **per-scenario** (everything else).  Parameters that change *topology or shapes* (mesh
   resolution, the number of load/time steps, the law, solver options such as ``max_iter`` or
