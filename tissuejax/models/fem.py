@@ -653,8 +653,8 @@ def gradient(x, body: TetBody, params: FEMParams):
     Corotational law: component-major evaluation (one (T,) array per component, see the notes
     above :func:`_comp`): corner positions gathered per component, F_cj = Σ_{a≥1}
     (x_a − x_0)_c ∇N_aj, P by :func:`_first_piola_corotational_l` (closed-form polar rotation),
-    per-corner forces V P ∇N_a stacked once into (T,4,3) and summed into the nodes by one
-    scatter-add (~2× faster than the batched path at r2).  Other laws: batched
+    per-corner forces V P ∇N_a summed into the nodes by one-dimensional scatter-adds per corner
+    and component (~2.5× faster than the batched path at r2).  Other laws: batched
     :func:`first_piola` and ``einsum``.  Same values to rounding (tested)."""
     _check_x(x, body)
     if body.law != "corotational":
@@ -672,11 +672,16 @@ def gradient(x, body: TetBody, params: FEMParams):
     f = _keep_l([[d[0][c] * Bl[1][j] + d[1][c] * Bl[2][j] + d[2][c] * Bl[3][j] for j in range(3)] for c in range(3)])
     P = _first_piola_corotational_l(f, params.mu, params.lam)
     VP = _keep_l([[P[c][j] * body.vol for j in range(3)] for c in range(3)])
-    ge = jnp.stack(
-        [jnp.stack([VP[c][0] * Bl[a][0] + VP[c][1] * Bl[a][1] + VP[c][2] * Bl[a][2] for c in range(3)], axis=-1) for a in range(4)],
-        axis=1,
-    )  # (T,4,3)
-    return _assemble(ge, body)
+    # per-corner forces stay component-major: 12 one-dimensional scatter-adds (T,) → (N,)
+    # instead of stacking them into (T,4,3) for one (T·4,3) scatter (the stack along the minor
+    # axis alone cost ~0.6 ms at r2; gradient 3.4 → 2.7 ms on one core)
+    cols = []
+    for c in range(3):
+        acc = jnp.zeros(body.rest.shape[0], VP[0][0].dtype)
+        for a in range(4):
+            acc = acc.at[tets[:, a]].add(VP[c][0] * Bl[a][0] + VP[c][1] * Bl[a][1] + VP[c][2] * Bl[a][2])
+        cols.append(acc)
+    return jnp.stack(cols, axis=-1)
 
 
 def _deformation_gradient_l(x, body: TetBody):
