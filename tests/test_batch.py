@@ -11,6 +11,7 @@ import json
 import sys
 
 import h5py
+import jax
 import numpy as np
 import pytest
 
@@ -212,8 +213,9 @@ def test_sweep_validation_errors(change, message):
 
 
 def test_chunk_choice():
-    assert batch.choose_chunk(10_000_000, 256, budget=100_000_000) == 10
-    assert batch.choose_chunk(1000, 256, budget=10**9) == batch.MAX_CHUNK
+    assert batch.choose_chunk(10_000_000, 256, budget=100_000_000, max_chunk=64) == 10  # memory-bound
+    assert batch.choose_chunk(1000, 256, budget=10**9) == (batch.MAX_CHUNK_CPU if jax.default_backend() == "cpu" else batch.MAX_CHUNK)
+    assert batch.choose_chunk(1000, 256, budget=10**9, max_chunk=64) == 64
     assert batch.choose_chunk(1000, 5, budget=10**9) == 5
     assert batch.choose_chunk(10**10, 256, budget=10**9) == 1
     b = sc.build(batch.load_sweep(SWEEP).scene(0))

@@ -85,7 +85,9 @@ Chunk size (``chunk = "auto"``): the working set of one scenario is estimated as
 8 bytes × (2 · Σ_terms E·(3k)² element-Hessian entries + 3 · 9 B tangent-block entries + 40 · 3N
 vector entries) plus its varying leaves; the chunk is the largest size within the memory
 budget (a quarter of the available memory, at most 2 GiB, see :func:`choose_chunk`), capped at
-64 scenarios and at the group size (with several Dask workers: at least one chunk per
+64 scenarios (8 on the CPU backend: measured on the small slab sweep, a chunk of 64 took
+2.44 s per scenario against 0.63 s for chunks of 8 and 0.27 s for the loop; on a CPU
+``loop=True`` / ``--loop`` is faster still) and at the group size (with several Dask workers: at least one chunk per
 worker).  XLA's own estimate of a compiled chunk's buffers (``Compiled.memory_analysis``) is
 reported as ``xla_bytes`` in the summary for comparison (it is not used to resize chunks).
 
@@ -177,8 +179,16 @@ SPACINGS = ("linear", "log")
 DISTRIBUTIONS = ("uniform", "log_uniform")
 #: overrides added to every scenario: the batch writes its own results file
 _QUIET = ("output.xdmf=false", "output.hdf5=false", "output.plot=false")
-#: chunk size limits of the automatic choice
+#: chunk size limits of the automatic choice: on accelerators, and on the CPU backend where a
+#: larger chunk only waits longer for its slowest member (small slab sweep, per scenario:
+#: chunk 64 2.44 s, chunk 8 0.63 s, loop 0.27 s)
 MAX_CHUNK = 64
+MAX_CHUNK_CPU = 8
+
+
+def _max_chunk() -> int:
+    """The automatic chunk cap for the default JAX backend."""
+    return MAX_CHUNK_CPU if jax.default_backend() == "cpu" else MAX_CHUNK
 #: default memory budget cap [bytes]
 MAX_BUDGET = 2 * 1024**3
 
@@ -619,10 +629,12 @@ def _available_memory() -> int:
             return 4 * 1024**3
 
 
-def choose_chunk(per_scenario: int, n: int, budget: int | None = None, max_chunk: int = MAX_CHUNK) -> int:
+def choose_chunk(per_scenario: int, n: int, budget: int | None = None, max_chunk: int | None = None) -> int:
     """Scenarios per vmapped call: the most that fit ``budget`` bytes (default a quarter of
     the available memory, at most 2 GiB) at ``per_scenario`` bytes each, at most ``max_chunk``
-    and at most ``n`` (the scenarios to run)."""
+    (default :data:`MAX_CHUNK_CPU` on the CPU backend, :data:`MAX_CHUNK` otherwise) and at
+    most ``n`` (the scenarios to run)."""
+    max_chunk = _max_chunk() if max_chunk is None else max_chunk
     if budget is None:
         budget = min(_available_memory() // 4, MAX_BUDGET)
     fit = max(1, int(budget // max(per_scenario, 1)))
