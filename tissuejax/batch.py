@@ -85,9 +85,10 @@ Chunk size (``chunk = "auto"``): the working set of one scenario is estimated as
 8 bytes × (2 · Σ_terms E·(3k)² element-Hessian entries + 3 · 9 B tangent-block entries + 40 · 3N
 vector entries) plus its varying leaves; the chunk is the largest size within the memory
 budget (a quarter of the available memory, at most 2 GiB, see :func:`choose_chunk`), capped at
-64 scenarios (8 on the CPU backend: measured on the small slab sweep, a chunk of 64 took
-2.44 s per scenario against 0.63 s for chunks of 8 and 0.27 s for the loop; on a CPU
-``loop=True`` / ``--loop`` is faster still) and at the group size (with several Dask workers: at least one chunk per
+64 scenarios (8 on the CPU backend, where larger chunks wait longer for their slowest member:
+on the small slab sweep chunks of 2 / 4 / 8 took 1.03 / 1.22 / 1.37 s per scenario in one run,
+a chunk of 64 2.44 s in another; the loop is faster still, 0.36 s against 1.50 s for chunks
+of 16 in a third, so on a CPU use ``loop=True`` / ``--loop``) and at the group size (with several Dask workers: at least one chunk per
 worker).  XLA's own estimate of a compiled chunk's buffers (``Compiled.memory_analysis``) is
 reported as ``xla_bytes`` in the summary for comparison (it is not used to resize chunks).
 
@@ -180,8 +181,9 @@ DISTRIBUTIONS = ("uniform", "log_uniform")
 #: overrides added to every scenario: the batch writes its own results file
 _QUIET = ("output.xdmf=false", "output.hdf5=false", "output.plot=false")
 #: chunk size limits of the automatic choice: on accelerators, and on the CPU backend where a
-#: larger chunk only waits longer for its slowest member (small slab sweep, per scenario:
-#: chunk 64 2.44 s, chunk 8 0.63 s, loop 0.27 s)
+#: larger chunk only waits longer for its slowest member (small slab sweep, seconds per
+#: scenario, each run on a differently loaded machine: chunks 2 / 4 / 8 1.03 / 1.22 / 1.37;
+#: chunk 16 1.50 with the loop at 0.36; chunk 64 2.44)
 MAX_CHUNK = 64
 MAX_CHUNK_CPU = 8
 
