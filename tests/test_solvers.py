@@ -490,6 +490,7 @@ def test_corotated_lu_is_exact_for_a_rigidly_rotated_body():
     assert err(plain) > 0.1, err(plain)
 
 
+@pytest.mark.slow  # 8.5 s (a cost property, not physics); the LU-preconditioned solves stay in the default run
 def test_cg_applies_the_preconditioner_once_per_iteration():
     """The last CG iteration does not apply the preconditioner it would not use: k iterations
     cost k applications (one for the start residual, k − 1 inside the loop)."""
