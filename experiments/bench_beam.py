@@ -8,8 +8,8 @@
     python experiments/bench_beam.py --res r2 --scene S1 --law neohookean stable_neohookean --precond lu --lin-rtol 1e-3 [--pin-core 0]
     python experiments/bench_beam.py --res r2 --scene S2 --precond lu --lin-rtol 1e-1 --rtol 1e-2 [--pin-core 0]
 
-compile_s: the first call (tracing + XLA compilation + one run); wall_s: a second, steady-state
-call of the same compiled functions.  S2 wall_s is for the whole simulated second (per simulated
+compile_s: the first call (tracing + XLA compilation + one run); wall_s: the median of --repeat
+(default 3) steady-state calls of the same compiled functions (wall_min_s / wall_max_s: range).  S2 wall_s is for the whole simulated second (per simulated
 second).  S3: run several --res and fit cost ∝ nodes^p (printed as a "S3" record).
 """
 
@@ -29,7 +29,7 @@ import numpy as np
 import tissuejax as tj
 from tissuejax import terms
 from tissuejax.models import fem
-from tissuejax.solvers import dynamic, static
+from tissuejax.solvers import dynamic, linear, static
 from tissuejax.solvers import system as S
 from tissuejax.solvers.newton import NewtonOptions
 
@@ -55,8 +55,15 @@ def tip(mesh, x):
 
 def base_record(**kw):
     rec = {"jax_version": jax.__version__, "cpu_count": os.cpu_count(), "cpus_used": len(os.sched_getaffinity(0)), "machine": platform.machine(), "platform": platform.platform(), "backend": jax.default_backend()}
+    rec["loadavg_1min"] = round(os.getloadavg()[0], 2)
+    rec["host_factor"] = "superlu" if linear.BAND_MAX_FLOPS <= 0 else f"banded_cholesky_if_n_b2<={linear.BAND_MAX_FLOPS:g}"
     rec.update(kw)
     return rec
+
+
+def _walls(walls: list[float]) -> dict:
+    """wall_s: the median of the steady-state runs; wall_min_s / wall_max_s: their range."""
+    return {"wall_s": round(float(np.median(walls)), 4), "wall_min_s": round(min(walls), 4), "wall_max_s": round(max(walls), 4), "repeats": len(walls)}
 
 
 def options_from(args) -> NewtonOptions:
@@ -75,15 +82,17 @@ def s1(res: str, law: str, args) -> dict:
     out = static.solve_static(system, params, x0, options=opts, load_steps=args.load_steps)
     out.x.block_until_ready()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = static.solve_static(system, params, x0, options=opts, load_steps=args.load_steps)
-    out.x.block_until_ready()
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        out = static.solve_static(system, params, x0, options=opts, load_steps=args.load_steps)
+        out.x.block_until_ready()
+        walls.append(time.perf_counter() - t0)
     d = tip(mesh, out.x)
     ref = REF["S1"].get(res)
     return base_record(
         scene="S1", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", solver=dataclasses.asdict(opts) | {"load_steps": args.load_steps},
-        compile_s=round(compile_s, 4), wall_s=round(wall, 4), tip_deflection_m=d,
+        compile_s=round(compile_s, 4), **_walls(walls), tip_deflection_m=d,
         reference_m=ref, rel_error=None if ref is None else abs(d - ref) / abs(ref),
         newton_iterations=out.newton_iterations, inner_iterations=out.inner_iterations,
     )
@@ -112,15 +121,18 @@ def s2(res: str, law: str, dt: float, args) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(step(dynamic.initial_state(x0), dt, jnp.asarray(-1, jnp.int32)))
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    s, its, inner, ok = run()
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        s, its, inner, ok = run()
+        walls.append(time.perf_counter() - t0)
+    wall = float(np.median(walls))
     d = tip(mesh, s.x)
     ref = REF["S2"].get(res)
     return base_record(
         scene="S2", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", dt=dt, steps=n,
         solver={"implicit_euler": "baraff_witkin" if args.bw else "newton"} | dataclasses.asdict(iopts.newton_options) | {"alpha": 6.0},
-        compile_s=round(compile_s, 4), wall_s=round(wall, 4), wall_per_sim_s=round(wall / (n * dt), 4),
+        compile_s=round(compile_s, 4), **_walls(walls), wall_per_sim_s=round(wall / (n * dt), 4),
         tip_deflection_m=d, reference_m=ref, rel_error=None if ref is None else abs(d - ref) / abs(ref),
         newton_iterations=its, inner_iterations=inner, all_converged=ok,
     )
@@ -145,10 +157,14 @@ def main(argv=None):
     ap.add_argument("--lin-maxiter", type=int, default=2000)
     ap.add_argument("--load-steps", type=int, default=1)
     ap.add_argument("--bw", action="store_true", help="S2 with the one-iteration Baraff-Witkin step")
+    ap.add_argument("--no-band", action="store_true", help="host factors by SuperLU only (no banded Cholesky), for comparison")
+    ap.add_argument("--repeat", type=int, default=3, help="steady-state runs after the compiling one (wall_s is their median)")
     ap.add_argument("--pin-core", type=int, default=None, help="run on this CPU core only (XLA's 2-thread CPU execution is slower here)")
     args = ap.parse_args(argv)
     if args.pin_core is not None:
         os.sched_setaffinity(0, {args.pin_core})
+    if args.no_band:
+        linear.BAND_MAX_FLOPS = 0.0
     costs = {}
     for res in args.res:
         for law in args.law:

@@ -104,6 +104,42 @@ def test_sor_cg_direct_equal_dense_solve():
     assert int(info.iterations) < 5000 and int(sinfo.iterations) < 20000
 
 
+def test_host_factor_is_banded_cholesky_when_spd_and_narrow_else_superlu(monkeypatch):
+    """The host factor behind ``direct`` and the ``lu`` preconditioner: a banded Cholesky after
+    reverse Cuthill–McKee for a positive definite matrix with a narrow band, SuperLU for an
+    indefinite one or a band wider than BAND_MAX_FLOPS allows; every kind solves A u = b like a
+    dense LAPACK solve, for one right-hand side and for several."""
+    mesh, system, _ = _beam((4, 2, 2))
+    pat = system.pattern
+    row, col, mirror, diag = (np.asarray(a) for a in (pat.row, pat.col, pat.mirror, pat.diag))
+    # a symmetric, strictly diagonally dominant (hence SPD) block matrix on the beam's pattern
+    W = np.random.default_rng(0).uniform(-1.0, 1.0, (row.size, 3, 3))
+    W = 0.5 * (W + np.transpose(W[mirror], (0, 2, 1)))
+    W[diag] = 0.0
+    dominance = np.zeros(mesh.n_nodes)
+    np.add.at(dominance, row, np.abs(W).sum(axis=(1, 2)))
+    W[diag] = (dominance + 1.0)[:, None, None] * np.eye(3)
+    spd = jnp.asarray(W)
+    # shift the spectrum through zero: indefinite but (generically) non-singular
+    lam = np.linalg.eigvalsh(sparse.to_scipy(pat, spd).toarray())
+    sigma = 0.5 * (lam[lam.size // 2] + lam[lam.size // 2 + 1])
+    indef = spd.at[pat.diag].add(-sigma * jnp.eye(3))
+    row, col = np.asarray(system.pattern.row), np.asarray(system.pattern.col)
+    b = np.random.default_rng(1).standard_normal((3 * mesh.n_nodes, 2))
+
+    def check(vals, kind):
+        A = sparse.to_scipy(system.pattern, vals).toarray()
+        f = linear._host_lu(row, col, np.asarray(vals), mesh.n_nodes)
+        assert (type(f).__name__ == "_BandedCholesky") == (kind == "banded"), type(f)
+        for rhs in (b[:, 0], b):
+            np.testing.assert_allclose(f.solve(rhs), np.linalg.solve(A, rhs), rtol=1e-9, atol=1e-12 * np.abs(np.linalg.solve(A, rhs)).max())
+
+    check(spd, "banded")
+    check(indef, "superlu")
+    monkeypatch.setattr(linear, "BAND_MAX_FLOPS", 1.0)  # every band is "too wide"
+    check(spd, "superlu")
+
+
 def test_cg_survives_indefinite_operator():
     A = jnp.diag(jnp.array([2.0, 1.0, -1.0]))
     b = jnp.array([1.0, 1.0, 1.0])

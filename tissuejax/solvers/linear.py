@@ -15,7 +15,7 @@ stiffness, plus M/h² in dynamics), on vectors shaped like the positions (N,3).
   u_i ← (1 − ω) u_i + ω A_ii⁻¹ (b_i − Σ_{j≠i} A_ij u_j) are independent (Gauss–Seidel order is
   colour by colour), so each sweep costs one sparse product and vectorises.  Converges for SPD A
   and 0 < ω < 2.
-* ``"lu"`` preconditioner — a host-side SuperLU factorisation kept by handle (:func:`lu_factor`,
+* ``"lu"`` preconditioner — a host-side factorisation kept by handle (:func:`lu_factor`,
   :func:`lu_preconditioner`) and refreshed only when CG needs too many iterations, so one
   factorisation preconditions many Newton iterations and time steps.  **Corotated** (stiffness
   warping): the factor of K(x_f), built at positions x_f, is applied at positions x as
@@ -25,10 +25,17 @@ stiffness, plus M/h² in dynamics), on vectors shaped like the positions (N,3).
   follows bending and swinging that would otherwise make the lagged factor useless.  Measured on
   the r2 beam (factor at rest, tangent of the sagged beam, random right-hand side, CG to a relative
   residual of 0.1 / 1e-3): 29 / 112 iterations plain, 3 / 7 corotated.
-* :func:`direct` — sparse LU (SuperLU through SciPy, minimum-degree ordering) on the host via
-  ``jax.pure_callback``: exact and robust for small and medium systems; it works under ``jit``
+* :func:`direct` — a sparse direct solve on the host via ``jax.pure_callback``: exact and robust
+  for small and medium systems; it works under ``jit``
   and ``vmap`` (one factorisation per distinct matrix, all right-hand sides of a batch solved
   with it, e.g. the tangents of ``jax.jacfwd``) but runs on the CPU host even when JAX runs on a GPU.
+
+Host factors (both ``direct`` and ``"lu"``): a **banded Cholesky** (LAPACK ``pbtrf``/``pbtrs``
+through SciPy) after a node-wise reverse Cuthill–McKee ordering when the matrix is positive
+definite and its band is narrow enough (n b² ≤ :data:`BAND_MAX_FLOPS` and n (b + 1) ≤
+:data:`BAND_MAX_ENTRIES`: long or thin bodies such as beams and slabs, and the r4 beam); otherwise **SuperLU** (minimum-degree ordering on AᵀA + A, symmetric mode,
+no pivoting), which also takes indefinite matrices.  On the r2 beam (9,963 DOFs, half-band
+248, float32): factor 0.03 s against 0.19–0.24 s, one solve 0.8–1.1 ms against 5–6 ms.
 
 All take the matrix as (pattern, values) from :mod:`.sparse`; :func:`cg` takes any linear
 ``matvec`` (assembled or matrix-free).  Gradients through solves are not taken through these
@@ -224,18 +231,84 @@ def sor(pattern, values, plan: SORPlan, b, x0=None, *, omega=1.5, rtol=1e-4, max
 
 # ------------------------------------------------------------------------------------------
 # direct sparse solve on the host
-def _host_lu(row, col, values, n_nodes: int, dtype=np.float64):
-    """SuperLU factor of the assembled matrix (host), or None if it is exactly singular."""
+# A banded Cholesky factor beats SuperLU when reverse Cuthill–McKee leaves a narrow band, as on
+# long or thin bodies (beams, slabs).  Measured on the beams, float32: r2 (9,963 DOFs,
+# half-band 248) factor 0.03 s against SuperLU's 0.19–0.24 s, one solve 0.8–1.1 ms against
+# 5–6 ms; r4 (70,227 DOFs) factor 3.2 s against ~45 s, one solve 37 ms.  The band's cost grows
+# as n b² (factor, LAPACK pbtrf: blocked, ~25 GFlop/s here) and n b (storage and solve), so
+# bands wider than these caps (bulky 3-D meshes) keep SuperLU.
+BAND_MAX_FLOPS = 1.0e11  # banded Cholesky when n b² ≤ this (a factor of ≲ 4 s on one core) …
+BAND_MAX_ENTRIES = 1.5e8  # … and n (b + 1) ≤ this (600 MB of float32 band)
+
+
+class _BandedCholesky:
+    """P A Pᵀ = L Lᵀ in LAPACK lower band storage (``scipy.linalg.cholesky_banded``), P the
+    node-wise reverse Cuthill–McKee permutation.  ``solve(b)`` takes b (n,) or (n, k)."""
+
+    def __init__(self, perm: np.ndarray, cb: np.ndarray):
+        self.perm = perm
+        self.cb = cb
+
+    def solve(self, b):
+        import scipy.linalg as sla
+
+        b = np.asarray(b)
+        y = sla.cho_solve_banded((self.cb, True), b[self.perm].astype(self.cb.dtype), check_finite=False)
+        out = np.empty_like(y)
+        out[self.perm] = y
+        return out
+
+
+def _banded_cholesky(row, col, r, c, v, n_nodes: int, dtype):
+    """Banded Cholesky of the symmetric matrix with scalar entries (r, c, v) (duplicates summed),
+    or None when the band is too wide (:data:`BAND_MAX_FLOPS`, :data:`BAND_MAX_ENTRIES`) or the matrix is not positive
+    definite in ``dtype`` (the caller then uses SuperLU)."""
+    import scipy.linalg as sla
+    import scipy.sparse as sps
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    n = 3 * n_nodes
+    G = sps.csr_matrix((np.ones(row.size, np.int8), (row, col)), shape=(n_nodes, n_nodes))
+    perm_nodes = reverse_cuthill_mckee(G, symmetric_mode=True)
+    inv_nodes = np.empty(n_nodes, np.int64)
+    inv_nodes[perm_nodes] = np.arange(n_nodes)
+    b_nodes = int(np.max(np.abs(inv_nodes[row] - inv_nodes[col]), initial=0))
+    bw = 3 * b_nodes + 2
+    if float(n) * bw * bw > BAND_MAX_FLOPS or float(n) * (bw + 1) > BAND_MAX_ENTRIES:
+        return None
+    inv = (inv_nodes[:, None] * 3 + np.arange(3)).reshape(-1)
+    pr, pc = inv[r], inv[c]
+    low = pr >= pc
+    ab = np.bincount((pr[low] - pc[low]) * n + pc[low], weights=v[low], minlength=(bw + 1) * n).reshape(bw + 1, n)
+    try:
+        cb = sla.cholesky_banded(ab.astype(dtype), lower=True, check_finite=False)
+    except np.linalg.LinAlgError:  # not positive definite (an indefinite tangent): SuperLU
+        return None
+    if not np.all(np.isfinite(cb)):
+        return None
+    perm = (perm_nodes[:, None] * 3 + np.arange(3)).reshape(-1)
+    return _BandedCholesky(perm, cb)
+
+
+def _host_lu(row, col, values, n_nodes: int, dtype=np.float64, banded: bool = True):
+    """Host factor of the assembled matrix with a ``solve`` method, or None if it is exactly
+    singular: a banded Cholesky (:class:`_BandedCholesky`) when the matrix is positive definite
+    and its RCM band is narrow, else SuperLU (minimum-degree ordering, symmetric mode)."""
     import scipy.sparse as sps
     import scipy.sparse.linalg as spla
 
     row = np.asarray(row)
     col = np.asarray(col)
-    values = np.asarray(values, dtype=dtype)
+    values = np.asarray(values, dtype=np.float64)
     n = n_nodes * 3
-    r = (row[:, None, None] * 3 + np.arange(3)[None, :, None]).repeat(3, axis=2)
-    c = (col[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1)
-    A = sps.csc_matrix((values.reshape(-1), (r.reshape(-1), c.reshape(-1))), shape=(n, n))
+    r = (row[:, None, None] * 3 + np.arange(3)[None, :, None]).repeat(3, axis=2).reshape(-1)
+    c = (col[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1).reshape(-1)
+    v = values.reshape(-1)
+    if banded:
+        chol = _banded_cholesky(row, col, r, c, v, n_nodes, dtype)
+        if chol is not None:
+            return chol
+    A = sps.csc_matrix((v.astype(dtype), (r, c)), shape=(n, n))
     try:
         return spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
     except RuntimeError:
@@ -303,7 +376,8 @@ def _host_factor_reference(handle, x):
 
 
 def lu_factor(pattern, values, x_ref=None) -> jax.Array:
-    """Factor the assembled matrix on the host (SciPy SuperLU) and return an int32 handle
+    """Factor the assembled matrix on the host (float32 banded Cholesky or SuperLU, see the
+    module docstring) and return an int32 handle
     (−1 if singular) usable inside ``jit``: :func:`lu_preconditioner` applies it.  ``x_ref``
     (N,3) [m]: the positions the matrix was assembled at, kept with the factor for the
     corotated application (:func:`lu_reference`); default zeros (no rotation information)."""
@@ -355,7 +429,7 @@ def lu_preconditioner(handle, rotations=None) -> Callable:
 
 
 def direct(pattern, values, b):
-    """Solve A u = b exactly by sparse LU on the host (SciPy SuperLU).  Returns (u, CGInfo) with
+    """Solve A u = b exactly on the host (float64 banded Cholesky or SuperLU, module docstring).  Returns (u, CGInfo) with
     iterations = 1; a singular matrix gives NaN, which callers report as a failed solve."""
     out = jax.ShapeDtypeStruct(b.shape, b.dtype)
     u = jax.pure_callback(_host_direct, out, pattern.row, pattern.col, values, b, vmap_method="expand_dims")
