@@ -234,11 +234,11 @@ def sor(pattern, values, plan: SORPlan, b, x0=None, *, omega=1.5, rtol=1e-4, max
 # A banded Cholesky factor beats SuperLU when reverse Cuthill–McKee leaves a narrow band, as on
 # long or thin bodies (beams, slabs).  Measured on the beams, float32: r2 (9,963 DOFs,
 # half-band 248) factor 0.03 s against SuperLU's 0.19–0.24 s, one solve 0.8–1.1 ms against
-# 5–6 ms; r4 (70,227 DOFs) factor 3.2 s against ~45 s, one solve 37 ms.  The band's cost grows
+# 5–6 ms; r4 (70,224 DOFs) factor 3.2 s against ~45 s, one solve 37 ms.  The band's cost grows
 # as n b² (factor, LAPACK pbtrf: blocked, ~25 GFlop/s here) and n b (storage and solve), so
 # bands wider than these caps (bulky 3-D meshes) keep SuperLU.
 BAND_MAX_FLOPS = 1.0e11  # banded Cholesky when n b² ≤ this (a factor of ≲ 4 s on one core) …
-BAND_MAX_ENTRIES = 1.5e8  # … and n (b + 1) ≤ this (600 MB of float32 band)
+BAND_MAX_ENTRIES = 1.5e8  # … and n (b + 1) ≤ this (0.6 GB as a float32 band, 1.2 GB as float64)
 
 
 class _BandedCholesky:
