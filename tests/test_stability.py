@@ -79,6 +79,10 @@ def test_regression_explicit_step_refuses_a_massless_free_node():
 
 @pytest.mark.slow
 def test_full_stability_study(tmp_path):
+    # drop the executables earlier tests compiled: in one pytest process after the full
+    # error-against-run-time study, XLA's compiler once segfaulted here (2026-12-20); the same
+    # sweep run alone (experiments/stability.py) passed
+    jax.clear_caches()
     res = stability.run_stability("full", tmp_path, log=lambda *a: None)
     bad = [r for r in res["records"] if r.outcome in ("SILENT NaN", "silently wrong")]
     assert not bad, [(r.case, r.value, r.model, r.solver, r.detail) for r in bad]
