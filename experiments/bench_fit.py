@@ -7,7 +7,12 @@ finite-difference Jacobians (the classic approach).  One JSON object per line: w
 
 "Simulator calls" = evaluations of every site's force-depth path (a forward call solves
 S x (n_depths - 1) equilibria; an LM Jacobian call additionally solves one tangent system per
-parameter and equilibrium, sharing the factorisation).  Timings on a shared 2-core machine are
+parameter group and equilibrium, ``jacobian_directions`` groups of parameters that no site
+shares).  Both methods stop on the same tolerances (ftol = xtol = 1e-8).  Our LM warm-starts
+the equilibria of a trial point from the accepted point's, moved by their first-order change
+(models with ``curves_state``; scipy's black-box residual solves every call cold from rest), so
+``final_cost_cold`` re-evaluates its final point with cold solves, as scipy's cost is: the two
+agree to the solver tolerance (~1e-8 relative).  Timings on a shared 2-core machine are
 pessimistic.
 """
 
@@ -43,18 +48,25 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter):
     prob = I.Problem(model, I.pack(rec))
     z0 = prob.z0()
     t0 = time.perf_counter()
-    prob.residual_and_jacobian(z0)
-    prob.residual(z0)  # LM's trial points use the forward-only residual: compile it too
+    if prob.warm_capable:  # LM's warm-started Jacobian and trial residual
+        prob.residual_warm(z0, prob.residual_and_jacobian_warm(z0)[2])
+    else:
+        prob.residual_and_jacobian(z0)
+        prob.residual(z0)  # LM's trial points use the forward-only residual: compile it too
     compile_j = time.perf_counter() - t0
     prob.calls = {"residual": 0, "jacobian": 0, "gradient": 0}
     t0 = time.perf_counter()
-    z, info = levenberg_marquardt(prob, z0, max_iter=max_iter, progress=False)
+    # the same stopping tolerances as scipy's run below (ftol = xtol = 1e-8)
+    z, info = levenberg_marquardt(prob, z0, max_iter=max_iter, progress=False, ftol=1e-8, xtol=1e-8)
     wall = time.perf_counter() - t0
+    calls = dict(prob.calls)
+    r_cold = prob.residual(z)  # the final point re-evaluated by cold solves, as scipy's residual is
     r = info["r"][: prob.n_data] * float(prob.data.sigma[0])
-    out = {"case": name, "model": model_name, "method": "tissuejax LM (jacfwd through the solves)", "params": len(z0), "samples": prob.n_data,
-           "wall_s": round(wall, 3), "compile_s": round(compile_j, 3), "simulator_calls": prob.calls["jacobian"] + prob.calls["residual"],
-           "jacobian_calls": prob.calls["jacobian"], "forward_calls": prob.calls["residual"], "rejected_trials": info.get("rejected_trials"), "iterations": info["iterations"],
-           "final_cost": info["cost"], "rms_N": float(np.sqrt(np.mean(r**2))), "status": info["status"],
+    out = {"case": name, "model": model_name, "method": "tissuejax LM (jacfwd through the solves" + (", parameter groups, warm-started equilibria)" if prob.warm_capable else ")"),
+           "jacobian_directions": prob.jacobian_directions, "params": len(z0), "samples": prob.n_data,
+           "wall_s": round(wall, 3), "compile_s": round(compile_j, 3), "simulator_calls": calls["jacobian"] + calls["residual"],
+           "jacobian_calls": calls["jacobian"], "forward_calls": calls["residual"], "rejected_trials": info.get("rejected_trials"), "iterations": info["iterations"],
+           "final_cost": info["cost"], "final_cost_cold": 0.5 * float(r_cold @ r_cold), "rms_N": float(np.sqrt(np.mean(r**2))), "status": info["status"],
            "cost_history": info["history"], "elapsed_s": [round(t, 3) for t in info["elapsed"]], "machine": machine()}
     print(json.dumps(out), flush=True)
     if not scipy_too:
@@ -77,6 +89,7 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter):
     reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= float(sol.cost)]
     t_reach = reach[0] if reach else None
     print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "cost_ratio_ours_over_scipy": info["cost"] / max(float(sol.cost), 1e-300),
+                      "cost_ratio_both_cold": 0.5 * float(r_cold @ r_cold) / max(float(sol.cost), 1e-300),
                       "ours_s_to_reach_scipy_final_cost": None if t_reach is None else round(t_reach, 3),
                       "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2), "target": 10.0}), flush=True)
 

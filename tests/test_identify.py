@@ -230,6 +230,94 @@ def test_loss_gradient_matches_finite_differences(platen):
         assert g[i] == pytest.approx((fp - fm) / (2 * h), rel=2e-5), i
 
 
+def test_column_groups_never_share_a_site():
+    """Curtis–Powell–Reid grouping: two columns in one group have no site in common; a dense
+    column (a uniform parameter) is alone; the thigh pattern (3 uniform + k_v, Δ_max at 8 sites
+    on a ring, each site seeing its two neighbours) needs at most 11 of 19 directions (9 is the
+    lower bound: one site's row holds 9 parameters)."""
+    from tissuejax.identify.fit import column_groups
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        dep = rng.random((6, 10)) < 0.3
+        dep[:, 0] = True
+        g = column_groups(dep)
+        for c in np.unique(g):
+            cols = np.nonzero(g == c)[0]
+            assert np.all(dep[:, cols].sum(axis=1) <= 1), (dep, g)
+        assert not np.any(dep[:, (g == g[0]) & (np.arange(10) > 0)])  # only empty columns join the dense one
+    reach = np.zeros((8, 8), bool)
+    for s in range(8):
+        reach[s, [(s - 1) % 8, s, (s + 1) % 8]] = True
+    dep = np.concatenate([np.ones((8, 3), bool), reach, reach], axis=1)
+    g = column_groups(dep)
+    assert 9 <= g.max() + 1 <= 11
+
+
+@pytest.fixture(scope="module")
+def small_thigh():
+    rec = SY.thigh_recording(6, depth=0.005, speeds=(("slow", 0.004),), hold=0.2, rate_hz=20)
+    m = I.make_model("mass-spring", rec, n_theta=10, n_z=8, n_depths=4)
+    return rec, m, I.Problem(m, I.pack(rec), smooth=0.1)
+
+
+def test_grouped_warm_jacobian_matches_central_differences_and_warm_trials_equal_cold_solves(small_thigh):
+    """The LM Jacobian (parameter groups, equilibria warm-started from a cold state) matches
+    central differences of the cold residual column by column, prior rows included (a wrong
+    unpacking of a group mixes two sites' columns: an O(1) error); a trial point's residual
+    from the predicted equilibria equals cold solves to the Newton tolerance; the Jacobian at
+    the trial point from its own converged equilibria is the derivative there too.  (The dense
+    ``jax.jacfwd`` comparison of FEM and LEM site moduli is in the slow suite.)"""
+    rec, m, prob = small_thigh
+    assert prob.warm_capable and prob.jacobian_directions < len(m.params)
+    z = prob.z0() + 0.1 * np.random.default_rng(0).standard_normal(len(m.params))
+
+    def fd(z0, J):
+        h = 1e-5
+        for i in range(z0.size):
+            e = np.zeros_like(z0)
+            e[i] = h
+            col = (prob.residual(z0 + e) - prob.residual(z0 - e)) / (2 * h)
+            assert np.abs(J[:, i] - col).max() <= 1e-4 * np.abs(J).max() + 1e-6, m.params[i].name
+
+    r, J, st = prob.residual_and_jacobian_warm(z)
+    assert np.abs(r - prob.residual(z)).max() <= 1e-6 * np.abs(r).max()
+    fd(z, J)
+    dz = 0.05 * np.random.default_rng(1).standard_normal(z.size)
+    rw, st2 = prob.residual_warm(z + dz, st)
+    rc = prob.residual(z + dz)
+    assert np.abs(rw - rc).max() <= 1e-6 * np.abs(rc).max()
+    r2, J2, _ = prob.residual_and_jacobian_warm(z + dz, st2)
+    fd(z + dz, J2)
+
+
+@pytest.mark.slow
+def test_fem_and_lem_site_moduli_grouped_jacobian_equals_dense():
+    """FEM (warm-started) and LEM with a modulus per site at 6 sites: the grouped Jacobian
+    (sites see their neighbours only, so E at opposite sites share a direction) equals the
+    dense ``jax.jacfwd`` of the cold residual."""
+    import jax
+
+    rec = SY.thigh_recording(6, depth=0.004, speeds=(("slow", 0.004),), hold=0.2, rate_hz=10)
+    fem_m = I.make_model("fem", rec, E_mode="sites", n_depths=3, prony=0, sector={"n_r": 3, "n_theta": 6, "n_z": 4, "half_angle": np.deg2rad(25.0)})
+    cases = [fem_m]
+    ok, _ = I.lem_available()
+    if ok:
+        cases.append(I.make_model("lem", rec, E_mode="sites", spacing=0.005, n_depths=3, E_init=10e3, tension=20.0,
+                                  sector={"half_angle_deg": 20.0, "half_length": 0.02}))
+    for m in cases:
+        prob = I.Problem(m, I.pack(rec))
+        assert prob.jacobian_directions < len(m.params), m.name
+        z = prob.z0() + 0.2 * np.random.default_rng(2).standard_normal(len(m.params))
+        if prob.warm_capable:
+            r, J, _ = prob.residual_and_jacobian_warm(z)
+        else:
+            r, J = prob.residual_and_jacobian(z)
+        Jd = np.asarray(jax.jit(jax.jacfwd(prob._fns["residual"]))(jnp.asarray(z), prob._D))
+        Jd = np.concatenate([Jd[: prob._n_rows][prob._mask_idx], Jd[prob._n_rows:]])
+        assert np.abs(J - Jd).max() <= 1e-7 * np.abs(Jd).max(), m.name
+
+
 @pytest.mark.slow
 def test_reverse_mode_gradient_matches_forward_mode_jacobian(platen):
     """The adjoint (reverse-mode) gradient used by Adam / L-BFGS equals Jᵀr."""

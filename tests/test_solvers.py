@@ -548,6 +548,7 @@ def test_cg_applies_the_preconditioner_once_per_iteration():
     assert len(calls) == k, (len(calls), k)
 
 
+@pytest.mark.slow  # 15 s (compile-bound); moved out of the default run to keep it under 10 min on 2 cores
 def test_matrix_free_lu_newton_assembles_only_to_refactor():
     """operator='matrix_free' with precond='lu': the implicit beam steps keep one lagged factor
     (corotated), every Newton iteration converges and the answer equals the direct solve."""

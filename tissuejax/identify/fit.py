@@ -37,7 +37,7 @@ from ..recording import Recording
 from .models import Model, make_model, to_physical, to_unconstrained
 from .viscous import qlv
 
-__all__ = ["TrialData", "pack", "predict", "Problem", "FitResult", "fit", "levenberg_marquardt", "adam_lbfgs"]
+__all__ = ["TrialData", "pack", "column_groups", "predict", "Problem", "FitResult", "fit", "levenberg_marquardt", "adam_lbfgs"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +82,10 @@ def pack(rec: Recording, sigma: float | None = None) -> TrialData:
 
 def _predict_arrays(model: Model, D: Mapping[str, jax.Array], p: Mapping[str, jax.Array]) -> jax.Array:
     Fe, C = model.curves(p)
+    return _forces(model, D, p, Fe, C)
+
+
+def _forces(model: Model, D, p, Fe, C) -> jax.Array:
     grid = jnp.asarray(model.grid)
     fe = jax.vmap(lambda s, d: jnp.interp(d, grid[s], Fe[s]))(D["site"], D["disp"])
     if model.viscosity == "damping":
@@ -112,26 +116,118 @@ def _compiled(model: Model, params, pairs: np.ndarray, smooth: float) -> dict:
     pr = jnp.asarray(pairs)
     sq = math.sqrt(smooth)
 
-    def residual(z, D):
+    def data_residual(z, D):
         p = to_physical(params, z)
         F = _predict_arrays(model, D, p)
-        r = ((F - D["force"]) / D["sigma"][:, None] * D["mask"]).ravel()
+        return ((F - D["force"]) / D["sigma"][:, None] * D["mask"]).ravel()
+
+    def residual(z, D):
+        r = data_residual(z, D)
         if pairs.size:
             r = jnp.concatenate([r, sq * (z[pr[:, 0]] - z[pr[:, 1]])])
         return r
 
+    dep = model.site_dependence()
+    P = len(params)
+    color = column_groups(dep) if dep is not None else np.arange(P)
+    seeds = np.eye(int(color.max()) + 1)[color]  # (P, C): direction c moves every parameter of group c
+    J_prior = np.zeros((pairs.shape[0], P))
+    J_prior[np.arange(pairs.shape[0]), pairs[:, 0]] += sq
+    J_prior[np.arange(pairs.shape[0]), pairs[:, 1]] -= sq
+
+    def jac(z, D):
+        # one forward-mode pass per parameter group (Curtis–Powell–Reid): the primal is traced
+        # once and shared by every direction (two traced copies doubled the primal work, and
+        # their independent LEM active-set while loops could wedge XLA CPU's thread pool)
+        r, Jc = jax.vmap(lambda sd: jax.jvp(lambda y: data_residual(y, D), (z,), (sd,)), in_axes=1, out_axes=(None, 1))(jnp.asarray(seeds, z.dtype))
+        J = Jc[:, color]
+        if dep is not None:  # a row of site s keeps only the parameters site s depends on
+            J = J * jnp.asarray(dep, J.dtype)[jnp.repeat(D["site"], D["disp"].shape[1])]
+        if pairs.size:
+            r = jnp.concatenate([r, sq * (z[pr[:, 0]] - z[pr[:, 1]])])
+            J = jnp.concatenate([J, jnp.asarray(J_prior, J.dtype)])
+        return J, r
+
     fns = {
         "residual": jax.jit(residual),
-        # one compiled function gives the Jacobian (forward mode) and the residual together; the
-        # residual is traced once and returned twice (two traced copies doubled the primal work,
-        # and their independent LEM active-set while loops could wedge XLA CPU's thread pool)
-        "jac": jax.jit(jax.jacfwd(lambda z, D: (lambda r: (r, r))(residual(z, D)), has_aux=True)),
+        "jac": jax.jit(jac),
+        "warm": None,
+        "groups": int(seeds.shape[1]),
         "vg": jax.jit(jax.value_and_grad(lambda z, D: 0.5 * jnp.sum(residual(z, D) ** 2))),
         "pred": jax.jit(lambda z, D: _predict_arrays(model, D, to_physical(params, z))),
         "loss": lambda z, D: 0.5 * jnp.sum(residual(z, D) ** 2),
     }
+    if model.warm_start:
+        fns["warm"] = _warm_functions(model, params, pairs, sq, color, seeds, dep, J_prior)
     cache[key] = fns
     return fns
+
+
+def _warm_functions(model: Model, params, pairs, sq, color, seeds, dep, J_prior) -> dict:
+    """The warm-started residual and Jacobian of a model with ``curves_state`` (see
+    :class:`Problem`): state = (X, f_ref, ok) of every equilibrium, plus dX (…, C) its change per
+    parameter group after a Jacobian call."""
+    pr = jnp.asarray(pairs)
+
+    def data_residual(z, D, start):
+        p = to_physical(params, z)
+        (Fe, C), state = model.curves_state(p, start)
+        F = _forces(model, D, p, Fe, C)
+        return ((F - D["force"]) / D["sigma"][:, None] * D["mask"]).ravel(), state
+
+    def with_prior(z, r):
+        return jnp.concatenate([r, sq * (z[pr[:, 0]] - z[pr[:, 1]])]) if pairs.size else r
+
+    def trial(z, D, X, fr, dX, a, cold):
+        # first-order predictor of every equilibrium: X + Σ_c dX[..., c] a[s, c], a the step
+        # summed over the parameters of group c that site s depends on; ``cold`` (traced, so
+        # the cold residual is the same compiled function) ignores X and solves from rest
+        X0 = X + jnp.einsum("snkdc,sc->snkd", dX, a)
+        r, state = data_residual(z, D, (X0, fr, cold))
+        return with_prior(z, r), state
+
+    def jac(z, D, X, fr):
+        def f(y):
+            r, (Xn, frn, ok) = data_residual(y, D, (X, fr, jnp.asarray(False)))
+            return (r, Xn), (frn, ok)
+
+        (r, Xn), (Jc, dX), (frn, ok) = jax.vmap(lambda sd: jax.jvp(f, (z,), (sd,), has_aux=True), in_axes=1,
+                                               out_axes=((None, None), (1, -1), (None, None)))(jnp.asarray(seeds, z.dtype))
+        J = Jc[:, color]
+        if dep is not None:
+            J = J * jnp.asarray(dep, J.dtype)[jnp.repeat(D["site"], D["disp"].shape[1])]
+        if pairs.size:
+            J = jnp.concatenate([J, jnp.asarray(J_prior, J.dtype)])
+        return with_prior(z, r), J, (Xn, frn, ok), dX
+
+    n_groups = int(seeds.shape[1])
+
+    def state_shapes(z, D):
+        return jax.eval_shape(lambda y: data_residual(y, D, None)[1], z)
+
+    return {"trial": jax.jit(trial), "jac": jax.jit(jac), "color": color, "dep": dep, "groups": n_groups, "shapes": state_shapes}
+
+
+def column_groups(dep: np.ndarray) -> np.ndarray:
+    """Group the columns of a Jacobian whose rows of site s are non-zero only where ``dep[s]``
+    (S, P) is true: parameters that no site shares get one group, so one forward-mode direction
+    (their sum) gives all their columns at once (Curtis, Powell & Reid 1974).  Greedy colouring
+    of the column-conflict graph in the natural order, largest degree first and 64 seeded random
+    orders, keeping the fewest groups.  Returns the group (P,) of each column."""
+    dep = np.asarray(dep, bool)
+    P = dep.shape[1]
+    conflict = (dep.T.astype(np.int64) @ dep.astype(np.int64)) > 0
+    rng = np.random.default_rng(0)
+    orders = [np.arange(P), np.argsort(-conflict.sum(axis=1), kind="stable")] + [rng.permutation(P) for _ in range(64)]
+    best = None
+    for order in orders:
+        color = np.full(P, -1)
+        for j in order:
+            used = set(color[conflict[j] & (color >= 0)].tolist())
+            color[j] = next(c for c in range(P) if c not in used)
+        if best is None or color.max() < best.max():
+            best = color
+    return best
 
 
 def _device_data(data: TrialData) -> dict:
@@ -167,6 +263,7 @@ class Problem:
         self._D = _device_data(data)
         self.loss_fn = lambda z: self._fns["loss"](z, self._D)
         self._n_rows = data.mask.size
+        self._zero_state = None
 
     def _rows(self, r: np.ndarray) -> np.ndarray:
         """Data rows without padding, then the prior rows."""
@@ -180,9 +277,75 @@ class Problem:
         return to_unconstrained(self.params, {q.name: q.init for q in self.params})
 
     def residual(self, z) -> np.ndarray:
-        """r(z) (data rows, then prior rows)."""
+        """r(z) (data rows, then prior rows), every equilibrium solved from rest (cold)."""
         self.calls["residual"] += 1
+        if self.warm_capable:  # the trial function with cold = True: one compiled forward for both uses
+            self.calls["residual"] -= 1
+            return self.cold_state(z)[0]
         return self._rows(np.asarray(self._fns["residual"](jnp.asarray(z), self._D)))
+
+    # -- warm starts -------------------------------------------------------------------------
+    # A model with ``curves_state`` (``model.warm_start``) returns its equilibria with the
+    # curves.  Levenberg–Marquardt then starts every equilibrium at a trial point z + Δz from the
+    # accepted point's equilibria moved by their first-order change dX/dz Δz (the Jacobian call's
+    # tangents, which it computes anyway), and the Jacobian at an accepted trial point from the
+    # trial's own converged equilibria (no Newton iteration left).  Each solve keeps its cold
+    # force scale f_ref, so the curves agree with cold solves to the solver tolerance.  If a
+    # warm-started equilibrium does not converge the call is redone cold.
+    @property
+    def jacobian_directions(self) -> int:
+        """Forward-mode directions per Jacobian call (parameter groups, :func:`column_groups`)."""
+        return self._fns["groups"]
+
+    @property
+    def warm_capable(self) -> bool:
+        return self._fns["warm"] is not None
+
+    def cold_state(self, z) -> tuple[np.ndarray, dict]:
+        """(r(z), state) from cold solves."""
+        w = self._fns["warm"]
+        z = np.asarray(z, float)
+        if self._zero_state is None:  # placeholders of the state's shapes (ignored when cold)
+            Xs, fs, _ = w["shapes"](jnp.asarray(z), self._D)
+            X0 = jnp.zeros(Xs.shape, Xs.dtype)
+            self._zero_state = (X0, jnp.zeros(fs.shape, fs.dtype), jnp.zeros(Xs.shape + (w["groups"],), Xs.dtype), jnp.zeros((Xs.shape[0], w["groups"]), Xs.dtype))
+        X0, f0, dX0, a0 = self._zero_state
+        self.calls["residual"] += 1
+        r, (X, fr, ok) = w["trial"](jnp.asarray(z), self._D, X0, f0, dX0, a0, jnp.asarray(True))
+        return self._rows(np.asarray(r)), {"X": X, "f_ref": fr, "ok": ok, "z": z}
+
+    def residual_warm(self, z, state: dict) -> tuple[np.ndarray, dict]:
+        """(r(z), state at z) starting every equilibrium from ``state`` (a Jacobian call's state:
+        its equilibria plus dX/dz (z − state's z))."""
+        w = self._fns["warm"]
+        z = np.asarray(z, float)
+        if "dX" in state:
+            dz = z - state["z"]
+            dep = w["dep"] if w["dep"] is not None else np.ones((state["X"].shape[0], dz.size), bool)
+            a = (dep * dz[None, :]) @ np.eye(state["dX"].shape[-1])[w["color"]]  # (S, C)
+            dX = state["dX"]
+        else:
+            C = w["groups"]  # (the compiled shape of a Jacobian state's dX)
+            a = np.zeros((state["X"].shape[0], C))
+            dX = jnp.zeros(state["X"].shape + (C,), state["X"].dtype)
+        self.calls["residual"] += 1
+        r, (X, fr, ok) = w["trial"](jnp.asarray(z), self._D, state["X"], state["f_ref"], dX, jnp.asarray(a), jnp.asarray(False))
+        if not bool(np.all(np.asarray(ok))):
+            return self.cold_state(z)
+        return self._rows(np.asarray(r)), {"X": X, "f_ref": fr, "ok": ok, "z": z}
+
+    def residual_and_jacobian_warm(self, z, state: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+        """(r(z), ∂r/∂z, state with dX) starting the equilibria from ``state`` (cold if None or
+        if ``state`` is not at z)."""
+        z = np.asarray(z, float)
+        if state is None or not np.array_equal(state["z"], z):
+            _, state = self.cold_state(z)
+            self.calls["residual"] -= 1  # part of this Jacobian call
+        self.calls["jacobian"] += 1
+        r, J, (X, fr, ok), dX = self._fns["warm"]["jac"](jnp.asarray(z), self._D, state["X"], state["f_ref"])
+        J = np.asarray(J)
+        out = {"X": X, "f_ref": fr, "ok": ok, "z": z, "dX": dX}
+        return self._rows(np.asarray(r)), np.concatenate([J[: self._n_rows][self._mask_idx], J[self._n_rows:]]), out
 
     def residual_and_jacobian(self, z) -> tuple[np.ndarray, np.ndarray]:
         """(r(z), ∂r/∂z) from one forward-mode pass (``jax.jacfwd`` through the solves)."""
@@ -214,7 +377,7 @@ def _progress(msg: str, show: bool) -> None:
 
 
 def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1e-3, xtol: float = 1e-6, ftol: float = 1e-6,
-                        max_step: float = 1.0, progress: bool = True, tag: str = "") -> tuple[np.ndarray, dict]:
+                        max_step: float = 1.0, progress: bool = True, tag: str = "", warm: bool = True) -> tuple[np.ndarray, dict]:
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
@@ -222,9 +385,18 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     else μ ← 10 μ.  (Nielsen's gain-ratio rule was tried: on the thigh fit it crept, 40
     iterations without reaching the ×10/÷10 rule's final cost.)  A trial costs one forward
     evaluation (``prob.residual``); the forward-mode Jacobian (``prob.residual_and_jacobian``,
-    ≈ 5–8 forward evaluations for 19 parameters) is computed only at accepted points."""
+    ≈ 5–8 forward evaluations for 19 parameters) is computed only at accepted points.
+
+    ``warm`` (models with ``curves_state``): trial points start their equilibria from the
+    accepted point's, moved by their first-order change, and the Jacobian at an accepted point
+    from the trial's converged equilibria (:class:`Problem`, warm starts)."""
     z = np.asarray(z0, float)
-    r, J = prob.residual_and_jacobian(z)
+    warm = warm and prob.warm_capable
+    state = None
+    if warm:
+        r, J, state = prob.residual_and_jacobian_warm(z)
+    else:
+        r, J = prob.residual_and_jacobian(z)
     f = 0.5 * float(r @ r)
     if not np.isfinite(f):
         raise FloatingPointError("the residual at the start point is not finite; check the start values and the recording")
@@ -250,10 +422,16 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
             # parameter running off to a bound (a vanishing damping) must not freeze the others
             step = np.clip(step, -max_step, max_step)
             z_try = z + step
-            r_try = prob.residual(z_try)
+            if warm:
+                r_try, st_try = prob.residual_warm(z_try, state)
+            else:
+                r_try = prob.residual(z_try)
             f_try = 0.5 * float(r_try @ r_try)
             if np.isfinite(f_try) and f_try < f:
-                r_try, J_try = prob.residual_and_jacobian(z_try)
+                if warm:
+                    r_try, J_try, st_try = prob.residual_and_jacobian_warm(z_try, st_try)
+                else:
+                    r_try, J_try = prob.residual_and_jacobian(z_try)
                 if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
                     mu = max(mu / 10, 1e-12)
                     accepted = True
@@ -266,6 +444,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         rel_dec = (f - f_try) / max(f, 1e-300)
         rel_step = np.linalg.norm(step) / max(np.linalg.norm(z_try), 1.0)
         z, r, f, J = z_try, r_try, f_try, J_try
+        state = st_try if warm else None
         hist.append(f)
         elapsed.append(time.perf_counter() - t_start)
         _progress(f"  {tag}LM {it + 1:3d}: cost {f:.6e}  rel. decrease {rel_dec:.2e}  step {rel_step:.2e}  mu {mu:.1e}", progress)
@@ -362,7 +541,9 @@ def fit(rec: Recording, model: str | Model = "mass-spring", *, method: str = "lm
         z0 = to_unconstrained(m.params, vals)
     _progress(f"fitting {m.name} ({len(m.params)} parameters, {prob.n_data} samples, {len(rec.sites)} sites) with {method}; compiling...", progress)
     t0 = time.perf_counter()
-    if method == "lm":
+    if method == "lm" and prob.warm_capable:
+        prob.residual_warm(z0, prob.residual_and_jacobian_warm(z0)[2])
+    elif method == "lm":
         prob.residual_and_jacobian(z0)
     else:
         prob.value_and_grad(z0)

@@ -74,7 +74,7 @@ from .. import tools
 from ..lem.contact import ray_interval_jit
 from ..recording import Recording
 from . import geometry as G
-from .models import Model, ModelError, Param, _depth_grids, _max_time_span, _prony_params, _rotation_z, _thigh_args
+from .models import Model, ModelError, Param, _depth_grids, _max_time_span, _prony_params, _rotation_z, _thigh_args, site_moduli_dependence
 
 __all__ = ["LEMModel", "lem_tool"]
 
@@ -458,6 +458,13 @@ class LEMModel(Model):
         for r in self.regions:
             E = jnp.where(self.region_of == self.region_ids[r], p[f"E_{r}"], E)
         return E
+
+    def site_dependence(self) -> np.ndarray | None:
+        """E_mode "sites": site s depends on the site elasticities whose angular interpolation
+        reaches one of its elements, and on every other parameter (tension, Prony terms)."""
+        if self.E_mode != "sites":
+            return None
+        return site_moduli_dependence(self.W_el, self.params, self.rec)
 
     def tension_value(self, p):
         return p["tension"] if self.fit_tension else jnp.asarray(self.tension_fixed)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -116,6 +116,23 @@ class Model:
     def curves(self, p: Mapping[str, jax.Array]):  # pragma: no cover - abstract
         raise NotImplementedError
 
+    #: whether :meth:`curves_state` exists (the identifier then warm-starts its equilibria)
+    warm_start = False
+
+    def curves_state(self, p: Mapping[str, jax.Array], start=None):  # pragma: no cover - optional
+        """(curves(p), state): state = (X (S, n, N, 3) the equilibria [m], f_ref (S, n) [N] their
+        force scales, ok (S, n) converged); ``start`` = (X₀, f_ref, cold) with cold a (traced)
+        bool: false warm-starts every equilibrium from X₀ (e.g. the last state plus its
+        first-order change), true (or ``start`` None) runs the depth continuation from rest.
+        The curves do not depend on the start beyond the solver tolerance."""
+        raise NotImplementedError
+
+    def site_dependence(self) -> np.ndarray | None:
+        """(S, P) bool: which parameters the curves of each site depend on, or None (every site
+        on every parameter).  Declared structure lets the Jacobian group parameters that no site
+        shares into one forward-mode direction (:func:`tissuejax.identify.fit.column_groups`)."""
+        return None
+
     def prony(self, p):
         """(g (n,), τ (n,)) of the QLV relaxation from the parameter dict."""
         n = sum(1 for q in self.params if q.name.startswith("g") and q.name[1:].isdigit())
@@ -155,17 +172,41 @@ def _thigh_args(rec: Recording, model: str) -> dict:
     return a
 
 
-def _static_path(system, opts, params_at, x0, depths):
-    """Equilibria at increasing depths (scan, linear-extrapolation predictor) → (X (n,N,3), aux)."""
+def _static_path(system, opts, params_at, x0, depths, start=None):
+    """Equilibria at increasing depths → (X (n,N,3), converged (n,), f_ref (n,) [N]).
 
-    def step(carry, dep):
+    Cold (``start`` None, or ``start`` = (…, …, cold) with the traced flag cold true):
+    continuation from ``x0``, each depth starting from the linear extrapolation of the two
+    previous equilibria.  Warm (``start`` = (X₀ (n,N,3), f_ref (n,), cold false)): each depth
+    starts from X₀[j] with the cold solve's force scale f_ref[j], so it stops at the same
+    residual tolerance (``newton.minimize``).  One compiled path serves both through the flag."""
+    if start is None:
+        X0, fr0, cold = jnp.zeros((depths.shape[0],) + x0.shape, x0.dtype), jnp.zeros(depths.shape, x0.dtype), True
+    else:
+        X0, fr0, cold = start
+
+    def step(carry, a):
         x, xp = carry
-        prm = params_at(dep)
-        xn, info = static.equilibrium(system, prm, 2.0 * x - xp, options=opts)
-        return (xn, x), (xn, info.converged)
+        dep, xs, f = a
+        xi = jnp.where(cold, 2.0 * x - xp, xs)
+        xn, info = static.equilibrium(system, params_at(dep), xi, options=opts, f_ref=jnp.where(cold, 0.0, f))
+        return (xn, x), (xn, info.converged, info.f_ref)
 
-    _, (X, ok) = jax.lax.scan(step, (x0, x0), depths)
-    return X, ok
+    _, (X, ok, fr) = jax.lax.scan(step, (x0, x0), (depths, X0, fr0))
+    return X, ok, fr
+
+
+def site_moduli_dependence(W_el, params: Sequence["Param"], rec: Recording) -> np.ndarray:
+    """(S, P) site dependence of a model whose element moduli at site s are W_el[s] @ E_sites
+    (W_el (S, n_elements, S) angular weights; parameters ``E_tissue[<site>]``): site s depends
+    on the site moduli whose weights reach one of its elements, and on every other parameter."""
+    reach = np.asarray(W_el).max(axis=1) > 0  # (S, S)
+    names = [f"E_tissue[{q.name}]" for q in rec.sites]
+    dep = np.ones((reach.shape[0], len(params)), bool)
+    for k, q in enumerate(params):
+        if q.name in names:
+            dep[:, k] = reach[:, names.index(q.name)]
+    return dep
 
 
 def _initial_stiffness(rec: Recording) -> float:
@@ -306,6 +347,13 @@ class MassSpringThigh(Model):
     def settings(self) -> dict:
         return {**super().settings(), **self._settings}
 
+    def site_dependence(self) -> np.ndarray:
+        """Site s depends on the uniform k_s, c_s, c_v and on k_v, Δ_max of the sites whose
+        interpolation weights reach its patch (its neighbours around the thigh)."""
+        reach = np.asarray(self.W).max(axis=1) > 0  # (S, S): site k's value reaches site s's patch
+        S_ = reach.shape[0]
+        return np.concatenate([np.ones((S_, 3), bool), reach, reach], axis=1)
+
     def site_fields(self, p):
         """Per-site nodal (k_v, Δ_max) fields (S, N) from the site values."""
         kv = jnp.stack([p[f"k_v[{s.name}]"] for s in self.rec.sites])
@@ -331,7 +379,12 @@ class MassSpringThigh(Model):
         Cm = jax.vmap(c_of)(dX, Xm)
         return jnp.concatenate([Cm[:1], Cm])
 
+    warm_start = True
+
     def curves(self, p):
+        return self.curves_state(p)[0]
+
+    def curves_state(self, p, start=None):
         kvf, dmf = self.site_fields(p)
         nodes = jnp.arange(self.X.shape[0])
         cp = jnp.stack([q[0] for q in self.poses])
@@ -341,22 +394,23 @@ class MassSpringThigh(Model):
         ns, nv = self.sb.n_springs, self.vb.n_springs
         surf = {"k": jnp.ones((ns,)) * p["k_s"], "c": jnp.zeros((ns,))}
 
-        def one_site(kv, dm, cp, d, a, depths):
+        def one_site(kv, dm, cp, d, a, depths, st):
             vol = {"k": kv, "dmax": dm, "c": jnp.zeros((nv,))}
 
             def params_at(dep):
                 tool = G.probe_tool(self.rec.probe, cp, d, a, dep)
                 return {"surface": surf, "volume": vol, "shear": {"k": self.shear_ratio * kv}, "probe": {"tool": tool, **self.contact}}
 
-            X, ok = _static_path(self.system, self.opts, params_at, self.X, depths[1:])
+            X, ok, fr = _static_path(self.system, self.opts, params_at, self.X, depths[1:], st)
             tl = jax.vmap(lambda dep: G.probe_tool(self.rec.probe, cp, d, a, dep))(depths[1:])
             F = jax.vmap(lambda x, t: -tools.reaction_force(x, t, {"tool": t, **self.contact}, nodes=nodes, weights=self.weights) @ d)(X, tl)
             Xall = jnp.concatenate([self.X[None], X])
-            return jnp.concatenate([jnp.zeros((1,), F.dtype), F]), self._damping(Xall, depths, p)
+            return (jnp.concatenate([jnp.zeros((1,), F.dtype), F]), self._damping(Xall, depths, p)), (X, fr, ok)
 
+        args = (kvf, dmf, cp, dd, ax, grid, None if start is None else (start[0], start[1], jnp.broadcast_to(start[2], (grid.shape[0],))))
         if self.site_batching == "map":  # one site after the other: no lock-step of the sites' Newton/CG loops
-            return jax.lax.map(lambda a: one_site(*a), (kvf, dmf, cp, dd, ax, grid))
-        return jax.vmap(one_site)(kvf, dmf, cp, dd, ax, grid)
+            return jax.lax.map(lambda a: one_site(*a), args)
+        return jax.vmap(one_site)(*args)
 
 
 # ------------------------------------------------------------------------------------------
@@ -560,7 +614,29 @@ class FEMModel(Model):
         lam = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
         return fem.FEMParams(mu=mu, lam=lam, rho=jnp.full(E.shape, self.rho))
 
+    @property
+    def warm_start(self) -> bool:
+        """Indentation modes return their equilibria (:meth:`curves_state`); platens do not."""
+        return self.mode != "platen"
+
+    def site_dependence(self) -> np.ndarray | None:
+        """E_mode "sites": site s depends on the site moduli whose angular interpolation reaches
+        an element of its sector, and on every other parameter."""
+        if not (self.E_mode == "sites" and self.mode == "sector"):
+            return None
+        return site_moduli_dependence(self.W_el, self.params, self.rec)
+
+    def curves_state(self, p, start=None):
+        if self.mode == "platen":
+            raise NotImplementedError("the platen mode has no warm start (warm_start is False)")
+        return self._curves(p, start)
+
     def curves(self, p):
+        if self.mode == "platen":
+            return self._curves(p, None)
+        return self._curves(p, None)[0]
+
+    def _curves(self, p, start):
         nu = p["nu"] if self.nu_fixed is None else self.nu_fixed
         grid = jnp.asarray(self.grid)
         S_ = len(self.rec.sites)
@@ -589,18 +665,19 @@ class FEMModel(Model):
         else:
             Es = jnp.stack([self.element_E(p)] * S_)
 
-        def one_site(E, cp, d, a, depths):
+        def one_site(E, cp, d, a, depths, st):
             fp = self.fem_params(E, nu)
 
             def params_at(dep):
                 return {"body": fp, "probe": {"tool": G.probe_tool(self.rec.probe, cp, d, a, dep), **self.contact}}
 
-            X, ok = _static_path(self.system, self.opts, params_at, self.X, depths[1:])
+            X, ok, fr = _static_path(self.system, self.opts, params_at, self.X, depths[1:], st)
             tl = jax.vmap(lambda dep: G.probe_tool(self.rec.probe, cp, d, a, dep))(depths[1:])
             F = jax.vmap(lambda x, t: -tools.reaction_force(x, t, {"tool": t, **self.contact}, nodes=self.cand, weights=self.w) @ d)(X, tl)
-            return self.force_scale * jnp.concatenate([jnp.zeros((1,), F.dtype), F])
+            return self.force_scale * jnp.concatenate([jnp.zeros((1,), F.dtype), F]), (X, fr, ok)
 
-        return jax.vmap(one_site)(Es, cp, dd, ax, grid), None
+        Fe, state = jax.vmap(one_site)(Es, cp, dd, ax, grid, None if start is None else (start[0], start[1], jnp.broadcast_to(start[2], (grid.shape[0],))))
+        return (Fe, None), state
 
 
 # ------------------------------------------------------------------------------------------

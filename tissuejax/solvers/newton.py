@@ -214,7 +214,7 @@ class _State(NamedTuple):
     x_ref: Any  # positions the lagged LU factor was assembled at (corotated LU), else None
 
 
-def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, amg, plan, factor=None):
+def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, amg, plan, factor=None, f_ref=None):
     """The Newton loop (jittable).  Returns (x, NewtonInfo)."""
     dt = x_start.dtype
     free = sysm.free_mask(system, dt)
@@ -226,7 +226,9 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
     for spec, body in zip(system.specs, system.bodies):
         if spec.load:
             gl = gl + jax.grad(lambda y: spec.energy(y, body, params[spec.name]))(x)
-    f_ref = jnp.maximum(jnp.linalg.norm(g0), load * jnp.linalg.norm(free * gl))
+    # (a given f_ref replaces ‖R₀‖: a warm start close to x* keeps the tolerance of the cold solve)
+    n0 = jnp.linalg.norm(g0)
+    f_ref = jnp.maximum(n0 if f_ref is None else jnp.where(f_ref > 0, f_ref, n0), load * jnp.linalg.norm(free * gl))
     tol = opts.atol + opts.rtol * f_ref
     r0 = jnp.linalg.norm(g0)
     if assembled:  # placeholder of the right shape; iteration 0 always assembles
@@ -390,12 +392,14 @@ def _attach_jvp(opts, primals, tangents):
     x = _attach(opts, x_star, system, params, x_fixed, load, quad, factor)
     free = sysm.free_mask(system, x.dtype)
     _, rhs = jax.jvp(lambda s, p, xf, l, q: _residual(s, p, xf, l, q, x), (system, params, x_fixed, load, quad), (d_sys, d_params, d_xf, d_load, d_quad))
-    dx_fixed = -(1.0 - free) * rhs
+    # with x_fixed None the prescribed DOFs stay where they are (_residual is 0 there): no
+    # target tangent, and no Hessian–vector product of it per direction
+    dx_fixed = None if x_fixed is None else -(1.0 - free) * rhs
 
     def hv(v):  # exact (unprojected) Hessian–vector product of Φ at the solution
         return jax.jvp(lambda y: _grad(system, params, load, quad, y), (x,), (v,))[1]
 
-    b = -free * rhs - free * hv(dx_fixed)
+    b = -free * rhs if dx_fixed is None else -free * rhs - free * hv(dx_fixed)
 
     if opts.operator == "assembled":
         # not stop-gradient: custom_linear_solve differentiates the matvec (the tangent's own
@@ -411,6 +415,10 @@ def _attach_jvp(opts, primals, tangents):
             return free * hv(free * v) + (1.0 - free) * v
 
     def solve(mv, rhs_):
+        if opts.linear == "direct" and values is not None:
+            # one host factorisation of the exact tangent shared by every right-hand side (under
+            # jacfwd the tangents arrive batched in one callback)
+            return linear.direct(system.pattern, values, rhs_)[0]
         if opts.linear == "cg" and opts.precond == "lu":
             # the solve's own lagged factor (corotated to x*) preconditions CG: a few host
             # triangular solves instead of a fresh factorisation per derivative
@@ -421,31 +429,31 @@ def _attach_jvp(opts, primals, tangents):
             rot = linear.node_rotations(system.pattern, xs, linear.lu_reference(handle, xs)) if opts.lu_corotate else None
             P = linear.lu_preconditioner(handle, rot)
             return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
-        if opts.linear == "direct" and values is not None:
-            return linear.direct(system.pattern, values, rhs_)[0]
         P = linear.make_preconditioner("block_jacobi", system.pattern, values) if values is not None else None
         return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
 
     dx_free = jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True)
     # the primal output is the re-attached x as well (an outer derivative of a jvp's primal)
-    return x, free * dx_free + dx_fixed
+    return x, free * dx_free if dx_fixed is None else free * dx_free + dx_fixed
 
 
-def minimize(opts: NewtonOptions, system, params, x_fixed, x_start, load=1.0, quad: Quadratic | None = None, amg=None, plan=None, factor=None):
+def minimize(opts: NewtonOptions, system, params, x_fixed, x_start, load=1.0, quad: Quadratic | None = None, amg=None, plan=None, factor=None, f_ref=None):
     """Minimise Φ = E(·; θ, load) + Q from ``x_start`` with the prescribed DOFs at ``x_fixed``.
 
     Returns (x*, :class:`NewtonInfo`).  Pure and jittable (``opts`` static); x* carries the
     implicit-function-theorem derivative with respect to system, params, x_fixed, load and quad.
     ``amg`` (a lagged AMG hierarchy), ``plan`` (an SOR plan) and ``factor`` (the handle of a
     lagged LU factorisation, ``info.factor`` of a previous solve, for ``precond="lu"``) are
-    solver data, not differentiated."""
+    solver data, not differentiated.  ``f_ref`` [N] (default, or where ≤ 0: ‖R(x_start)‖) sets the force
+    scale of the relative tolerance: pass ``info.f_ref`` of a cold solve when warm-starting near
+    x*, so the warm solve stops at the same residual instead of a tighter one."""
     if (opts.operator == "assembled" or opts.precond == "lu") and not system.assembled:
         raise ValueError("NewtonOptions(operator='assembled') and precond='lu' need Hessian hooks on every non-linear term; use operator='matrix_free' with another preconditioner")
     if opts.linear == "sor" and plan is None:
         raise ValueError("linear='sor' needs an SOR plan: linear.sor_plan(system.pattern)")
     sg = jax.lax.stop_gradient
     load = jnp.asarray(load, x_start.dtype)
-    x_sol, info = _newton(opts, sg(system), sg(params), sg(x_fixed), sg(x_start), sg(load), sg(quad), sg(amg), plan, factor)
+    x_sol, info = _newton(opts, sg(system), sg(params), sg(x_fixed), sg(x_start), sg(load), sg(quad), sg(amg), plan, factor, None if f_ref is None else sg(jnp.asarray(f_ref, x_start.dtype)))
     handle = info.factor if info.factor is not None else jnp.asarray(-1, jnp.int32)
     x = _attach(opts, x_sol, system, params, x_fixed, load, quad, handle)
     return x, info

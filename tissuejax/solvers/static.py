@@ -48,10 +48,12 @@ def _ramp_targets(system, x_rest, x_fixed, s):
     return jnp.where(system.fixed, x_rest + s * (x_fixed - x_rest), x_rest)
 
 
-def equilibrium(system, params, x_start, x_fixed=None, *, options: NewtonOptions = NewtonOptions(), load=1.0, amg=None, plan=None):
+def equilibrium(system, params, x_start, x_fixed=None, *, options: NewtonOptions = NewtonOptions(), load=1.0, amg=None, plan=None, f_ref=None):
     """Static equilibrium at load factor ``load`` from ``x_start`` (N,3) [m], with the prescribed
-    DOFs at ``x_fixed`` (N,3) (default: where they are in ``x_start``).  Returns (x*, NewtonInfo)."""
-    return newton.minimize(options, system, params, x_fixed, x_start, load=load, amg=amg, plan=plan)
+    DOFs at ``x_fixed`` (N,3) (default: where they are in ``x_start``).  ``f_ref`` [N]: the force
+    scale of the relative tolerance (default ‖R(x_start)‖; see :func:`newton.minimize`).
+    Returns (x*, NewtonInfo)."""
+    return newton.minimize(options, system, params, x_fixed, x_start, load=load, amg=amg, plan=plan, f_ref=f_ref)
 
 
 def equilibrium_path(system, params, x_rest, x_fixed=None, *, n_steps: int = 4, options: NewtonOptions = NewtonOptions(), amg=None, plan=None):
