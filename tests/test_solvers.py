@@ -345,6 +345,7 @@ def test_static_solution_gradient_taylor():
     np.testing.assert_allclose(float(jf), slope, rtol=1e-6)
 
 
+@pytest.mark.slow  # 19 s (compile-bound); out of the default run to keep it under 10 min on 2 cores
 def test_implicit_rollout_gradient_taylor_with_checkpoint():
     mesh, system, params = _beam((4, 2, 2), E=20e3)
     x0 = jnp.asarray(mesh.nodes)
@@ -496,6 +497,7 @@ def test_node_rotations_recover_a_rigid_rotation():
     np.testing.assert_allclose(R0, np.broadcast_to(np.eye(3), R0.shape), atol=1e-6)
 
 
+@pytest.mark.slow  # 10 s (compile-bound); out of the default run to keep it under 10 min on 2 cores
 def test_corotated_lu_is_exact_for_a_rigidly_rotated_body():
     """A factor of K(X) applied as R (LU)⁻¹ Rᵀ inverts K(Q X) = Q K(X) Qᵀ (isotropic elastic
     body, no Dirichlet rows): P⁻¹ K(QX) v = v to the float32 accuracy of the factor, while the
