@@ -6,13 +6,21 @@ Prints one JSON object per model with compile time (first call, includes tracing
 median steady-state wall time of energy / gradient / HVP (``time.perf_counter`` around
 ``block_until_ready``; also the median process-CPU time and the 1-minute load average, since
 the 2-core machine is shared).  Gradient = ``jax.grad(energy)`` (the public path); HVP =
-``jax.jvp(jax.grad(energy))``.  Issue #2 targets at r2 on the 2-core machine: gradient ≤ 1 ms
+``jax.jvp(jax.grad(energy))``, one call at a new point (its primal part included).
+
+``hvp_in_loop_ms``: the marginal cost of one more product at a fixed point inside one compiled
+loop, as a CG solve applies them (``lax.fori_loop`` of K products, each input depending on the
+previous output; (t(K=25) − t(K=5)) / 20).  XLA hoists the loop-invariant primal part (the polar
+rotation of the corotational law, the invariants of neo-Hookean) out of the loop, so this is
+the per-iteration price inside the solvers, where one Newton step applies tens of products at
+one x.  Issue #2 targets at r2 on the 2-core machine: gradient ≤ 1 ms
 and HVP ≤ 1.5 ms for the neo-Hookean and corotational models; springs gradient ≤ 0.5 ms.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -39,6 +47,17 @@ def _time(f, *args, repeats: int):
         cs.append(time.process_time() - c)
         ts.append(time.perf_counter() - t)
     return compile_s, float(np.median(ts)), float(np.percentile(ts, 10)), float(np.median(cs))
+
+
+def _hvp_loop(efn, K, x, v, body, params):
+    """K Hessian–vector products at the fixed point x in one ``fori_loop`` (as CG applies
+    them): v_{k+1} = v + 1e-9 H v_k, so no product can be skipped or hoisted."""
+    g = lambda y: jax.grad(efn)(y, body, params)  # noqa: E731
+
+    def step(_, w):
+        return v + 1e-9 * jax.jvp(g, (x,), (w,))[1]
+
+    return jax.lax.fori_loop(0, K, step, v)
 
 
 def main() -> None:
@@ -84,9 +103,14 @@ def main() -> None:
         ce, te, _, _ = _time(e, x, body, params, repeats=args.repeats)
         cg, tg, tg10, tgc = _time(g, x, body, params, repeats=args.repeats)
         ch, th, th10, thc = _time(hv, x, v, body, params, repeats=args.repeats)
+        loop_t = {}
+        for K in (5, 25):
+            hk = jax.jit(functools.partial(_hvp_loop, efn, K))
+            loop_t[K] = _time(hk, x, v, body, params, repeats=max(args.repeats // 4, 10))[1]
+        th_loop = (loop_t[25] - loop_t[5]) / 20.0
         print(json.dumps({**base, "model": model, "compile_s": {"energy": ce, "grad": cg, "hvp": ch},
                           "energy_ms": 1e3 * te, "grad_ms": 1e3 * tg, "grad_p10_ms": 1e3 * tg10,
-                          "hvp_ms": 1e3 * th, "hvp_p10_ms": 1e3 * th10,
+                          "hvp_ms": 1e3 * th, "hvp_p10_ms": 1e3 * th10, "hvp_in_loop_ms": 1e3 * th_loop,
                           "grad_cpu_ms": 1e3 * tgc, "hvp_cpu_ms": 1e3 * thc,
                           "loadavg_1min": os.getloadavg()[0]}), flush=True)
 

@@ -3,7 +3,7 @@ and compare, on the same model, data and start point, with scipy.optimize.least_
 finite-difference Jacobians (the classic approach).  One JSON object per line: wall time
 (compilation separately), simulator calls, final cost and RMS force error.
 
-    python experiments/bench_fit.py [--models mass-spring,fem-platen,fem-thigh,lem,lem-sites] [--no-scipy]
+    python experiments/bench_fit.py [--models mass-spring,fem-platen,fem-thigh,fem-thigh-sites,lem,lem-sites] [--no-scipy]
 
 "Simulator calls" = evaluations of every site's force-depth path (a forward call solves
 S x (n_depths - 1) equilibria; an LM Jacobian call additionally solves one tangent system per
@@ -43,7 +43,7 @@ def machine():
     return {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__, "load_avg": os.getloadavg()}
 
 
-def run_case(name, rec, model_name, opts, scipy_too, max_iter):
+def run_case(name, rec, model_name, opts, scipy_too, max_iter, scipy_budget_s=None):
     model = I.make_model(model_name, rec, **opts)
     prob = I.Problem(model, I.pack(rec))
     z0 = prob.z0()
@@ -77,21 +77,47 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter):
     prob.residual(z0)
     compile_r = time.perf_counter() - t0
     prob.calls = {"residual": 0, "jacobian": 0, "gradient": 0}
-    t0 = time.perf_counter()
-    sol = least_squares(prob.residual, z0, jac="2-point", method="trf", x_scale="jac", max_nfev=200 * len(z0), ftol=1e-8, xtol=1e-8, gtol=1e-10)
+    # scipy's residual, timed: every evaluation's cost, and an optional wall-time budget after
+    # which scipy is stopped (then the speed-up is reported as a lower bound if scipy had not yet
+    # reached our final cost)
+    trace, t0 = [], time.perf_counter()
+    our_cost = info["cost"]
+
+    class _Budget(Exception):
+        pass
+
+    def res(z):
+        if scipy_budget_s is not None and time.perf_counter() - t0 > scipy_budget_s:
+            raise _Budget
+        r = prob.residual(z)
+        trace.append((time.perf_counter() - t0, 0.5 * float(r @ r)))
+        return r
+
+    stopped = False
+    try:
+        sol = least_squares(res, z0, jac="2-point", method="trf", x_scale="jac", max_nfev=200 * len(z0), ftol=1e-8, xtol=1e-8, gtol=1e-10)
+        x_s, cost_s, njev, msg = sol.x, float(sol.cost), int(sol.njev), sol.message
+    except _Budget:
+        stopped = True
+        i_best = int(np.argmin([c for _, c in trace]))
+        x_s, cost_s, njev, msg = None, trace[i_best][1], None, f"stopped after the {scipy_budget_s:.0f} s budget"
     wall_s = time.perf_counter() - t0
-    rs = prob.residual(sol.x)[: prob.n_data] * float(prob.data.sigma[0])
+    rs = (prob.residual(x_s) if x_s is not None else np.full(prob.n_data, np.sqrt(2 * cost_s / prob.n_data)))[: prob.n_data] * float(prob.data.sigma[0])
     ref = {"case": name, "model": model_name, "method": "scipy least_squares trf, 2-point FD Jacobian", "params": len(z0), "samples": prob.n_data,
-           "wall_s": round(wall_s, 3), "compile_s": round(compile_r, 3), "simulator_calls": prob.calls["residual"] - 1, "iterations": int(sol.njev),
-           "final_cost": float(sol.cost), "rms_N": float(np.sqrt(np.mean(rs**2))), "status": sol.message, "machine": machine()}
+           "wall_s": round(wall_s, 3), "compile_s": round(compile_r, 3), "simulator_calls": len(trace), "iterations": njev,
+           "final_cost": cost_s, "rms_N": float(np.sqrt(np.mean(rs**2))), "status": msg, "stopped_at_budget": stopped,
+           "scipy_s_to_reach_our_final_cost": next((round(t, 3) for t, c in trace if c <= our_cost), None), "machine": machine()}
     print(json.dumps(ref), flush=True)
     # when did our LM first reach scipy's final cost (the "same or lower residual")?
-    reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= float(sol.cost)]
+    reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= cost_s]
     t_reach = reach[0] if reach else None
-    print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "cost_ratio_ours_over_scipy": info["cost"] / max(float(sol.cost), 1e-300),
-                      "cost_ratio_both_cold": 0.5 * float(r_cold @ r_cold) / max(float(sol.cost), 1e-300),
+    t_sc = ref["scipy_s_to_reach_our_final_cost"]
+    print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "speedup_is_lower_bound": stopped,
+                      "cost_ratio_ours_over_scipy": info["cost"] / max(cost_s, 1e-300),
+                      "cost_ratio_both_cold": 0.5 * float(r_cold @ r_cold) / max(cost_s, 1e-300),
                       "ours_s_to_reach_scipy_final_cost": None if t_reach is None else round(t_reach, 3),
-                      "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2), "target": 10.0}), flush=True)
+                      "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2),
+                      "speedup_to_our_final_cost": None if t_sc is None else round(t_sc / wall, 2), "target": 10.0}), flush=True)
 
 
 def main(argv=None):
@@ -99,6 +125,9 @@ def main(argv=None):
     ap.add_argument("--models", default="mass-spring,fem-platen")
     ap.add_argument("--no-scipy", action="store_true")
     ap.add_argument("--max-iter", type=int, default=40)
+    ap.add_argument("--scipy-budget", type=float, default=None,
+                    help="stop scipy after this many seconds (the speed-up is then a lower bound if scipy "
+                         "had not reached our final cost); e.g. the FEM thigh fits, where scipy needs hours")
     args = ap.parse_args(argv)
     thigh = R.load(ROOT / "data" / "thigh_indentation.h5")
     for m in args.models.split(","):
@@ -107,8 +136,12 @@ def main(argv=None):
         elif m == "fem-platen":
             rec = R.read_csv(ROOT / "data" / "phantom-compression" / "EF30_25T_A1.csv")
             run_case("EF30_25T_A1.csv (platens)", rec, "fem", {"n_depths": 24}, not args.no_scipy, args.max_iter)
-        elif m == "fem-thigh":
-            run_case("thigh_indentation.h5", thigh, "fem", {"E_mode": "sites"}, not args.no_scipy, args.max_iter)
+        elif m in ("fem-thigh", "fem-thigh-sites"):
+            # FEM sector per site (stable neo-Hookean tissue and skin, QLV Prony layer): E
+            # homogeneous ("fem-thigh", 6 parameters) or per site ("fem-thigh-sites", 13; scipy's
+            # finite differences then need > 1 h on the 2-core machine)
+            run_case("thigh_indentation.h5", thigh, "fem", {"E_mode": "sites"} if m.endswith("sites") else {}, not args.no_scipy, args.max_iter,
+                     args.scipy_budget)
         elif m in ("lem", "lem-sites"):
             # LEM sector per site (anchored columns on the femur, box punch for the probe face,
             # QLV Prony layer): E homogeneous ("lem") or per site ("lem-sites"), tension k_T

@@ -377,36 +377,26 @@ def test_recovers_mass_spring_thigh_parameters():
     assert len(bad) <= 1, bad  # 2 SE is a 95 % interval: allow one of the 11 to fall outside
 
 
-def _graded_levels(fine, fine_extent, growth, extent):
-    h = fine_extent / fine
-    lv = list(np.linspace(0.0, fine_extent, fine + 1))
-    while lv[-1] < extent:
-        h *= growth
-        lv.append(lv[-1] + h)
-    return np.asarray(lv)
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="not yet seen to pass: the fit did not finish in 20 min on the shared 2-core machine, "
-                   "and P1 tets on this mesh are ~7 % stiffer than Hertz (tests/test_hertz.py), beyond the 3 % tolerance; open in issue 5")
 def test_E_from_the_analytic_sphere_indentation_curve():
     """Sneddon's exact sphere curve (VALIDATION §1.1; Hertz as d/R → 0) for E = 10 kPa, ν = 0.3,
-    R = 5 mm to d = 0.25 mm; a linear-elastic quarter block (rollers on the symmetry planes,
-    bonded 45 a below) fitted for E must land within 3 %."""
+    R = 5 mm to d = 0.25 mm (d/R = 0.05), fitted for E by the FEM model on a large block must
+    land within 3 %.  The block: the quarter cylinder of tests/test_hertz.py (12 cells over
+    1.3 a, growth 1.2 to 100 a, symmetry rollers, bottom bonded), linear-elastic, with linear
+    contact kinematics — the contact problem Sneddon solved (with the default finite kinematics
+    the same mesh is ~3 % stiffer at this depth: the surface also moves toward the axis; see
+    tests/test_hertz.py).  Expected bias: P1 +1.3 %, the bonded 100 a depth +0.9 %
+    (Dimitriadis et al. 2002), so E_fit ≈ 0.978 E."""
     E, nu, Rs = 10e3, 0.3, 5e-3
     dmax = 0.25e-3
     a_max = math.sqrt(Rs * dmax)
-    lv = _graded_levels(12, 1.3 * a_max, 1.35, 45 * a_max)
-    n = lv.size - 1
-    base = tj.mesh.box(n, n, n)
-    idx = np.rint(base.nodes * n).astype(int)
-    nodes = np.stack([lv[idx[:, 0]], lv[idx[:, 1]], -lv[::-1][idx[:, 2]]], axis=1)
-    mesh = tj.Mesh.from_tets(nodes, base.tets)
+    lv = tj.mesh.graded_levels(12, 1.3 * a_max, 1.2, 100 * a_max)
+    mesh = tj.mesh.quarter_cylinder(lv, lv, 4)
     X = mesh.nodes
     fixed = np.zeros((mesh.n_nodes, 3), bool)
-    fixed[np.isclose(X[:, 0], 0.0), 0] = True
-    fixed[np.isclose(X[:, 1], 0.0), 1] = True
-    fixed[np.isclose(X[:, 2], X[:, 2].min())] = True
+    fixed[mesh.node_sets["x0"], 0] = True
+    fixed[mesh.node_sets["y0"], 1] = True
+    fixed[mesh.node_sets["bottom"]] = True
     top = mesh.surface[np.all(np.abs(X[mesh.surface, 2]) < 1e-12, axis=1)]
     ar = 0.5 * np.linalg.norm(np.cross(X[top[:, 1]] - X[top[:, 0]], X[top[:, 2]] - X[top[:, 0]]), axis=1)
     w = np.zeros(mesh.n_nodes)
@@ -431,6 +421,9 @@ def test_E_from_the_analytic_sphere_indentation_curve():
     rec = R.Recording("indentation", R.Probe("sphere", radius=Rs), R.Specimen(generator="box", args={"nx": 1, "ny": 1, "nz": 1}), (site,), synthetic=True)
     p0 = (2 / np.pi) * Es * np.sqrt(dmax / Rs)
     model = M.FEMModel(rec, law="linear", nu=nu, prony=0, n_depths=11, mesh=mesh, fixed_mask=fixed, contact_nodes=cand, contact_weights=w[cand],
-                       force_scale=4.0, contact_stiffness=p0 / (1e-3 * dmax), contact_eps=1e-4 * dmax, E_init=5e3)
+                       force_scale=4.0, contact_stiffness=p0 / (1e-3 * dmax), contact_eps=1e-3 * dmax, E_init=5e3,
+                       contact_kinematics="linear")
     res = I.fit(rec, model, progress=False)
+    assert res.values["E_default"] == pytest.approx(E, rel=0.03)  # the issue's requirement (measured 9,794 Pa: −2.1 %)
+    assert res.values["E_default"] == pytest.approx(0.978 * E, rel=0.01)  # and the stated biases explain it
     assert res.values["E_default"] == pytest.approx(E, rel=0.03)

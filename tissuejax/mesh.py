@@ -39,6 +39,8 @@ __all__ = [
     "boundary_faces",
     "unique_edges",
     "box",
+    "graded_levels",
+    "quarter_cylinder",
     "beam",
     "BEAM_RESOLUTIONS",
     "cylinder",
@@ -462,6 +464,64 @@ def box(
     for ax, name in enumerate("xyz"):
         sets[f"{name}min"] = np.nonzero(np.isclose(nodes[:, ax], lo[ax]))[0]
         sets[f"{name}max"] = np.nonzero(np.isclose(nodes[:, ax], hi[ax]))[0]
+    return Mesh.from_tets(nodes, tets, node_sets=sets)
+
+
+def graded_levels(fine: int, fine_extent: float, growth: float, extent: float) -> np.ndarray:
+    """Node levels 0 … ≥ extent [m]: ``fine`` equal cells over ``fine_extent``, then cells growing
+    by the factor ``growth`` (> 1) per level until ``extent`` is reached (the last level may
+    pass it).  For meshes graded toward a contact (:func:`quarter_cylinder`, :func:`box` ``zs``)."""
+    if int(fine) < 1 or not (0 < fine_extent < extent) or not growth > 1.0:
+        raise MeshError(f"graded_levels needs fine ≥ 1, 0 < fine_extent < extent and growth > 1, got {fine}, {fine_extent}, {extent}, {growth}")
+    h = fine_extent / int(fine)
+    lv = list(np.linspace(0.0, fine_extent, int(fine) + 1))
+    while lv[-1] < extent:
+        h *= growth
+        lv.append(lv[-1] + h)
+    return np.asarray(lv)
+
+
+def quarter_cylinder(r_levels: Sequence[float], z_levels: Sequence[float], n_theta: int = 4) -> Mesh:
+    """Quarter cylinder 0 ≤ r ≤ r_levels[-1], 0 ≤ θ ≤ π/2, −z_levels[-1] ≤ z ≤ 0 on a structured
+    (r, θ, z) grid, Kuhn-split into tets: the quarter model of an axisymmetric indentation
+    (a probe on the axis, symmetry rollers on the planes x = 0 and y = 0).
+
+    ``r_levels`` / ``z_levels``: increasing radii and depths starting at 0 (e.g.
+    :func:`graded_levels`, fine under the contact); ``n_theta`` angular cells.  On the axis the
+    cells degenerate to wedges (their zero-volume Kuhn tets are dropped; the split stays
+    conforming).  For an axisymmetric field the angular resolution hardly matters (the Sneddon
+    sphere force agrees to 0.03 % between 4 and 8 cells), so the nodes go where the field varies
+    — a Cartesian graded quarter block needs about 5× the nodes for the same accuracy.
+    Node sets: ``top`` (z = 0), ``bottom``, ``outer`` (r = r_max), ``x0`` (the plane x = 0),
+    ``y0`` (y = 0), ``axis``."""
+    lr = np.asarray(r_levels, float)
+    lz = np.asarray(z_levels, float)
+    n_theta = int(n_theta)
+    for name, lv in (("r_levels", lr), ("z_levels", lz)):
+        if lv.ndim != 1 or lv.size < 2 or lv[0] != 0.0 or np.any(np.diff(lv) <= 0):
+            raise MeshError(f"{name} must be ≥ 2 strictly increasing levels starting at 0, got {lv[:4]}…")
+    if n_theta < 1:
+        raise MeshError(f"quarter_cylinder needs n_theta ≥ 1 angular cells, got {n_theta}")
+    nr, nz = lr.size - 1, lz.size - 1
+    th = np.linspace(0.0, 0.5 * np.pi, n_theta + 1)
+    zl = -lz[::-1]
+    n_ax = nz + 1
+    R, TH, Z = np.meshgrid(lr[1:], th, zl, indexing="ij")
+    ct, st = np.cos(TH), np.sin(TH)
+    ct[:, -1], st[:, 0] = 0.0, 0.0  # exactly on the symmetry planes
+    ring = np.stack([(R * ct).ravel(), (R * st).ravel(), Z.ravel()], axis=1)
+    nodes = np.concatenate([np.stack([np.zeros(n_ax), np.zeros(n_ax), zl], axis=1), ring])
+
+    def nid(i, j, k):
+        return np.where(i == 0, k, n_ax + ((i - 1) * (n_theta + 1) + j) * (nz + 1) + k)
+
+    tets, _ = _structured_tets((nr, n_theta, nz), nid)
+    srt = np.sort(tets, axis=1)
+    tets = _orient(nodes, tets[np.all(srt[:, 1:] != srt[:, :-1], axis=1)])
+    r = np.hypot(nodes[:, 0], nodes[:, 1])
+    sets = {"top": np.nonzero(nodes[:, 2] == 0.0)[0], "bottom": np.nonzero(nodes[:, 2] == zl[0])[0],
+            "outer": np.nonzero(np.isclose(r, lr[-1]))[0], "x0": np.nonzero(nodes[:, 0] == 0.0)[0],
+            "y0": np.nonzero(nodes[:, 1] == 0.0)[0], "axis": np.arange(n_ax)}
     return Mesh.from_tets(nodes, tets, node_sets=sets)
 
 

@@ -9,7 +9,8 @@ Parameters of each term (what ``params[name]`` holds):
 * :func:`force_term` — ``{"forces": (N,3) N}`` constant nodal forces.  A load term.
 * :func:`tool_term` — ``{"tool": Tool, "stiffness": k, "eps": ε}``: a rigid tool (its pose is a
   parameter, so trajectories just update it and ``jax.grad`` with respect to it is the
-  reaction force); body = candidate nodes and nodal area weights.
+  reaction force); body = candidate nodes and nodal area weights.  With linear contact
+  kinematics (``tool_term(..., reference=X)``) also ``"axis"``: the tool's approach direction.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from .models import external, fem, springs
 from .solvers.system import Term
 from . import tools
 
-__all__ = ["fem_term", "spring_term", "gravity_term", "force_term", "tool_term", "pressure_forces"]
+__all__ = ["fem_term", "spring_term", "gravity_term", "force_term", "tool_term", "contact_positions", "pressure_forces"]
 
 
 def fem_term(name: str, body: fem.TetBody) -> Term:
@@ -51,17 +52,56 @@ def force_term(name: str) -> Term:
     return Term(name, _forces, None, linear=True, load=True)
 
 
+def contact_positions(x, body, p):
+    """The positions the tool's gap is evaluated at: x itself (finite kinematics), or, for a
+    term built with ``reference`` (linear kinematics), X + ((x − X)·n) n with n = ``p["axis"]``:
+    each node at its reference position moved only by its displacement along the tool axis."""
+    if "reference" not in body:
+        return x
+    import jax.numpy as jnp
+
+    if "axis" not in p:
+        raise ValueError("a tool term with linear contact kinematics needs its axis in the parameters: "
+                         "params[name] = {'tool': ..., 'stiffness': k, 'eps': ε, 'axis': (3,) unit vector}")
+    n = jnp.asarray(p["axis"], x.dtype)
+    n = n / jnp.linalg.norm(n)
+    X = body["reference"].astype(x.dtype)
+    return X + ((x - X) @ n)[:, None] * n
+
+
 def _tool_energy(x, body, p):
-    return tools.contact_energy(x, p["tool"], p, nodes=body["nodes"], weights=body["weights"])
+    return tools.contact_energy(contact_positions(x, body, p), p["tool"], p, nodes=body["nodes"], weights=body["weights"])
 
 
 def _tool_hessian(x, body, p, project):
-    return tools.contact_hessian_blocks(x, p["tool"], p, nodes=body["nodes"], weights=body["weights"], project=project)
+    if "reference" not in body:
+        return tools.contact_hessian_blocks(x, p["tool"], p, nodes=body["nodes"], weights=body["weights"], project=project)
+    import jax.numpy as jnp
+
+    # E(x) = Σ w ψ(g(X + ((x−X)·n) n)): each block is (nᵀ H_i n) n nᵀ, H_i the exact block at
+    # the mapped position; the projection clamps that one eigenvalue at 0
+    H = tools.contact_hessian_blocks(contact_positions(x, body, p), p["tool"], p, nodes=body["nodes"], weights=body["weights"], project=False)
+    n = jnp.asarray(p["axis"], x.dtype)
+    n = n / jnp.linalg.norm(n)
+    h = jnp.einsum("i,cij,j->c", n, H, n)
+    if project:
+        h = jnp.maximum(h, 0.0)
+    return h[:, None, None] * (n[:, None] * n[None, :])
 
 
-def tool_term(name: str, nodes, n_nodes: int, weights=None) -> Term:
+def tool_term(name: str, nodes, n_nodes: int, weights=None, *, reference=None) -> Term:
     """Frictionless penalty contact of a rigid tool with candidate ``nodes`` (n_c,) (e.g. the
-    surface nodes) weighted by ``weights`` (n_c,) (nodal areas [m²] → k in Pa/m; default 1 → k in N/m)."""
+    surface nodes) weighted by ``weights`` (n_c,) (nodal areas [m²] → k in Pa/m; default 1 → k in N/m).
+
+    ``reference`` (N,3) [m], the rest positions, selects **linear (small-displacement) contact
+    kinematics**: the gap of node i is evaluated at X_i + ((x_i − X_i)·n) n (n = ``params[name]
+    ["axis"]``, the tool's approach direction), so only displacements along n change the contact
+    and the pressure acts along n — the assumption of the Hertz, Sneddon and Boussinesq
+    solutions (contact on the undeformed surface).  The default (finite kinematics, the gap at
+    the current positions) is the physical one; the two differ by O((1 − 2ν) √(d/R)) for a
+    sphere on a compressible body (measured: +3 % in force at d/R = 0.05, ν = 0.3), because the
+    surface under the sphere also moves toward the axis.  Use :func:`contact_positions` for the
+    reaction force of such a term."""
     nodes = np.asarray(nodes, dtype=np.int64)
     w = np.ones(nodes.shape[0]) if weights is None else np.asarray(weights, float)
     if w.shape != nodes.shape:
@@ -69,6 +109,11 @@ def tool_term(name: str, nodes, n_nodes: int, weights=None) -> Term:
     import jax.numpy as jnp
 
     body = {"nodes": jnp.asarray(nodes, jnp.int32), "weights": jnp.asarray(w)}
+    if reference is not None:
+        ref = np.asarray(reference, float)
+        if ref.shape != (int(n_nodes), 3) or not np.all(np.isfinite(ref)):
+            raise ValueError(f"tool {name!r}: reference positions must be finite with shape ({int(n_nodes)}, 3), got {ref.shape}")
+        body["reference"] = jnp.asarray(ref)
     return Term(name, _tool_energy, body, hessian=_tool_hessian, conn=tools.contact_conn(nodes, n_nodes))
 
 

@@ -442,7 +442,10 @@ class FEMModel(Model):
     Expert options: ``mesh`` (a :class:`~tissuejax.mesh.Mesh` instead of the specimen),
     ``fixed_mask`` (N,3) Dirichlet mask (e.g. symmetry rollers), ``contact_nodes`` /
     ``contact_weights`` (candidates and area weights), ``force_scale`` (e.g. 4 for a quarter
-    model)."""
+    model), ``contact_kinematics`` (``"finite"``: the gap at the current positions, the physical
+    default; ``"linear"``: linear contact theory, the gap at the reference positions moved along
+    the probe axis — the assumption of Hertz/Sneddon, for fits to such closed forms; see
+    :func:`tissuejax.terms.tool_term`)."""
 
     name = "fem"
 
@@ -450,13 +453,17 @@ class FEMModel(Model):
                  fit_nu: bool = False, prony: int | None = None, n_depths: int = 12, mesh=None, sector: Mapping | None = None,
                  contact_stiffness: float = 1e8, contact_eps: float = 2e-4, friction: str = "frictionless",
                  fixed_set: str | None = None, E_init: float | None = None, rho: float = 1050.0, mesh_args: Mapping | None = None,
-                 fixed_mask=None, contact_nodes=None, contact_weights=None, force_scale: float = 1.0, project: bool | str = False):
+                 fixed_mask=None, contact_nodes=None, contact_weights=None, force_scale: float = 1.0, project: bool | str = False,
+                 contact_kinematics: str = "finite"):
         if law not in fem.LAWS:
             raise ModelError(f"unknown FEM law {law!r}; use one of {list(fem.LAWS)}")
         if E_mode not in ("homogeneous", "sites"):
             raise ModelError(f"E_mode must be 'homogeneous' or 'sites', got {E_mode!r}")
         if friction not in ("frictionless", "bonded"):
             raise ModelError(f"friction must be 'frictionless' or 'bonded', got {friction!r}")
+        if contact_kinematics not in ("finite", "linear"):
+            raise ModelError(f"contact_kinematics must be 'finite' (gap at the current positions) or 'linear' (linear contact theory), got {contact_kinematics!r}")
+        self.contact_kinematics = contact_kinematics
         self.rec, self.law, self.E_mode = rec, law, E_mode
         speeds = {t.label for s in rec.sites for t in s.trials}
         if prony is None:
@@ -536,7 +543,9 @@ class FEMModel(Model):
                 cand = m.surface_nodes
                 w = tools.surface_node_areas(m)[cand]
             self.cand, self.w = jnp.asarray(cand), jnp.asarray(w)
-            term_list.append(terms.tool_term("probe", cand, N, w))
+            probe_term = terms.tool_term("probe", cand, N, w, reference=X if contact_kinematics == "linear" else None)
+            self.probe_body = probe_term.body
+            term_list.append(probe_term)
         self.system = S.make_system(term_list, mass, fixed)
         self.X = jnp.asarray(X)
         self.rho = rho
@@ -591,7 +600,8 @@ class FEMModel(Model):
         self.n_solves_per_call = S_ * (n_depths - 1)
         self._settings = dict(law=law, E_mode=E_mode, nu=nu, fit_nu=fit_nu, prony=self.n_prony, n_depths=n_depths, mode=self.mode,
                               nodes=int(N), tets=int(m.n_tets), friction=friction if self.mode == "platen" else None,
-                              contact_stiffness=contact_stiffness, sector=dict(sector or {}) if self.mode == "sector" else None)
+                              contact_stiffness=contact_stiffness, contact_kinematics=contact_kinematics,
+                              sector=dict(sector or {}) if self.mode == "sector" else None)
 
     def settings(self) -> dict:
         return {**super().settings(), **self._settings}
@@ -668,12 +678,18 @@ class FEMModel(Model):
         def one_site(E, cp, d, a, depths, st):
             fp = self.fem_params(E, nu)
 
+            lin = {"axis": d} if self.contact_kinematics == "linear" else {}
+
             def params_at(dep):
-                return {"body": fp, "probe": {"tool": G.probe_tool(self.rec.probe, cp, d, a, dep), **self.contact}}
+                return {"body": fp, "probe": {"tool": G.probe_tool(self.rec.probe, cp, d, a, dep), **self.contact, **lin}}
 
             X, ok, fr = _static_path(self.system, self.opts, params_at, self.X, depths[1:], st)
             tl = jax.vmap(lambda dep: G.probe_tool(self.rec.probe, cp, d, a, dep))(depths[1:])
-            F = jax.vmap(lambda x, t: -tools.reaction_force(x, t, {"tool": t, **self.contact}, nodes=self.cand, weights=self.w) @ d)(X, tl)
+            def force(x, t):  # the reaction at the gap positions (linear kinematics maps x)
+                tp = {"tool": t, **self.contact, **lin}
+                return -tools.reaction_force(terms.contact_positions(x, self.probe_body, tp), t, tp, nodes=self.cand, weights=self.w) @ d
+
+            F = jax.vmap(force)(X, tl)
             return self.force_scale * jnp.concatenate([jnp.zeros((1,), F.dtype), F]), (X, fr, ok)
 
         Fe, state = jax.vmap(one_site)(Es, cp, dd, ax, grid, None if start is None else (start[0], start[1], jnp.broadcast_to(start[2], (grid.shape[0],))))
