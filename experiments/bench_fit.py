@@ -124,7 +124,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", default="mass-spring,fem-platen")
     ap.add_argument("--no-scipy", action="store_true")
-    ap.add_argument("--max-iter", type=int, default=40)
+    ap.add_argument("--max-iter", type=int, default=100)
     ap.add_argument("--scipy-budget", type=float, default=None,
                     help="stop scipy after this many seconds (the speed-up is then a lower bound if scipy "
                          "had not reached our final cost); e.g. the FEM thigh fits, where scipy needs hours")

@@ -381,9 +381,13 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
-    of the unconstrained parameters).  A trial that lowers the cost is accepted (μ ← μ/10),
-    else μ ← 10 μ.  (Nielsen's gain-ratio rule was tried: on the thigh fit it crept, 40
-    iterations without reaching the ×10/÷10 rule's final cost.)  A trial costs one forward
+    of the unconstrained parameters).  A trial that lowers the cost is accepted, else μ ← 10 μ
+    and the step is retried.  On acceptance μ ← μ/10 only if the first trial of this iteration
+    was accepted; after a rejection μ stays at the value that worked.  (The plain ×10/÷10 rule
+    oscillates, one rejected trial per iteration: mass-spring thigh 106 calls, 33 rejected,
+    against 79 and 16 with this rule, at the same final cost; LEM per site 234 against 214.
+    Tried and not kept: Nielsen's gain-ratio rule (crept on the thigh fit), ÷3/×2 ("delayed
+    gratification"), geodesic acceleration.)  A trial costs one forward
     evaluation (``prob.residual``); the forward-mode Jacobian (``prob.residual_and_jacobian``,
     ≈ 5–8 forward evaluations for 19 parameters) is computed only at accepted points.
 
@@ -412,6 +416,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         g = J.T @ r
         D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.max(np.diag(A)), 1e-300)))
         accepted = False
+        rejected_here = 0
         for _ in range(12):
             try:
                 step = -np.linalg.solve(A + mu * D, g)
@@ -433,10 +438,12 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
                 else:
                     r_try, J_try = prob.residual_and_jacobian(z_try)
                 if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
-                    mu = max(mu / 10, 1e-12)
+                    if rejected_here == 0:  # no decrease of μ right after an increase (see docstring)
+                        mu = max(mu / 10, 1e-12)
                     accepted = True
                     break
             rejected += 1
+            rejected_here += 1
             mu *= 10
         if not accepted:
             status = "no_decrease"
