@@ -684,6 +684,32 @@ def test_polar_rotation_matches_svd_reference():
     assert np.all(trR >= trS - 1e-9 * np.abs(Fs).reshape(len(Fs), -1).max(axis=1))
 
 
+def test_signed_polar_formula_covers_inverted_elements_without_reflection():
+    """The signed closed form (:func:`fem._polar_signed`) alone, without the fallback, gives
+    the rotation variant for both signs of det F wherever the gap (s_mid + sign(J) s_min)/s_max
+    is at least ``_POLAR_GAP``: inverted elements, J → 0 from both sides, repeated stretches,
+    scaled F.  Its mask marks exactly the elements that need the fallback, and the public
+    function agrees with it under ``vmap`` (where the fallback is lazy, not a select)."""
+    Fs, gap = _polar_cases()
+    Q = Rotation.random(random_state=37).as_matrix()
+    degenerate = np.stack([np.zeros((3, 3)), np.outer([1.0, 2, 3], [0.5, -1, 2]), np.diag([1.0, 1, -1]), -np.eye(3),
+                           Q @ np.diag([1.4, 0.9, -0.9]), Q @ np.diag([1.4, 0.9, -0.895])])  # gaps 0, 0, 0, 0, 0, 0.0036
+    Fs = np.concatenate([Fs, degenerate])
+    gap = np.concatenate([gap, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005 / 1.4]])
+    R, ok = jax.jit(lambda F: fem._polar_signed(fem._comp(F)))(jnp.asarray(Fs))
+    R, ok = np.asarray(fem._stack33(R)), np.asarray(ok)
+    clear = np.abs(gap - fem._POLAR_GAP) > 1e-6
+    np.testing.assert_array_equal(ok[clear], (gap >= fem._POLAR_GAP)[clear])
+    assert (np.linalg.det(Fs[ok]) < 0).sum() >= 30 and (~ok).sum() == len(degenerate)
+    R_svd = np.stack([_svd_rotation(F) for F in Fs])
+    err = np.abs(R - R_svd).reshape(len(Fs), -1).max(axis=1)
+    assert err[ok].max() <= 1e-12, (err[ok].max(), gap[ok][err[ok].argmax()])
+    orth = np.abs(np.einsum("nki,nkj->nij", R[ok], R[ok]) - np.eye(3)).max()
+    assert orth <= 1e-12
+    Rv = np.asarray(jax.jit(jax.vmap(fem.polar_rotation))(jnp.asarray(Fs.reshape(-1, 1, 3, 3)))).reshape(Fs.shape)
+    np.testing.assert_allclose(Rv, np.asarray(polar_j(jnp.asarray(Fs))), rtol=0, atol=1e-14)
+
+
 def test_polar_rotation_degenerate_inputs_stay_finite():
     """F = 0, rank-1 F, reflections and the non-unique strongly inverted states
     (s_mid + s_min = 0, e.g. F = diag(1,1,−1) or the pushed-through tet's I − 1 1ᵀ): R stays a

@@ -478,6 +478,52 @@ def test_lazy_cond_is_lazy_under_vmap():
     assert float(jax.jit(f)(True, 2.0)) == 20.0 and float(jax.jit(f)(False, 2.0)) == 2.0
 
 
+def _hlo_ops_run_unconditionally(hlo: str, op: str) -> int:
+    """Count ``op`` instructions of compiled HLO text in computations that are not reachable
+    from a ``conditional`` branch or a ``while`` body (i.e. executed on every call)."""
+    import re
+
+    comps, name = {}, None
+    for line in hlo.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) ", line)
+        if m and line.rstrip().endswith("{"):
+            name = m.group(1)
+            comps[name] = []
+        elif name is not None:
+            comps[name].append(line)
+    ref = r"%?([\w.\-]+)"
+    calls = {c: set(re.findall(r"(?:calls|to_apply|body|condition)=" + ref, "\n".join(b))) | {x.strip(" %") for g in re.findall(r"branch_computations=\{([^}]*)\}", "\n".join(b)) for x in g.split(",")} for c, b in comps.items()}
+    text = "\n".join(line for b in comps.values() for line in b)
+    guarded = set(re.findall(r"body=" + ref, text)) | {x.strip(" %") for g in re.findall(r"branch_computations=\{([^}]*)\}", text) for x in g.split(",")}
+    inside, todo = set(), list(guarded)
+    while todo:
+        c = todo.pop()
+        if c in inside:
+            continue
+        inside.add(c)
+        todo.extend(calls.get(c, ()))
+    return sum(len(re.findall(rf"\b{op}\(", "\n".join(b))) for c, b in comps.items() if c not in inside)
+
+
+def test_lazy_cond_branch_is_not_hoisted_out_of_its_loop():
+    """Regression: a pure ``fn`` (no side effect, unlike the callback above) closed over outer
+    values was hoisted by XLA's while-loop invariant code motion out of the earlier 0/1-trip
+    loop form and so computed unconditionally under vmap.  In the compiled vmapped function no
+    ``sine`` of the branch may run unconditionally (outside a conditional branch or loop body);
+    the values stay right."""
+    from tissuejax.solvers.linear import lazy_cond
+
+    def f(x):
+        y = 2.0 * x
+        return lazy_cond(jnp.any(x < 0.0), lambda: jnp.sin(jnp.sin(y)), y)
+
+    X = jnp.stack([jnp.ones(64), -jnp.ones(64)])
+    g = jax.jit(jax.vmap(f))
+    hlo = g.lower(X).compile().as_text()
+    assert "sine(" in hlo and _hlo_ops_run_unconditionally(hlo, "sine") == 0
+    np.testing.assert_allclose(np.asarray(g(X)), np.stack([2.0 * np.ones(64), np.sin(np.sin(-2.0 * np.ones(64)))]), rtol=1e-15)
+
+
 # ------------------------------------------------------------------------------ corotated LU
 def _rotation(axis, angle):
     axis = np.asarray(axis, float) / np.linalg.norm(axis)

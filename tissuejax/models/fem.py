@@ -47,6 +47,7 @@ import numpy as np
 
 from . import _guard
 from ._fastpath import with_fast_gradient
+from ..solvers.linear import lazy_cond as _lazy_cond
 from ..mesh import Mesh
 
 __all__ = [
@@ -451,11 +452,75 @@ def _polar_fix(Q, C6, c_min, inv, flat):
     return [[jnp.where(flat, float(i == j), jnp.where(inv, Q[i][j] - 2.0 * Qv[i] * v[j], Q[i][j])) for j in range(3)] for i in range(3)]
 
 
+_POLAR_GAP = 1e-2  # the signed formula is used where (σ₂ + σ₃)/s₁ ≥ this (error ≲ 10 ε s₁/(σ₂ + σ₃))
+
+
+def _polar_signed(f):
+    """Rotation variant R of nested-list F in closed form for both signs of det F: (R, ok).
+
+    Signed stretches σ = (s₁, s₂, sign(J) s₃) make F = R U' with U' symmetric, U'² = C = FᵀF,
+    det U' = J, R ∈ SO(3) the maximiser of tr(RᵀF) (no reflection step for inverted F).  From
+    l₁ = s₁² (:func:`_sym_max_eigval`), κ = 1/s₁, p = σ₂σ₃ = J κ, l₂ + l₃ = (‖cof F‖² − J²/l₁)/l₁
+    and t = σ₂ + σ₃ = √(l₂ + l₃ + 2p): cof F = R cof U', so G = F + κ cof F = R M with
+    M = U' + κ cof U', whose eigenvalues are (m₁, t, t), m₁ = s₁ + p κ.  Hence
+    M⁻¹ = (1/t + 1/m₁) I − M/(t m₁), and with Hoger–Carlson U' (Cayley–Hamilton, invariants
+    i₁ = s₁ + t, i₂ = s₁t + p, i₃ = J, D = (s₁ + σ₂)(s₁ + σ₃) = l₁ + s₁t + p),
+    M = a C + b C² + c I with a = −κ(l₂ + l₃)/D, b = κ/D, c = κ(i₂ − i₁J/D), so
+
+        R = G (x₀ I + x₁ C + x₂ C²),   x₁ = −a/(t m₁),  x₂ = −b/(t m₁),  x₀ = 1/t + 1/m₁ − c/(t m₁).
+
+    Only s₁, t and m₁ ≥ t are divided by: the relative error is ~ε s₁/t, never ε/s₃, so it
+    holds through J = 0.  ``ok`` = t ≥ :data:`_POLAR_GAP` s₁ (t/s₁ is the gap that conditions
+    the rotation variant; NaN for F = 0 reads as not ok); elsewhere :func:`_polar_rotation_lists`
+    falls back to :func:`_polar_closed_form` + :func:`_polar_fix`.  The per-element scalars, G
+    and the six entries of M⁻¹ are kept as buffers (:func:`_materialize`): one r2 gradient
+    1.26 → 0.93 ms on one core against the unsigned form with its reflection branch."""
+    M_ = _materialize
+    C6 = [M_(f[0][i] * f[0][j] + f[1][i] * f[1][j] + f[2][i] * f[2][j]) for i, j in _SYM_IJ]
+    C = _sym6(C6)
+    J = _det_l(f)
+    cf = _cof_l(f)
+    l1 = M_(_sym_max_eigval(C6))
+    cof2 = sum(cf[i][j] * cf[i][j] for i in range(3) for j in range(3))
+    kap = M_(jax.lax.rsqrt(l1))  # 1/s₁
+    s1 = l1 * kap
+    p = J * kap  # σ₂σ₃
+    l23 = (cof2 - J * J * kap * kap) * kap * kap  # l₂ + l₃
+    t = jnp.sqrt(jnp.maximum(l23 + 2.0 * p, 0.0))  # σ₂ + σ₃
+    D = l1 + s1 * t + p
+    m1 = s1 + p * kap
+    tm = t * m1
+    q = 1.0 / (tm * D)
+    iD, beta = tm * q, D * q  # 1/D, 1/(t m₁): one division
+    a = -kap * l23 * iD
+    b = kap * iD
+    c = kap * ((s1 * t + p) - (s1 + t) * J * iD)
+    x1, x2 = M_(-beta * a), M_(-beta * b)
+    x0 = M_((t + m1) * beta - beta * c)
+    W6 = []
+    for i, j in _SYM_IJ:
+        cc = C[i][0] * C[0][j] + C[i][1] * C[1][j] + C[i][2] * C[2][j]
+        W6.append(M_(x1 * C[i][j] + x2 * cc + (x0 if i == j else 0.0)))
+    W = _sym6(W6)
+    G = _keep_l([[f[i][j] + kap * cf[i][j] for j in range(3)] for i in range(3)])
+    R = [[G[i][0] * W[0][j] + G[i][1] * W[1][j] + G[i][2] * W[2][j] for j in range(3)] for i in range(3)]
+    return R, t >= _POLAR_GAP * s1
+
+
 def _polar_rotation_lists(f):
-    """R for nested-list F: :func:`_polar_closed_form`, plus :func:`_polar_fix` evaluated only
-    when some element is inverted or flat (``lax.cond``; under ``vmap`` both branches run)."""
-    Q, _, C6, c_min, inv, flat = _polar_closed_form(f)
-    return jax.lax.cond(jnp.any(inv | flat), lambda Q: _polar_fix(Q, C6, c_min, inv, flat), lambda Q: Q, Q)
+    """R for nested-list F: :func:`_polar_signed`, and where it is not accurate (gap
+    t/s₁ < :data:`_POLAR_GAP`: F of rank ≤ 1, or inverted with s₂ ≈ s₃, where R is not unique)
+    :func:`_polar_closed_form` + :func:`_polar_fix`, evaluated only when some element needs it
+    (:func:`~tissuejax.solvers.linear.lazy_cond`: lazy under ``vmap`` too; the primal of a
+    ``custom_jvp`` function, never differentiated through)."""
+    R, ok = _polar_signed(f)
+
+    def fallback():
+        Q, _, C6, c_min, inv, flat = _polar_closed_form(f)
+        Rf = _polar_fix(Q, C6, c_min, inv, flat)
+        return [[jnp.where(ok, R[i][j], Rf[i][j]) for j in range(3)] for i in range(3)]
+
+    return _lazy_cond(~jnp.all(ok), fallback, R)
 
 
 def _polar_dR(R, S6, df):

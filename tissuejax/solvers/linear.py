@@ -75,17 +75,52 @@ def lazy_cond(pred, fn, default):
     r"""``fn()`` if ``pred`` else ``default`` (same PyTree), evaluated lazily even under ``vmap``.
 
     ``lax.cond`` with a batched predicate becomes a ``select`` under ``jax.vmap``: both branches
-    run for every member.  A ``while_loop`` of zero or one trip does not: under ``vmap`` its body
-    runs only if *some* member's predicate is true, and members whose predicate is false keep
-    their carry.  Unbatched it costs what ``lax.cond`` costs.  Only for solver internals that
-    are never differentiated through (the solvers attach implicit derivatives).  Measured on a
-    vmapped chunk of static indentation solves: the PSD re-solve of ``project="auto"`` ran in
-    every Newton iteration of every member under ``lax.cond``."""
+    run for every member.  Here the batching rule is our own (``jax.custom_batching``): under
+    ``vmap`` it is one unbatched ``lax.cond`` on *any* member's predicate, whose taken branch
+    runs the vmapped ``fn`` and keeps ``default`` for the members that did not ask.  Unbatched it
+    is ``lax.cond``.  Only for solver internals that are never differentiated through (the
+    solvers attach implicit derivatives; the polar rotation's fallback sits in the primal of a
+    ``custom_jvp`` function).
 
-    def body(c):
-        return jnp.zeros_like(c[0]), fn()
+    (The earlier form, a ``while_loop`` of zero or one trip, was not lazy under ``vmap``: XLA's
+    while-loop invariant code motion hoisted the closure ``fn`` — its operands are all loop
+    invariant — out of the batched loop, so it ran unconditionally; a callback in the branch hid
+    that, being side-effecting.  Regression test:
+    ``tests/test_solvers.py::test_lazy_cond_branch_is_not_hoisted_out_of_its_loop``.)"""
+    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)()
+    out_tree = jax.tree.structure(out_shape)
+    default_flat, default_tree = jax.tree.flatten(default)
+    if default_tree != out_tree:
+        raise TypeError(f"lazy_cond: fn() returns {out_tree}, the default is {default_tree}")
 
-    return jax.lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), default))[1]
+    def run(consts):
+        return jax.core.eval_jaxpr(closed.jaxpr, consts)
+
+    @jax.custom_batching.custom_vmap
+    def cond(p, d, consts):
+        return jax.lax.cond(p, lambda: run(consts), lambda: list(d))
+
+    @cond.def_vmap
+    def _rule(axis_size, in_batched, p, d, consts):
+        p_b, d_b, c_b = in_batched
+
+        def full(a, batched):
+            return a if batched else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+
+        d_full = [full(a, b) for a, b in zip(d, d_b)]
+        axes = ([0 if b else None for b in c_b],)
+        if not p_b:  # one predicate for every member: a plain cond of the vmapped branch
+            taken = lambda: jax.vmap(run, in_axes=axes, axis_size=axis_size)(consts)  # noqa: E731
+            return jax.lax.cond(p, taken, lambda: d_full), [True] * len(d)
+
+        def taken():
+            out = jax.vmap(run, in_axes=axes, axis_size=axis_size)(consts)
+            return [jnp.where(p.reshape((axis_size,) + (1,) * (o.ndim - 1)), o, a) for o, a in zip(out, d_full)]
+
+        return jax.lax.cond(jnp.any(p), taken, lambda: d_full), [True] * len(d)
+
+    out = cond(jnp.asarray(pred, bool), default_flat, list(closed.consts))
+    return jax.tree.unflatten(out_tree, out)
 
 
 def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e-6, atol=0.0, maxiter: int = 200):
