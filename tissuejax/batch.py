@@ -55,11 +55,13 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   has converged, converged members are frozen, so their results equal the unbatched solve;
   the per-member iteration counts are kept.  A finished member's inner loops (CG, line
   search) exit at once and the solver's rarely taken branches (PSD re-solve, gradient
-  fallback) run only when some member takes them (:func:`tissuejax.solvers.newton._lazy_cond`);
-  even so every batched iteration computes every member, so on a CPU — where a single
-  solve's array operations are already vectorised — the vmapped chunk does not beat the loop
-  (``experiments/bench_batch.py``); it pays off where one member's arrays are too small to
-  fill the machine (GPU).  Measured on the small slab sweep (chunk of 8, 8 load points): a
+  fallback) run only when some member takes them (:func:`tissuejax.solvers.linear.lazy_cond`,
+  whose own batching rule makes it one unbatched ``lax.cond``: 256 slab scenarios 0.63 →
+  0.26 s each once it stopped being hoisted out of its loop); even so every batched
+  iteration computes every member, so on a CPU — where a single solve's array operations are
+  already vectorised — the vmapped chunk only matches the loop (vmap/loop 1.02,
+  ``experiments/bench_batch.py``); it pays off where one member's arrays are too small to
+  fill the machine (GPU).  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
   member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
   iteration; the chunk runs 5–9 Newton iterations per point (its slowest member's) with
   130–390 CG iterations each, ≈ 6× one member's CG work, while one batched CG iteration
