@@ -521,7 +521,10 @@ def test_lazy_cond_branch_is_not_hoisted_out_of_its_loop():
     g = jax.jit(jax.vmap(f))
     hlo = g.lower(X).compile().as_text()
     assert "sine(" in hlo and _hlo_ops_run_unconditionally(hlo, "sine") == 0
-    np.testing.assert_allclose(np.asarray(g(X)), np.stack([2.0 * np.ones(64), np.sin(np.sin(-2.0 * np.ones(64)))]), rtol=1e-15)
+    expect = np.stack([2.0 * np.ones(64), np.sin(np.sin(-2.0 * np.ones(64)))])
+    np.testing.assert_allclose(np.asarray(g(X)), expect, rtol=1e-15)
+    sel = jax.jit(jax.vmap(lambda x: lazy_cond(jnp.any(x < 0.0), lambda: jnp.sin(jnp.sin(2.0 * x)), 2.0 * x, batched="select")))
+    np.testing.assert_allclose(np.asarray(sel(X)), expect, rtol=1e-15)
 
 
 # ------------------------------------------------------------------------------ corotated LU

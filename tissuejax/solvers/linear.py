@@ -71,14 +71,18 @@ def _dot(a, b):
     return jnp.sum(a * b)
 
 
-def lazy_cond(pred, fn, default):
+def lazy_cond(pred, fn, default, *, batched: str = "cond"):
     r"""``fn()`` if ``pred`` else ``default`` (same PyTree), evaluated lazily even under ``vmap``.
 
     ``lax.cond`` with a batched predicate becomes a ``select`` under ``jax.vmap``: both branches
     run for every member.  Here the batching rule is our own (``jax.custom_batching``): under
     ``vmap`` it is one unbatched ``lax.cond`` on *any* member's predicate, whose taken branch
     runs the vmapped ``fn`` and keeps ``default`` for the members that did not ask.  Unbatched it
-    is ``lax.cond``.  Only for solver internals that are never differentiated through (the
+    is ``lax.cond``.  ``batched="select"`` keeps ``lax.cond``'s vmap behaviour instead (the
+    vmapped branch for every member, then a select) for a cheap branch that nearly every member
+    takes: CG's skip of its last preconditioner application, where a conditional in every
+    batched CG iteration cost more than it saved (FEM thigh forward over 8 vmapped sites: 7.0 s
+    with the cond, 5.2 s with the select).  Only for solver internals that are never differentiated through (the
     solvers attach implicit derivatives; the polar rotation's fallback sits in the primal of a
     ``custom_jvp`` function).
 
@@ -117,6 +121,8 @@ def lazy_cond(pred, fn, default):
             out = jax.vmap(run, in_axes=axes, axis_size=axis_size)(consts)
             return [jnp.where(p.reshape((axis_size,) + (1,) * (o.ndim - 1)), o, a) for o, a in zip(out, d_full)]
 
+        if batched == "select":
+            return taken(), [True] * len(d)
         return jax.lax.cond(jnp.any(p), taken, lambda: d_full), [True] * len(d)
 
     out = cond(jnp.asarray(pred, bool), default_flat, list(closed.consts))
@@ -153,7 +159,7 @@ def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e
         # the loop is about to exit: skip the last preconditioner application (one host
         # triangular solve per inner solve with the LU preconditioner)
         last = (k + 1 >= maxiter) | ~(jnp.sqrt(_dot(r_new, r_new)) > stop) | bad
-        z_new = lazy_cond(~last, lambda: precond(r_new), jnp.zeros_like(r_new))
+        z_new = lazy_cond(~last, lambda: precond(r_new), jnp.zeros_like(r_new), batched="select")
         rz_new = _dot(r_new, z_new)
         beta = rz_new / jnp.where(rz == 0, 1.0, rz)
         p_new = z_new + beta * p
