@@ -57,9 +57,9 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   search) exit at once and the solver's rarely taken branches (PSD re-solve, gradient
   fallback) run only when some member takes them (:func:`tissuejax.solvers.linear.lazy_cond`,
   whose own batching rule makes it one unbatched ``lax.cond``: 256 slab scenarios 0.63 →
-  0.26 s each once it stopped being hoisted out of its loop); even so every batched
+  0.23 s each once it stopped being hoisted out of its loop); even so every batched
   iteration computes every member, so on a CPU — where a single solve's array operations are
-  already vectorised — the vmapped chunk only matches the loop (vmap/loop 1.02,
+  already vectorised — the vmapped chunk only matches the loop (vmap/loop 1.01,
   ``experiments/bench_batch.py``); it pays off where one member's arrays are too small to
   fill the machine (GPU).  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
   member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
