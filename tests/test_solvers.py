@@ -525,6 +525,10 @@ def test_lazy_cond_branch_is_not_hoisted_out_of_its_loop():
     np.testing.assert_allclose(np.asarray(g(X)), expect, rtol=1e-15)
     sel = jax.jit(jax.vmap(lambda x: lazy_cond(jnp.any(x < 0.0), lambda: jnp.sin(jnp.sin(2.0 * x)), 2.0 * x, batched="select")))
     np.testing.assert_allclose(np.asarray(sel(X)), expect, rtol=1e-15)
+    with pytest.raises(ValueError, match="batched must be"):
+        lazy_cond(True, lambda: 1.0, 0.0, batched="lazy")
+    with pytest.raises(TypeError, match="the default is"):
+        lazy_cond(True, lambda: (1.0, 2.0), 0.0)
 
 
 # ------------------------------------------------------------------------------ corotated LU

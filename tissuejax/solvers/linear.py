@@ -82,15 +82,17 @@ def lazy_cond(pred, fn, default, *, batched: str = "cond"):
     vmapped branch for every member, then a select) for a cheap branch that nearly every member
     takes: CG's skip of its last preconditioner application, where a conditional in every
     batched CG iteration cost more than it saved (FEM thigh forward over 8 vmapped sites: 7.0 s
-    with the cond, 5.2 s with the select).  Only for solver internals that are never differentiated through (the
-    solvers attach implicit derivatives; the polar rotation's fallback sits in the primal of a
-    ``custom_jvp`` function).
+    with the cond, 5.2 s with the select).  Only for solver internals that are never
+    differentiated through (the solvers attach implicit derivatives; the polar rotation's
+    fallback sits in the primal of a ``custom_jvp`` function).
 
     (The earlier form, a ``while_loop`` of zero or one trip, was not lazy under ``vmap``: XLA's
     while-loop invariant code motion hoisted the closure ``fn`` — its operands are all loop
     invariant — out of the batched loop, so it ran unconditionally; a callback in the branch hid
     that, being side-effecting.  Regression test:
     ``tests/test_solvers.py::test_lazy_cond_branch_is_not_hoisted_out_of_its_loop``.)"""
+    if batched not in ("cond", "select"):
+        raise ValueError(f"lazy_cond: batched must be 'cond' or 'select', got {batched!r}")
     closed, out_shape = jax.make_jaxpr(fn, return_shape=True)()
     out_tree = jax.tree.structure(out_shape)
     default_flat, default_tree = jax.tree.flatten(default)
