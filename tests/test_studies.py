@@ -124,9 +124,30 @@ def test_quick_study_cli(tmp_path):
     assert (d / "pareto.png").is_file() and (d / "summary.md").is_file()
 
 
+_FULL_STUDY = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+from tissuejax.studies import error_runtime
+res = error_runtime.run_study(error_runtime.FULL, sys.argv[1], log=lambda *a: None)
+print(json.dumps({"problems": error_runtime.check_invariants(res["rows"], res["refs"]),
+                  "scenes": sorted({r["scene"] for r in res["rows"]}),
+                  "statuses": sorted({r["status"] for r in res["rows"]})}))
+"""
+
+
 @pytest.mark.slow
 def test_full_study(tmp_path):
-    res = error_runtime.run_study(error_runtime.FULL, tmp_path, log=lambda *a: None)
-    assert error_runtime.check_invariants(res["rows"], res["refs"]) == []
-    assert {r["scene"] for r in res["rows"]} == set(problems.SCENES)
-    assert all(r["status"] in ("converged", "not converged", "diverged", "error") for r in res["rows"])
+    """The full study in a fresh process: after the other ~28 slow tests in one pytest process,
+    XLA's compiler crashed (SIGSEGV / SIGABRT inside ``backend_compile_and_load``) while
+    compiling one of the study's solves — also at the commit before this test ran this way —
+    while the study alone passes."""
+    import json
+
+    out = subprocess.run([sys.executable, "-c", _FULL_STUDY, str(tmp_path)], capture_output=True, text=True, timeout=3000,
+                         env=dict(os.environ, PYTHONPATH=ROOT))
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["problems"] == []
+    assert set(res["scenes"]) == set(problems.SCENES)
+    assert set(res["statuses"]) <= {"converged", "not converged", "diverged", "error"}
