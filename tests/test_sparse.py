@@ -432,3 +432,61 @@ def test_jit_and_vmap_over_params(beam, fem_setup):
     # a parameter gradient through the assembled product (d/dE of vᵀKv = vᵀKv / E for fixed ν)
     g = jax.jit(jax.grad(lambda E: jnp.sum(v * product(E))))(Es[1])
     np.testing.assert_allclose(g, jnp.sum(v * batched[1]) / Es[1], rtol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------
+# the product layout (sparse.operator) against SciPy, in both formats
+def _permuted_beam(beam, seed=3):
+    """The beam with its nodes in a random order: the block band is lost, so the pattern's
+    product layout is sliced block-ELL instead of block-DIA."""
+    perm = np.random.default_rng(seed).permutation(beam.n_nodes)
+    inv = np.argsort(perm)
+    return beam.nodes[perm], inv[np.asarray(beam.tets)]
+
+
+@pytest.mark.parametrize("order", ["natural", "permuted"])
+def test_operator_layout_matches_scipy_and_matvec(order):
+    base = tmesh.beam("base")  # 525 nodes: in natural order 15 block diagonals hold 1.29x its blocks
+    nodes, tets = (base.nodes, np.asarray(base.tets)) if order == "natural" else _permuted_beam(base)
+    pattern, (slots,) = sparse.make_pattern(len(nodes), [tets])
+    assert pattern.layout.fmt == ("dia" if order == "natural" else "ell")
+    rng = np.random.default_rng(0)
+    values = jnp.asarray(rng.standard_normal((pattern.n_blocks, 3, 3)))
+    v = jnp.asarray(rng.standard_normal((len(nodes), 3)))
+    K = sparse.to_scipy(pattern, values)
+    ref = (K @ np.asarray(v).reshape(-1)).reshape(-1, 3)
+    op_j = jax.jit(lambda a, b: sparse.operator(pattern, a)(b))
+    np.testing.assert_allclose(op_j(values, v), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(op_j(values, v), matvec_j(pattern, values, v), rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    # vmap over values and vectors (a batch of different matrices)
+    V2 = jnp.stack([values, 2.0 * values + 1.0])
+    v2 = jnp.stack([v, -v])
+    out = jax.vmap(lambda a, b: sparse.operator(pattern, a)(b))(V2, v2)
+    for i in range(2):
+        np.testing.assert_allclose(out[i], matvec_j(pattern, V2[i], v2[i]), rtol=1e-12, atol=1e-10)
+    # linear in both arguments: jvp with respect to the values and the vector
+    dV = jnp.asarray(rng.standard_normal(values.shape))
+    dv = jnp.asarray(rng.standard_normal(v.shape))
+    _, t = jax.jvp(lambda a, b: sparse.operator(pattern, a)(b), (values, v), (dV, dv))
+    np.testing.assert_allclose(t, matvec_j(pattern, dV, v) + matvec_j(pattern, values, dv), rtol=1e-11, atol=1e-10)
+    # and the reverse mode: the gradient of wᵀ K v with respect to v is Kᵀ w
+    w = jnp.asarray(rng.standard_normal(v.shape))
+    g = jax.grad(lambda b: jnp.sum(w * sparse.operator(pattern, values)(b)))(v)
+    np.testing.assert_allclose(np.asarray(g).reshape(-1), K.T @ np.asarray(w).reshape(-1), rtol=1e-11, atol=1e-10)
+    with pytest.raises(ValueError, match="values must have shape"):
+        sparse.operator(pattern, values[:-1])
+    with pytest.raises(ValueError, match="v must have shape"):
+        sparse.operator(pattern, values)(v[:-1])
+
+
+def test_operator_layout_with_anchored_spring_terms():
+    """A pattern with an isolated node (no element), a one-sided (anchored) spring and two terms
+    still multiplies exactly: padding slots contribute nothing."""
+    conn_a = np.array([[0, 1], [1, 2], [3, -1]])
+    conn_b = np.array([[0, 2, 4]])
+    pattern, _ = sparse.make_pattern(6, [conn_a, conn_b])
+    rng = np.random.default_rng(5)
+    values = jnp.asarray(rng.standard_normal((pattern.n_blocks, 3, 3)))
+    v = jnp.asarray(rng.standard_normal((6, 3)))
+    ref = (sparse.to_scipy(pattern, values) @ np.asarray(v).reshape(-1)).reshape(-1, 3)
+    np.testing.assert_allclose(sparse.operator(pattern, values)(v), ref, rtol=1e-12, atol=1e-13)

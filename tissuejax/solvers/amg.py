@@ -1040,15 +1040,17 @@ def _cycle(h: AMGHierarchy, k: int, B: jax.Array) -> jax.Array:
 
 def vcycle(h: AMGHierarchy, r: jax.Array) -> jax.Array:
     """One symmetric V(ν,ν) cycle from a zero initial guess, z = M⁻¹ r, M⁻¹ symmetric positive
-    definite.  r: flat (3N,) (cast to the hierarchy's dtype and back).  Jittable, usable in
-    ``lax.while_loop``."""
+    definite.  r: flat (3N,), or component-major (3, N) (returned in the same layout; cast to
+    the hierarchy's dtype and back).  Jittable, usable in ``lax.while_loop``."""
     if h.levels:
         n, b = h.levels[0].A.dense_shape[0], h.levels[0].A.block[0]
     else:
         n, b = int(h.coarse_inv.shape[0]), 3
-    if r.shape != (n,):
-        raise ValueError(f"vcycle: r has shape {tuple(r.shape)}, the hierarchy needs ({n},)")
     dt = h.coarse_inv.dtype
+    if r.shape == (b, n // b):  # component-major, the cycle's own layout
+        return _cycle(h, 0, r.astype(dt)).astype(r.dtype)
+    if r.shape != (n,):
+        raise ValueError(f"vcycle: r has shape {tuple(r.shape)}, the hierarchy needs ({n},) (or ({b}, {n // b}) component-major)")
     return _from_soa(_cycle(h, 0, _to_soa(r.astype(dt), b))).astype(r.dtype)
 
 

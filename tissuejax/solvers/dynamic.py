@@ -170,7 +170,7 @@ def stable_time_step(system, params, x, *, method: str = "power", iterations: in
     minv_sqrt = jnp.where(m > 0, 1.0 / jnp.sqrt(jnp.where(m > 0, m, 1.0)), 0.0)[:, None] * free
     if system.assembled:
         vals = sysm.hessian_values(system, params, x, project=True)
-        K = lambda v: sparse.matvec(system.pattern, vals, v)
+        K = sparse.operator(system.pattern, vals)
     else:
         K = lambda v: sysm.hvp(system, params, x, v)
     op = lambda u: minv_sqrt * K(minv_sqrt * u)  # symmetric M^{-1/2} K M^{-1/2}

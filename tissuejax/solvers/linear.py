@@ -68,7 +68,9 @@ class CGInfo(NamedTuple):
 
 
 def _dot(a, b):
-    return jnp.sum(a * b)
+    """Σ a⊙b as a flat dot product: XLA's CPU backend runs ``jnp.sum(a * b)`` of a (N, 3) pair
+    as a fused reduce ~4× slower than ``dot`` (405 nodes: 4.0 against 0.9 µs)."""
+    return jnp.dot(a.reshape(-1), b.reshape(-1))
 
 
 def lazy_cond(pred, fn, default, *, batched: str = "cond"):
@@ -183,9 +185,11 @@ def _safe_inv3(D):
     return jnp.linalg.inv(Dsafe)
 
 
-def make_preconditioner(kind: str, pattern, values, amg=None) -> Callable:
+def make_preconditioner(kind: str, pattern, values, amg=None, *, components: bool = False) -> Callable:
     """P⁻¹ as a function (N,3) → (N,3) from assembled ``values`` on ``pattern``:
-    ``"none"``, ``"jacobi"``, ``"block_jacobi"`` or ``"amg"`` (needs an AMG hierarchy ``amg``)."""
+    ``"none"``, ``"jacobi"``, ``"block_jacobi"`` or ``"amg"`` (needs an AMG hierarchy ``amg``).
+    ``components``: the function acts on component-major (3,N) vectors instead (the layout of
+    :meth:`tissuejax.solvers.sparse.Operator.components`)."""
     if kind == "none":
         return lambda r: r
     if kind == "lu":
@@ -195,14 +199,21 @@ def make_preconditioner(kind: str, pattern, values, amg=None) -> Callable:
             raise ValueError("preconditioner 'amg' needs an AMG hierarchy (built by the static/implicit driver)")
         from . import amg as amg_mod
 
+        if components:
+            return lambda r: amg_mod.vcycle(amg, r)
         return lambda r: amg_mod.vcycle(amg, r.reshape(-1)).reshape(r.shape)
     D = sparse.diagonal_blocks(pattern, values)
     if kind == "jacobi":
         d = jnp.diagonal(D, axis1=-2, axis2=-1)
         dinv = jnp.where(d > 0, 1.0 / jnp.where(d > 0, d, 1.0), 1.0)
+        if components:
+            dinv = dinv.T
         return lambda r: dinv * r
     if kind == "block_jacobi":
         Dinv = _safe_inv3(D)
+        if components:  # z[c] = Σ_d Dinv[c, d] ⊙ r[d], (3, 3, N) ⊙ (3, N)
+            DinvT = jnp.transpose(Dinv, (1, 2, 0))
+            return lambda r: DinvT[:, 0] * r[0] + DinvT[:, 1] * r[1] + DinvT[:, 2] * r[2]
         return lambda r: jnp.einsum("nij,nj->ni", Dinv, r)
     raise ValueError(f"unknown preconditioner {kind!r}; valid: {list(PRECONDITIONERS)}")
 

@@ -171,7 +171,7 @@ def _values(system, params, quad, x, project):
 def _operator(opts, system, params, load, quad, x, values):
     free = sysm.free_mask(system, x.dtype)
     if opts.operator == "assembled":
-        return lambda v: sparse.matvec(system.pattern, values, v)
+        return sparse.operator(system.pattern, values)
 
     def mv(v):
         hv = jax.jvp(lambda y: _grad(system, params, load, quad, y), (x,), (free * v,))[1]
@@ -189,6 +189,12 @@ def _inner_solve(opts, system, values, matvec, b, amg, plan, rtol, P=None):
         return linear.direct(system.pattern, values, b)
     if opts.linear == "sor":
         return linear.sor(system.pattern, values, plan, b, omega=opts.sor_omega, rtol=rtol, max_sweeps=opts.lin_maxiter)
+    if P is None and isinstance(matvec, sparse.Operator):
+        # assembled CG runs on component-major (3, N) vectors, where the block-DIA product
+        # reads contiguous rows (slab, 405 nodes: 12.6 against 16.3 µs per CG iteration)
+        Pc = linear.make_preconditioner(opts.precond, system.pattern, values, amg, components=True)
+        u, info = linear.cg(matvec.components, b.T, None, Pc, rtol=rtol, maxiter=opts.lin_maxiter)
+        return u.T, info
     # matrix-free CG has no assembled diagonal: it runs unpreconditioned
     if P is None and opts.operator == "assembled":
         P = linear.make_preconditioner(opts.precond, system.pattern, values, amg)
@@ -300,7 +306,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             # descent direction): redo this iteration with PSD-projected element Hessians
             def projected():
                 vp = _values(system, params, quad, x, True)
-                dp, ip = _inner_solve(opts, system, vp, lambda v: sparse.matvec(system.pattern, vp, v), -g, amg, plan, eta, P)
+                dp, ip = _inner_solve(opts, system, vp, sparse.operator(system.pattern, vp), -g, amg, plan, eta, P)
                 return free * dp, ip
 
             redo = (info.negative_curvature | bad_dir) & ~idle
@@ -405,9 +411,7 @@ def _attach_jvp(opts, primals, tangents):
         # not stop-gradient: custom_linear_solve differentiates the matvec (the tangent's own
         # dependence on x* and θ) for higher-order derivatives; the solve itself is never unrolled
         values = _values(system, params, quad, x, project=False)
-
-        def matvec(v):
-            return sparse.matvec(system.pattern, values, v)
+        matvec = sparse.operator(system.pattern, values)
     else:
         values = None
 
@@ -429,8 +433,10 @@ def _attach_jvp(opts, primals, tangents):
             rot = linear.node_rotations(system.pattern, xs, linear.lu_reference(handle, xs)) if opts.lu_corotate else None
             P = linear.lu_preconditioner(handle, rot)
             return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
-        P = linear.make_preconditioner("block_jacobi", system.pattern, values) if values is not None else None
-        return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
+        if values is not None:  # (matvec is this Operator: CG on component-major vectors, as in the solve)
+            P = linear.make_preconditioner("block_jacobi", system.pattern, values, components=True)
+            return linear.cg(matvec.components, rhs_.T, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0].T
+        return linear.cg(mv, rhs_, None, None, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
 
     dx_free = jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True)
     # the primal output is the re-attached x as well (an outer derivative of a jvp's primal)

@@ -21,7 +21,7 @@ All array code (:func:`assemble`, :func:`matvec`, :func:`diagonal_blocks`,
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +32,8 @@ __all__ = [
     "make_pattern",
     "assemble",
     "matvec",
+    "operator",
+    "Operator",
     "diagonal_blocks",
     "apply_dirichlet",
     "to_scipy",
@@ -47,14 +49,18 @@ class BlockPattern:
     row (B,) int32 block rows, sorted (ties by column); col (B,) int32 block columns;
     diag (N,) int32 slot of each node's diagonal block (always present); mirror (B,) int32
     slot of the transposed block (col[b], row[b]).  The pattern is structurally symmetric:
-    (i, j) is a block iff (j, i) is.  Arrays are PyTree leaves; ``n_nodes`` = N and
-    ``n_blocks`` = B are static.
+    (i, j) is a block iff (j, i) is.  ``layout``: the pattern in the fast product format of
+    the AMG level operators (:class:`tissuejax.solvers.amg.BlockOp`, block-DIA for a banded
+    node order, sliced block-ELL otherwise) whose ``values`` hold, per stored scalar, its index
+    in ``values.reshape(-1)`` of a value array (9B: zero padding), for :func:`operator`.
+    Arrays are PyTree leaves; ``n_nodes`` = N and ``n_blocks`` = B are static.
     """
 
     row: jax.Array
     col: jax.Array
     diag: jax.Array
     mirror: jax.Array
+    layout: Any
     n_nodes: int = dataclasses.field(metadata=dict(static=True))
     n_blocks: int = dataclasses.field(metadata=dict(static=True))
 
@@ -104,8 +110,38 @@ def make_pattern(n_nodes: int, conns: Sequence[np.ndarray]) -> tuple[BlockPatter
         a, b, ok = _pairs(c)
         s = np.where(ok, np.searchsorted(uk, np.where(ok, a * N + b, 0)), B)
         slots.append(jnp.asarray(s.astype(np.int32)))
-    pattern = BlockPattern(row=jnp.asarray(row), col=jnp.asarray(col), diag=jnp.asarray(diag), mirror=jnp.asarray(mirror), n_nodes=N, n_blocks=B)
+    pattern = BlockPattern(row=jnp.asarray(row), col=jnp.asarray(col), diag=jnp.asarray(diag), mirror=jnp.asarray(mirror),
+                           layout=_layout(N, row, col), n_nodes=N, n_blocks=B)
     return pattern, tuple(slots)
+
+
+def _layout(N: int, row: np.ndarray, col: np.ndarray):
+    """The :class:`~tissuejax.solvers.amg.BlockOp` layout of the block pattern (row, col),
+    with slot maps as values.  The layout is built by :func:`~tissuejax.solvers.amg.block_operator`
+    (which picks block-DIA or sliced block-ELL) from a matrix whose scalar entry (b, c, d) holds
+    9b + 3c + d + 1, so each stored scalar names its source (0: padding); every stored 3×3
+    block must be one whole pattern block or padding, and ``values`` become the slot of each
+    stored block (B: padding): (n_diag, N) for block-DIA, (n_q, K_q) per ELL bucket."""
+    import scipy.sparse as sp
+
+    from . import amg
+
+    B = row.size
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=N))]).astype(np.int64)
+    code = (np.arange(9 * B, dtype=np.float64) + 1.0).reshape(B, 3, 3)
+    op = amg.block_operator(sp.bsr_matrix((code, col.astype(np.int64), indptr), shape=(3 * N, 3 * N)), 3, dtype=np.float64)
+    maps = []
+    for v in op.values:
+        v = np.asarray(v)
+        # back to (…, 3, 3) blocks: DIA (3, 3, D, N) → (D, N, 3, 3); ELL (n, 3, 3K) → (n, K, 3, 3)
+        blk = np.transpose(v, (2, 3, 0, 1)) if op.fmt == "dia" else np.transpose(v.reshape(v.shape[0], 3, -1, 3), (0, 2, 1, 3))
+        code_of = np.rint(blk).astype(np.int64)
+        slot = np.where(code_of[..., 0, 0] > 0, (code_of[..., 0, 0] - 1) // 9, B)
+        want = np.where((slot < B)[..., None, None], 9 * slot[..., None, None] + 3 * np.arange(3)[:, None] + np.arange(3) + 1, 0)
+        if not (np.array_equal(code_of, blk) and np.array_equal(code_of, want)):
+            raise ValueError("internal: the product layout of the block pattern does not hold whole 3x3 blocks (or float64 is off)")
+        maps.append(jnp.asarray(slot.astype(np.int32)))
+    return dataclasses.replace(op, values=tuple(maps))
 
 
 def _materialize(a):
@@ -197,6 +233,50 @@ def matvec(pattern: BlockPattern, values, v) -> jax.Array:
     vc = v[pattern.col].astype(jnp.result_type(values.dtype, v.dtype))
     prod = values[:, :, 0] * vc[:, None, 0] + values[:, :, 1] * vc[:, None, 1] + values[:, :, 2] * vc[:, None, 2]
     return jax.ops.segment_sum(prod, pattern.row, num_segments=pattern.n_nodes, indices_are_sorted=True)
+
+
+class Operator:
+    """K as a product for many right-hand sides with the same values (see :func:`operator`):
+    ``op(v)`` for node-major (N,3) vectors, ``op.components(u)`` for component-major (3,N)
+    vectors u[c, i] = v[i, c] (the layout in which block-DIA reads contiguous rows; CG runs in
+    it, :func:`tissuejax.solvers.newton.minimize`)."""
+
+    def __init__(self, pattern: BlockPattern, op: Any, dtype):
+        self.pattern, self.op, self.dtype = pattern, op, dtype
+
+    def __call__(self, v: jax.Array) -> jax.Array:
+        from . import amg
+
+        _check_vector(self.pattern, v)
+        return amg.block_matvec(self.op, v.astype(jnp.result_type(self.dtype, v.dtype)).reshape(-1)).reshape(v.shape)
+
+    def components(self, u: jax.Array) -> jax.Array:
+        from . import amg
+
+        if u.shape != (3, self.pattern.n_nodes):
+            raise ValueError(f"u must have shape (3, {self.pattern.n_nodes}) (component-major), got {tuple(u.shape)}")
+        return amg.block_matvec(self.op, u.astype(jnp.result_type(self.dtype, u.dtype)))
+
+
+def operator(pattern: BlockPattern, values) -> Operator:
+    r"""v ↦ K v for many products with the same ``values`` (an iterative solve): an
+    :class:`Operator` (``op(v)`` on (N,3), ``op.components(u)`` on (3,N)).
+
+    The blocks are gathered once into ``pattern.layout`` (the AMG operators' product format,
+    :func:`tissuejax.solvers.amg.block_matvec`: block-DIA, a sum of statically shifted slices
+    with no gather, when the node order is banded; sliced block-ELL otherwise), so no product
+    runs the serial scatter of XLA's CPU segment sum (:func:`matvec`).  Measured on the 405-node
+    slab (4,797 blocks, block-DIA holding 1.27× the blocks, float64, one core): 13 µs (node-major)
+    and 7 µs (component-major) against 48 µs per product.  Same value as :func:`matvec` up to
+    summation order; jittable, vmappable and differentiable."""
+    _check_values(pattern, values)
+    padded = jnp.concatenate([values, jnp.zeros((1, 3, 3), values.dtype)])  # slot B: padding
+    lay = pattern.layout
+    if lay.fmt == "dia":  # (D, N) slots → (3, 3, D, N)
+        vals = tuple(jnp.transpose(padded[m], (2, 3, 0, 1)) for m in lay.values)
+    else:  # (n_q, K) slots → (n_q, 3, 3K)
+        vals = tuple(jnp.transpose(padded[m], (0, 2, 1, 3)).reshape(m.shape[0], 3, 3 * m.shape[1]) for m in lay.values)
+    return Operator(pattern, dataclasses.replace(lay, values=tuple(_materialize(v) for v in vals)), values.dtype)
 
 
 def diagonal_blocks(pattern: BlockPattern, values) -> jax.Array:
