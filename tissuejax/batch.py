@@ -59,9 +59,11 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   whose own batching rule makes it one unbatched ``lax.cond``: 256 slab scenarios 0.63 →
   0.23 s each once it stopped being hoisted out of its loop); even so every batched
   iteration computes every member, so on a CPU — where a single solve's array operations are
-  already vectorised — the vmapped chunk only matches the loop (vmap/loop 1.01,
-  ``experiments/bench_batch.py``); it pays off where one member's arrays are too small to
-  fill the machine (GPU).  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
+  already vectorised — the vmapped chunk is slower than the loop (vmap/loop 0.53 since the
+  CG products run in the block-DIA layout, :func:`tissuejax.solvers.sparse.operator`: 0.21
+  against 0.11 s per scenario; it was 1.01 before, ``experiments/bench_batch.py``); it pays
+  off where one member's arrays are too small to fill the machine (GPU).  On a CPU use
+  ``loop=True`` / ``--loop``.  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
   member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
   iteration; the chunk runs 5–9 Newton iterations per point (its slowest member's) with
   130–390 CG iterations each, ≈ 6× one member's CG work, while one batched CG iteration
