@@ -62,10 +62,10 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter, scipy_budget_s=No
     calls = dict(prob.calls)
     r_cold = prob.residual(z)  # the final point re-evaluated by cold solves, as scipy's residual is
     r = info["r"][: prob.n_data] * float(prob.data.sigma[0])
-    out = {"case": name, "model": model_name, "method": "tissuejax LM (jacfwd through the solves" + (", parameter groups, warm-started equilibria)" if prob.warm_capable else ")"),
+    out = {"case": name, "model": model_name, "method": "tissuejax LM (jacfwd through the solves" + (", parameter groups, warm-started equilibria)" if prob.warm_capable else (", trial points with their Jacobian)" if info.get("joint_trials") else ")")),
            "jacobian_directions": prob.jacobian_directions, "params": len(z0), "samples": prob.n_data,
            "wall_s": round(wall, 3), "compile_s": round(compile_j, 3), "simulator_calls": calls["jacobian"] + calls["residual"],
-           "jacobian_calls": calls["jacobian"], "forward_calls": calls["residual"], "rejected_trials": info.get("rejected_trials"), "iterations": info["iterations"],
+           "jacobian_calls": calls["jacobian"], "forward_calls": calls["residual"], "rejected_trials": info.get("rejected_trials"), "joint_trials": info.get("joint_trials"), "iterations": info["iterations"],
            "final_cost": info["cost"], "final_cost_cold": 0.5 * float(r_cold @ r_cold), "rms_N": float(np.sqrt(np.mean(r**2))), "status": info["status"],
            "cost_history": info["history"], "elapsed_s": [round(t, 3) for t in info["elapsed"]], "machine": machine()}
     print(json.dumps(out), flush=True)

@@ -377,7 +377,8 @@ def _progress(msg: str, show: bool) -> None:
 
 
 def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1e-3, xtol: float = 1e-6, ftol: float = 1e-6,
-                        max_step: float = 1.0, progress: bool = True, tag: str = "", warm: bool = True) -> tuple[np.ndarray, dict]:
+                        max_step: float = 1.0, progress: bool = True, tag: str = "", warm: bool = True,
+                        joint: bool | str = "auto", joint_ratio: float = 1.5) -> tuple[np.ndarray, dict]:
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
@@ -393,14 +394,45 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
 
     ``warm`` (models with ``curves_state``): trial points start their equilibria from the
     accepted point's, moved by their first-order change, and the Jacobian at an accepted point
-    from the trial's converged equilibria (:class:`Problem`, warm starts)."""
+    from the trial's converged equilibria (:class:`Problem`, warm starts).
+
+    ``joint`` (models without warm starts): where a Jacobian call costs about as much as a
+    forward call (≤ ``joint_ratio`` × the fastest forward call seen, both timed during the fit:
+    the tangent solves reuse the forward's factorisation or active set, e.g. the LEM), each
+    trial point is evaluated with its Jacobian in one call, so an accepted trial needs no
+    second call; a rejected one wastes the Jacobian part.  ``"auto"`` (default) decides from
+    the timings after the first iteration; True / False force it."""
+    if joint not in (True, False, "auto"):
+        raise ValueError(f"joint must be True, False or 'auto', got {joint!r}")
     z = np.asarray(z0, float)
     warm = warm and prob.warm_capable
     state = None
+    t_fwd, t_jac = [], []  # wall times of forward-only and Jacobian calls [s]
+
+    def jac_call(zz):
+        t = time.perf_counter()
+        out = prob.residual_and_jacobian(zz)
+        t_jac.append(time.perf_counter() - t)
+        return out
+
+    def fwd_call(zz):
+        t = time.perf_counter()
+        out = prob.residual(zz)
+        t_fwd.append(time.perf_counter() - t)
+        return out
+
+    def use_joint() -> bool:
+        if warm or joint is False:
+            return False
+        if joint is True:
+            return True
+        # the first call of each kind may include compilation: decide on the fastest seen
+        return len(t_fwd) >= 1 and len(t_jac) >= 2 and min(t_jac) <= joint_ratio * min(t_fwd)
+
     if warm:
         r, J, state = prob.residual_and_jacobian_warm(z)
     else:
-        r, J = prob.residual_and_jacobian(z)
+        r, J = jac_call(z)
     f = 0.5 * float(r @ r)
     if not np.isfinite(f):
         raise FloatingPointError("the residual at the start point is not finite; check the start values and the recording")
@@ -410,6 +442,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     elapsed = [0.0]  # wall time [s] at which each cost in ``hist`` was reached (after the start point)
     status = "max_iter"
     rejected = 0
+    joint_used = False
     _progress(f"  {tag}LM   0: cost {f:.6e}", progress)
     for it in range(max_iter):
         A = J.T @ J
@@ -427,16 +460,20 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
             # parameter running off to a bound (a vanishing damping) must not freeze the others
             step = np.clip(step, -max_step, max_step)
             z_try = z + step
+            J_try = None
             if warm:
                 r_try, st_try = prob.residual_warm(z_try, state)
+            elif use_joint():
+                r_try, J_try = jac_call(z_try)
+                joint_used = True
             else:
-                r_try = prob.residual(z_try)
+                r_try = fwd_call(z_try)
             f_try = 0.5 * float(r_try @ r_try)
             if np.isfinite(f_try) and f_try < f:
                 if warm:
                     r_try, J_try, st_try = prob.residual_and_jacobian_warm(z_try, st_try)
-                else:
-                    r_try, J_try = prob.residual_and_jacobian(z_try)
+                elif J_try is None:
+                    r_try, J_try = jac_call(z_try)
                 if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
                     if rejected_here == 0:  # no decrease of μ right after an increase (see docstring)
                         mu = max(mu / 10, 1e-12)
@@ -461,7 +498,8 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         if rel_dec < ftol:
             status = "ftol"
             break
-    return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "elapsed": elapsed, "J": J, "r": r, "rejected_trials": rejected}
+    return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "elapsed": elapsed, "J": J, "r": r, "rejected_trials": rejected,
+                "joint_trials": joint_used}
 
 
 def adam_lbfgs(prob: Problem, z0, *, adam_steps: int = 30, lbfgs_steps: int = 40, lr: float = 0.05, gtol: float = 1e-8,

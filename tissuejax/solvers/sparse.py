@@ -21,7 +21,7 @@ All array code (:func:`assemble`, :func:`matvec`, :func:`diagonal_blocks`,
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -51,8 +51,8 @@ class BlockPattern:
     slot of the transposed block (col[b], row[b]).  The pattern is structurally symmetric:
     (i, j) is a block iff (j, i) is.  ``layout``: the pattern in the fast product format of
     the AMG level operators (:class:`tissuejax.solvers.amg.BlockOp`, block-DIA for a banded
-    node order, sliced block-ELL otherwise) whose ``values`` hold, per stored scalar, its index
-    in ``values.reshape(-1)`` of a value array (9B: zero padding), for :func:`operator`.
+    node order, sliced block-ELL otherwise) whose ``values`` hold the slot of each stored 3×3
+    block (B: zero padding), for :func:`operator`.
     Arrays are PyTree leaves; ``n_nodes`` = N and ``n_blocks`` = B are static.
     """
 
