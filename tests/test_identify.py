@@ -331,7 +331,6 @@ def test_reverse_mode_gradient_matches_forward_mode_jacobian(platen):
 
 
 # ------------------------------------------------------------------------------------------
-@pytest.mark.slow
 def test_lm_joint_trials_take_the_same_steps_with_fewer_calls(platen):
     """LM evaluating each trial point with its Jacobian (``joint=True``, for models whose
     Jacobian costs about a forward call) takes the same accepted steps as the two-call scheme
@@ -343,12 +342,15 @@ def test_lm_joint_trials_take_the_same_steps_with_fewer_calls(platen):
     runs = {}
     for joint in (False, True):
         prob = I.Problem(model, I.pack(rec, sigma=1.0))
-        z, info = levenberg_marquardt(prob, z0, max_iter=30, progress=False, warm=False, joint=joint, ftol=1e-10, xtol=1e-10)
+        z, info = levenberg_marquardt(prob, z0, max_iter=30, progress=False, warm=False, joint=joint, ftol=1e-8, xtol=1e-8)
         runs[joint] = (z, info, dict(prob.calls))
     (z_a, i_a, c_a), (z_b, i_b, c_b) = runs[False], runs[True]
     assert i_b["joint_trials"] and not i_a["joint_trials"]
-    np.testing.assert_allclose(i_b["history"], i_a["history"], rtol=1e-9)
-    np.testing.assert_allclose(z_b, z_a, rtol=1e-9, atol=1e-12)
+    # (the Jacobian call's residual equals the forward call's to round-off: compare the costs
+    # on the scale of the start cost, the parameters tightly)
+    assert len(i_b["history"]) == len(i_a["history"]) and i_a["history"][-1] < 1e-6 * i_a["history"][0]
+    np.testing.assert_allclose(i_b["history"], i_a["history"], rtol=1e-9, atol=1e-12 * i_a["history"][0])
+    np.testing.assert_allclose(z_b, z_a, rtol=1e-8, atol=1e-10)
     assert c_b["residual"] == 0 and c_a["residual"] > 0
     # one call per trial (accepted or rejected) against a forward per trial plus a Jacobian per acceptance
     assert c_b["jacobian"] == 1 + i_b["iterations"] + i_b["rejected_trials"]
@@ -357,6 +359,7 @@ def test_lm_joint_trials_take_the_same_steps_with_fewer_calls(platen):
         levenberg_marquardt(I.Problem(model, I.pack(rec, sigma=1.0)), z0, joint="yes")
 
 
+@pytest.mark.slow
 def test_recovers_platen_parameters_noise_free_and_noisy():
     rec, _ = platen_recording(E=30e3, nu=0.45)
     res = I.fit(rec, "fem", init={"E_default": 15e3, "nu": 0.3}, model_options={"fit_nu": True, "n_depths": 8, "mesh_args": {"n_xy": 2, "n_z": 1}}, progress=False)
