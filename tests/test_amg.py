@@ -165,6 +165,10 @@ def test_vcycle_jittable_and_dtype(base):
     np.testing.assert_allclose(np.asarray(vcycle_j(h, 3.0 * r)), 3.0 * np.asarray(z), rtol=1e-12,
                                atol=1e-12 * float(jnp.abs(z).max()))
     assert float(jnp.abs(z[jnp.asarray(fixed.reshape(-1))]).max()) == 0.0  # zero residual on fixed DOFs stays zero
+    # the component-major (3, N) input (Newton's CG layout) gives the same cycle, transposed
+    zc = jax.jit(amg.vcycle)(h, r.reshape(-1, 3).T)
+    assert zc.shape == (3, r.size // 3)
+    np.testing.assert_allclose(np.asarray(zc.T).reshape(-1), np.asarray(z), rtol=1e-12, atol=1e-12 * float(jnp.abs(z).max()))
 
 
 def test_refresh_scaled_matrix_equals_fresh_setup(base):

@@ -473,10 +473,15 @@ def test_operator_layout_matches_scipy_and_matvec(order):
     w = jnp.asarray(rng.standard_normal(v.shape))
     g = jax.grad(lambda b: jnp.sum(w * sparse.operator(pattern, values)(b)))(v)
     np.testing.assert_allclose(np.asarray(g).reshape(-1), K.T @ np.asarray(w).reshape(-1), rtol=1e-11, atol=1e-10)
+    # the component-major product (the layout Newton's CG runs in)
+    comp_j = jax.jit(lambda a, b: sparse.operator(pattern, a).components(b))
+    np.testing.assert_allclose(comp_j(values, v.T).T, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
     with pytest.raises(ValueError, match="values must have shape"):
         sparse.operator(pattern, values[:-1])
     with pytest.raises(ValueError, match="v must have shape"):
         sparse.operator(pattern, values)(v[:-1])
+    with pytest.raises(ValueError, match="component-major"):
+        sparse.operator(pattern, values).components(v)
 
 
 def test_operator_layout_with_anchored_spring_terms():
