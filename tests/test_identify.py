@@ -359,6 +359,112 @@ def test_lm_joint_trials_take_the_same_steps_with_fewer_calls(platen):
         levenberg_marquardt(I.Problem(model, I.pack(rec, sigma=1.0)), z0, joint="yes")
 
 
+class _LinearProblem:
+    """A duck-typed :class:`~tissuejax.identify.Problem` for the LM alone: the straight line
+    plus a bounded step, m(t) = a t + b + g h(t) with b ≥ 0 ("log"), a > 0 ("log") and
+    g ∈ (0, 0.45) ("bounded"), against data y(t); exact Jacobian by forward mode."""
+
+    warm_capable = False
+
+    def __init__(self, y, t, h, init=(1.0, 1.0, 0.1)):
+        import jax
+
+        self.params = (M.Param("a", "N/m", init[0]), M.Param("b", "N", init[1]),
+                       M.Param("g", "1", init[2], lower=0.0, upper=0.45, transform="bounded"))
+        self.y, self.t, self.h = y, t, h
+        self.calls = {"residual": 0, "jacobian": 0, "gradient": 0}
+
+        def res(z):
+            p = M.to_physical(self.params, z)
+            return p["a"] * t + p["b"] + p["g"] * h - y
+
+        self._r = jax.jit(res)
+        self._J = jax.jit(jax.jacfwd(res))
+
+    def z0(self):
+        return M.to_unconstrained(self.params, {q.name: q.init for q in self.params})
+
+    def residual(self, z):
+        self.calls["residual"] += 1
+        return np.asarray(self._r(jnp.asarray(z)))
+
+    def residual_and_jacobian(self, z):
+        self.calls["jacobian"] += 1
+        return np.asarray(self._r(jnp.asarray(z))), np.asarray(self._J(jnp.asarray(z)))
+
+
+def test_bounded_step_is_linear_in_the_transforms_bounded_coordinate():
+    """u' = u (1 + Δz) for "log" (u = p/p₀), u' = u + u(1 − u) Δz for the sigmoid transforms,
+    clipped to ±Z_BOUND at a bound; components not near a bound take z + Δz; the returned
+    linear step is the clipped one."""
+    from tissuejax.identify.fit import Z_BOUND, bounded_step
+
+    z = np.array([-3.0, -3.0, 3.0, 2.5, 0.3])
+    dz = np.array([-0.5, -1.2, 0.4, 40.0, 0.7])
+    near = np.array([True, True, True, True, False])
+    logistic = np.array([False, False, True, True, True])
+    zn, at, dz_lin = bounded_step(z, dz, near, logistic)
+    sig = lambda x: 1.0 / (1.0 + np.exp(-x))  # noqa: E731
+    assert zn[0] == pytest.approx(np.log(np.exp(-3.0) * 0.5), rel=1e-12)
+    u = sig(3.0)
+    un = u + u * (1 - u) * 0.4
+    assert zn[2] == pytest.approx(np.log(un / (1 - un)), rel=1e-12)
+    assert (zn[1], zn[3]) == (-Z_BOUND, Z_BOUND) and at.tolist() == [False, True, False, True, False]
+    assert zn[4] == pytest.approx(1.0)
+    # the linear model's step: Δz itself, or (u_bound − u)/(du/dz) where clipped at a bound
+    u3 = sig(2.5)
+    np.testing.assert_allclose(dz_lin, [-0.5, -1.0, 0.4, (1.0 - u3) / (u3 * (1 - u3)), 0.7], rtol=1e-12)
+
+
+def test_lm_pins_parameters_whose_optimum_lies_at_a_bound():
+    """The data need b < 0 and g = 0.6 > 0.45: the constrained optimum has b = 0 and g = 0.45
+    (then a is the 1-D least-squares slope).  LM with ``pin_bounds`` reaches it, reports both
+    pinned on the right side, with fewer calls than the plain re-parametrised LM and a cost no
+    higher; the report flags both as at their bounds."""
+    from tissuejax.identify.fit import levenberg_marquardt
+
+    t = np.linspace(0.0, 1.0, 41)
+    h = (t > 0.5).astype(float)
+    y = 2.0 * t - 0.3 + 0.6 * h
+    runs = {}
+    for pin in (True, False):
+        prob = _LinearProblem(y, t, h)
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=200, progress=False, warm=False, ftol=1e-12, xtol=1e-12, pin_bounds=pin)
+        runs[pin] = (z, info, sum(prob.calls.values()), M.to_physical(prob.params, z))
+    z, info, calls, p = runs[True]
+    assert sorted(info["pinned"]) == [("b", -1), ("g", 1)]
+    a_opt = float(t @ (y - 0.45 * h) / (t @ t))
+    assert float(p["a"]) == pytest.approx(a_opt, rel=1e-9)
+    assert float(p["b"]) < 1e-10 and float(p["g"]) == pytest.approx(0.45, rel=1e-10)
+    f_opt = 0.5 * float(np.sum((a_opt * t + 0.45 * h - y) ** 2))
+    assert info["cost"] == pytest.approx(f_opt, rel=1e-9)
+    z_u, info_u, calls_u, _ = runs[False]
+    assert info_u["pinned"] == [] and info["cost"] <= info_u["cost"] * (1 + 1e-12)
+    assert calls < calls_u
+
+
+def test_lm_releases_a_pinned_parameter_when_the_gradient_turns_away_from_its_bound():
+    """From a slope 50× too steep the first steps drive b (or g) to its lower bound, where it
+    is pinned; once a has come down the data need b = 0.2 and g = 0.3 inside their bounds: the
+    KKT sign test releases the pinned one, the step in its bounded coordinate brings it back,
+    and LM reaches the interior optimum in no more iterations than without pinning."""
+    from tissuejax.identify.fit import levenberg_marquardt
+
+    t = np.linspace(0.0, 1.0, 41)
+    h = (t > 0.5).astype(float)
+    y = 2.0 * t + 0.2 + 0.3 * h
+    its = {}
+    for pin in (True, False):
+        prob = _LinearProblem(y, t, h, init=(100.0, 1.0, 0.05))
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=200, progress=False, warm=False, ftol=1e-14, xtol=1e-14, pin_bounds=pin)
+        p = M.to_physical(prob.params, z)
+        np.testing.assert_allclose([float(p["a"]), float(p["b"]), float(p["g"])], [2.0, 0.2, 0.3], rtol=1e-8)
+        assert info["pinned"] == []
+        its[pin] = (info["iterations"], info["releases"])
+    assert its[True][1] >= 1 and its[False][1] == 0
+    assert its[True][0] <= its[False][0]
+
+
 @pytest.mark.slow
 def test_recovers_platen_parameters_noise_free_and_noisy():
     rec, _ = platen_recording(E=30e3, nu=0.45)
@@ -371,7 +477,7 @@ def test_recovers_platen_parameters_noise_free_and_noisy():
 
     s = report.summarize(res2)
     for p in s["parameters"]:
-        assert abs(p["value"] - p["truth"]) <= 2 * p["se"], p
+        assert p["se"] is not None and abs(p["value"] - p["truth"]) <= 2 * p["se"], p  # (None: left at a bound)
 
 
 def _mass_spring_truth(model, rng):
@@ -401,7 +507,7 @@ def test_recovers_mass_spring_thigh_parameters():
     from tissuejax.identify import report
 
     s = report.summarize(res2)
-    bad = [p for p in s["parameters"] if abs(p["value"] - p["truth"]) > 2 * p["se"]]
+    bad = [p for p in s["parameters"] if p["se"] is None or abs(p["value"] - p["truth"]) > 2 * p["se"]]
     assert len(bad) <= 1, bad  # 2 SE is a 95 % interval: allow one of the 11 to fall outside
 
 

@@ -198,7 +198,7 @@ def test_block_indented_by_a_sphere_noise_free_and_noisy():
 
     s = report.summarize(res2)
     for p in s["parameters"]:
-        assert abs(p["value"] - p["truth"]) <= 2 * p["se"], p
+        assert p["se"] is not None and abs(p["value"] - p["truth"]) <= 2 * p["se"], p  # (None: left at a bound)
 
 
 @pytest.mark.slow

@@ -12,8 +12,10 @@ Methods:
 * ``"lm"`` — Levenberg–Marquardt (the seed's nonlinear least squares, SPEC §2.5):
   (JᵀJ + μ diag(JᵀJ)) Δz = −Jᵀr with the Jacobian from forward-mode products
   (``jax.jacfwd`` through the solves: one tangent solve per parameter and equilibrium, all
-  tangents sharing one factorisation); μ ÷10 on success, ×10 on failure; stop on a relative
-  step < ``xtol`` or relative decrease < ``ftol``.
+  tangents sharing one factorisation); μ ÷10 on a good success, ×10 on failure; near a bound
+  of its transform a component steps linearly in the bounded coordinate and is pinned at the
+  bound when a step reaches it, released when the gradient turns away (an active set on top of
+  the re-parametrisation); stop on a relative step < ``xtol`` or relative decrease < ``ftol``.
 * ``"adam-lbfgs"`` — optax Adam for ``adam_steps`` steps, then optax L-BFGS (zoom line search),
   gradients by reverse mode through the solves (one adjoint solve per equilibrium).
 
@@ -314,13 +316,15 @@ class Problem:
         r, (X, fr, ok) = w["trial"](jnp.asarray(z), self._D, X0, f0, dX0, a0, jnp.asarray(True))
         return self._rows(np.asarray(r)), {"X": X, "f_ref": fr, "ok": ok, "z": z}
 
-    def residual_warm(self, z, state: dict) -> tuple[np.ndarray, dict]:
+    def residual_warm(self, z, state: dict, dz: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
         """(r(z), state at z) starting every equilibrium from ``state`` (a Jacobian call's state:
-        its equilibria plus dX/dz (z − state's z))."""
+        its equilibria plus dX/dz Δz).  Δz = z − state's z, or ``dz``: the step in the
+        coordinates the step was linear in (LM's steps in a bounded coordinate near a bound,
+        :func:`bounded_step`), where the first-order predictor is consistent."""
         w = self._fns["warm"]
         z = np.asarray(z, float)
         if "dX" in state:
-            dz = z - state["z"]
+            dz = z - state["z"] if dz is None else np.asarray(dz, float)
             dep = w["dep"] if w["dep"] is not None else np.ones((state["X"].shape[0], dz.size), bool)
             a = (dep * dz[None, :]) @ np.eye(state["dX"].shape[-1])[w["color"]]  # (S, C)
             dX = state["dX"]
@@ -376,15 +380,77 @@ def _progress(msg: str, show: bool) -> None:
         print(msg, file=sys.stderr, flush=True)
 
 
+#: z of a parameter pinned at a bound of its transform: p₀e^(−30) ≈ 1e-13 p₀ ("log"), σ(±30) within
+#: 1e-13 of 0 / 1 (the sigmoid transforms)
+Z_BOUND = 30.0
+#: |z| beyond which a step toward that bound is applied in the transform's bounded coordinate
+Z_NEAR = 2.0
+#: a pinned component is released when the Newton step of the bounded coordinate away from its
+#: bound, (du/dz)(−gᵢ/Aᵢᵢ), exceeds this (u = p/p₀ or σ(z)): below it the sign of gᵢ is round-off
+RELEASE_DU = 1e-6
+#: gain ratio (actual / Gauss–Newton-predicted decrease) above which an accepted first trial lowers μ
+RHO_DECREASE = 0.75
+
+
+def bound_sides(params) -> tuple[np.ndarray, np.ndarray]:
+    """Which ends of z are bounds of each parameter's transform: (z → −∞, z → +∞) as bool (P,)
+    arrays.  ``"log"``: the lower bound 0 only; ``"bounded"`` / ``"logbounded"``: both."""
+    lo = np.ones(len(params), bool)
+    hi = np.array([q.transform != "log" for q in params], bool)
+    return lo, hi
+
+
+def _dudz(z: np.ndarray, logistic: np.ndarray) -> np.ndarray:
+    """du/dz of the bounded coordinate: e^z ("log"), σ(z)(1 − σ(z)) (the sigmoid transforms)."""
+    sig = 1.0 / (1.0 + np.exp(-np.clip(z, -700.0, 700.0)))
+    return np.where(logistic, sig * (1.0 - sig), np.exp(np.minimum(z, 700.0)))
+
+
+def bounded_step(z: np.ndarray, dz: np.ndarray, near: np.ndarray, logistic: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""Apply the step Δz to the components ``near`` a bound in the transform's bounded
+    coordinate u, to first order: u' = u + (du/dz) Δz, clipped at the bound.
+
+    ``"log"`` (``logistic`` False): u = e^z = p/p₀, u' = u (1 + Δz), bound u = 0.
+    Sigmoid transforms: u = σ(z) ∈ (0, 1) (for ``"logbounded"`` the fraction of ln p),
+    u' = u + u (1 − u) Δz, bounds 0 and 1.  A u' at or past a bound (within e^(−Z_BOUND)) gives
+    z' = ∓Z_BOUND and is flagged.  Returns (z' (P,), at_bound (P,) bool, Δz_lin (P,)): Δz_lin
+    is the step the linear model took, (u'_clipped − u)/(du/dz) — Δz where not ``near`` — for
+    the predicted decrease and the warm-start predictor; components not ``near`` are z + Δz."""
+    z_new = z + dz
+    dz_lin = np.array(dz, float)
+    at = np.zeros(z.shape, bool)
+    tiny = math.exp(-Z_BOUND)
+    for i in np.nonzero(near)[0]:
+        if logistic[i]:
+            u = 1.0 / (1.0 + math.exp(-z[i]))
+            un = u + u * (1.0 - u) * dz[i]
+            if un <= tiny or un >= 1.0 - tiny:
+                z_new[i], at[i] = (-Z_BOUND if un <= tiny else Z_BOUND), True
+                dz_lin[i] = ((0.0 if un <= tiny else 1.0) - u) / (u * (1.0 - u))
+            else:
+                z_new[i] = math.log(un / (1.0 - un))
+        else:
+            un = math.exp(z[i]) * (1.0 + dz[i])
+            if un <= tiny:
+                z_new[i], at[i] = -Z_BOUND, True
+                dz_lin[i] = -1.0
+            else:
+                z_new[i] = math.log(un)
+    return z_new, at, dz_lin
+
+
 def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1e-3, xtol: float = 1e-6, ftol: float = 1e-6,
                         max_step: float = 1.0, progress: bool = True, tag: str = "", warm: bool = True,
-                        joint: bool | str = "auto", joint_ratio: float = 1.5) -> tuple[np.ndarray, dict]:
+                        joint: bool | str = "auto", joint_ratio: float = 1.5, pin_bounds: bool = True) -> tuple[np.ndarray, dict]:
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
     of the unconstrained parameters).  A trial that lowers the cost is accepted, else μ ← 10 μ
     and the step is retried.  On acceptance μ ← μ/10 only if the first trial of this iteration
-    was accepted; after a rejection μ stays at the value that worked.  (The plain ×10/÷10 rule
+    was accepted and the gain ratio ρ = (actual decrease) / (the Gauss–Newton model's
+    decrease −gᵀΔ − ½ΔᵀJᵀJΔ) exceeds :data:`RHO_DECREASE`; after a rejection, or on a poor
+    model, μ stays at the value that worked (LEM per site with bound pinning: 43 → 40 calls,
+    14 → 7 rejected trials; mass-spring thigh unchanged).  (The plain ×10/÷10 rule
     oscillates, one rejected trial per iteration: mass-spring thigh 106 calls, 33 rejected,
     against 79 and 16 with this rule, at the same final cost; LEM per site 234 against 214.
     Tried and not kept: Nielsen's gain-ratio rule (crept on the thigh fit), ÷3/×2 ("delayed
@@ -401,7 +467,22 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     the tangent solves reuse the forward's factorisation or active set, e.g. the LEM), each
     trial point is evaluated with its Jacobian in one call, so an accepted trial needs no
     second call; a rejected one wastes the Jacobian part.  ``"auto"`` (default) decides from
-    the timings after the first iteration; True / False force it."""
+    the timings after the first iteration; True / False force it.
+
+    ``pin_bounds``: a parameter that runs to a bound of its transform (z → −∞ for ``"log"``,
+    z → ±∞ for the sigmoid transforms) creeps there: near the bound p(z) saturates, so each
+    step in z moves p less than the Gauss–Newton model predicted (the LEM per-site fit took 85
+    iterations, 60 of them for one elasticity walking to 0 and a Prony weight to its upper
+    bound).  So a step toward a bound of a component already near it (|z| > :data:`Z_NEAR`)
+    is applied in the transform's bounded coordinate (:func:`bounded_step`: p/p₀ or σ(z),
+    linearly, clipped at the bound), uncapped; a rejected trial raises μ as any other (a
+    retry of the plain step at the same μ was tried: in the LEM fit it was always rejected
+    too, 12 wasted calls).  A component an accepted trial put at its bound is pinned there:
+    z = ±:data:`Z_BOUND`, it leaves the step (the reduced system is solved) and the ``xtol``
+    norms.  It is released, and moves freely again, when the gradient turns away from the
+    bound: the KKT sign of (Jᵀr)ᵢ, once the bounded coordinate's Newton step away from the
+    bound exceeds :data:`RELEASE_DU` (below it the sign is round-off).  ``info["pinned"]`` lists the parameters pinned at
+    the end with their side (−1 lower, +1 upper)."""
     if joint not in (True, False, "auto"):
         raise ValueError(f"joint must be True, False or 'auto', got {joint!r}")
     z = np.asarray(z0, float)
@@ -429,6 +510,12 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         # the first call of each kind may include compilation: decide on the fastest seen
         return len(t_fwd) >= 1 and len(t_jac) >= 2 and min(t_jac) <= joint_ratio * min(t_fwd)
 
+    P = z.size
+    lo_side, hi_side = bound_sides(prob.params) if pin_bounds else (np.zeros(P, bool), np.zeros(P, bool))
+    logistic = np.array([q.transform != "log" for q in prob.params], bool)
+    pinned = np.zeros(P, bool)
+    side = np.zeros(P)  # pinned components: the bound they sit at (−1: z → −∞, +1: z → +∞)
+    bound_trials = releases = 0
     if warm:
         r, J, state = prob.residual_and_jacobian_warm(z)
     else:
@@ -447,22 +534,42 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     for it in range(max_iter):
         A = J.T @ J
         g = J.T @ r
-        D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.max(np.diag(A)), 1e-300)))
+        # release a pinned parameter whose descent direction −gᵢ points away from its bound
+        # (the Newton step of the bounded coordinate u away from the bound, (du/dz)(−gᵢ/Aᵢᵢ), must
+        # exceed RELEASE_DU: at z = ±30 the column is ~1e-13 and the sign of gᵢ alone is round-off)
+        du_dz = _dudz(z, logistic)
+        du_newton = -du_dz * g / np.maximum(np.diag(A), 1e-300)
+        release = pinned & (du_newton * side < -RELEASE_DU)
+        releases += int(release.sum())
+        pinned &= ~release
+        side[~pinned] = 0.0
+        free = ~pinned
+        if not free.any():
+            status = "all_at_bounds"
+            break
+        Af, gf = A[np.ix_(free, free)], g[free]
+        D = np.diag(np.maximum(np.diag(Af), 1e-12 * max(np.max(np.diag(Af)), 1e-300)))
         accepted = False
         rejected_here = 0
         for _ in range(12):
             try:
-                step = -np.linalg.solve(A + mu * D, g)
+                raw = np.zeros(P)
+                raw[free] = -np.linalg.solve(Af + mu * D, gf)
             except np.linalg.LinAlgError:
                 mu *= 10
                 continue
             # cap each component in the unconstrained space (|Δz_i| ≤ max_step e-folds): a
             # parameter running off to a bound (a vanishing damping) must not freeze the others
-            step = np.clip(step, -max_step, max_step)
-            z_try = z + step
+            step = np.clip(raw, -max_step, max_step)
+            near = free & ((lo_side & (z < -Z_NEAR)) | (hi_side & (z > Z_NEAR)))
+            if near.any():
+                z_try, at, dz_lin = bounded_step(z, np.where(near, raw, step), near, logistic)
+                bound_trials += 1
+            else:
+                z_try, at, dz_lin = z + step, np.zeros(P, bool), step
             J_try = None
             if warm:
-                r_try, st_try = prob.residual_warm(z_try, state)
+                r_try, st_try = prob.residual_warm(z_try, state, dz=dz_lin)
             elif use_joint():
                 r_try, J_try = jac_call(z_try)
                 joint_used = True
@@ -475,7 +582,9 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
                 elif J_try is None:
                     r_try, J_try = jac_call(z_try)
                 if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
-                    if rejected_here == 0:  # no decrease of μ right after an increase (see docstring)
+                    pred = -(g @ dz_lin + 0.5 * dz_lin @ (A @ dz_lin))  # the Gauss–Newton model's decrease
+                    rho = (f - f_try) / pred if pred > 0 else 0.0
+                    if rejected_here == 0 and rho > RHO_DECREASE:  # no decrease of μ right after an increase, nor on a poor model (docstring)
                         mu = max(mu / 10, 1e-12)
                     accepted = True
                     break
@@ -485,8 +594,11 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         if not accepted:
             status = "no_decrease"
             break
+        pinned |= at
+        side[at] = np.sign(z_try[at])
+        step = z_try - z
         rel_dec = (f - f_try) / max(f, 1e-300)
-        rel_step = np.linalg.norm(step) / max(np.linalg.norm(z_try), 1.0)
+        rel_step = np.linalg.norm(step[~pinned]) / max(np.linalg.norm(z_try[~pinned]), 1.0)
         z, r, f, J = z_try, r_try, f_try, J_try
         state = st_try if warm else None
         hist.append(f)
@@ -499,7 +611,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
             status = "ftol"
             break
     return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "elapsed": elapsed, "J": J, "r": r, "rejected_trials": rejected,
-                "joint_trials": joint_used}
+                "joint_trials": joint_used, "pinned": [(prob.params[i].name, int(side[i])) for i in np.nonzero(pinned)[0]], "bound_trials": bound_trials, "releases": releases}
 
 
 def adam_lbfgs(prob: Problem, z0, *, adam_steps: int = 30, lbfgs_steps: int = 40, lr: float = 0.05, gtol: float = 1e-8,

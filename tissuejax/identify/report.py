@@ -54,25 +54,33 @@ def truth_value(name: str, gt: dict | None):
 
 
 def _covariance(res: FitResult) -> dict[str, Any]:
+    """Gauss–Newton covariance s² (JᵀJ)⁻¹ of the free parameters, mapped to physical units.
+    Parameters LM left pinned at a bound (``info["pinned"]``) are held there: they are not in
+    the inversion, their SE is NaN and their correlations 0 (at a bound the Jacobian column
+    vanishes, and an SE from it would be meaningless)."""
     prob = res.problem
     J = np.asarray(res.info["J"])
     r = np.asarray(res.info["r"])
     n, P = prob.n_data, J.shape[1]
-    dof = max(n - P, 1)
+    at_bound = {name for name, _ in res.info.get("pinned", ())}
+    free = np.array([q.name not in at_bound for q in prob.params], bool)
+    Jf = J[:, free]
+    dof = max(n - int(free.sum()), 1)
     s2 = float(r[:n] @ r[:n]) / dof
-    A = J.T @ J
+    A = Jf.T @ Jf
     scale = np.sqrt(np.maximum(np.diag(A), 1e-300))
     As = A / np.outer(scale, scale)
-    ev = np.linalg.eigvalsh(As)
+    ev = np.linalg.eigvalsh(As) if As.size else np.ones(1)
     cond = float(ev[-1] / max(ev[0], 1e-300))
-    cov_z = s2 * np.linalg.pinv(As, rcond=1e-13) / np.outer(scale, scale)
+    cov_z = np.zeros((P, P))
+    cov_z[np.ix_(free, free)] = s2 * np.linalg.pinv(As, rcond=1e-13) / np.outer(scale, scale)
     dpdz = np.asarray(jax.jacfwd(lambda z: jnp.stack(list(to_physical(prob.params, z).values())))(jnp.asarray(res.z))).diagonal()
     cov = cov_z * np.outer(dpdz, dpdz)
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    se = np.where(free, np.sqrt(np.maximum(np.diag(cov), 0.0)), np.nan)
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     corr = np.where(np.isfinite(corr), corr, 0.0)
-    return {"s2": s2, "dof": dof, "cond": cond, "cov": cov, "se": se, "corr": corr}
+    return {"s2": s2, "dof": dof, "cond": cond, "cov": cov, "se": se, "corr": corr, "free": free}
 
 
 def summarize(res: FitResult) -> dict[str, Any]:
@@ -84,19 +92,23 @@ def summarize(res: FitResult) -> dict[str, Any]:
     params = []
     for i, q in enumerate(prob.params):
         v = res.values[q.name]
-        row = {"name": q.name, "value": v, "unit": q.unit, "se": float(cv["se"][i]), "rel_se": float(cv["se"][i] / abs(v)) if v else None,
+        se_i = float(cv["se"][i]) if cv["free"][i] else None  # None: held at its bound (flagged)
+        row = {"name": q.name, "value": v, "unit": q.unit, "se": se_i, "rel_se": se_i / abs(v) if (v and se_i is not None) else None,
                "start": q.init, "bounds": [q.lower, q.upper if math.isfinite(q.upper) else None], "transform": q.transform, "doc": q.doc}
         t = truth_value(q.name, gt)
         if t is not None:
             row["truth"] = t
             row["error_rel"] = (v - t) / t if t else None
-            row["within_2se"] = bool(abs(v - t) <= 2 * cv["se"][i])
+            row["within_2se"] = bool(abs(v - t) <= 2 * se_i) if se_i is not None else None
         params.append(row)
     flags = []
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
             if abs(cv["corr"][i, j]) > CORR_FLAG:
                 flags.append({"pair": [names[i], names[j]], "correlation": float(cv["corr"][i, j]), "note": "not separable by these data"})
+    for name, side in res.info.get("pinned", ()):
+        flags.append({"parameter": name, "at_bound": "lower" if side < 0 else "upper",
+                      "note": f"at its {'lower' if side < 0 else 'upper'} bound: the data push it there (its SE is not meaningful)"})
     for row in params:
         if row["rel_se"] is not None and row["rel_se"] > REL_SE_FLAG:
             flags.append({"parameter": row["name"], "rel_se": row["rel_se"], "note": "poorly determined (SE > 50 % of the value)"})
@@ -236,7 +248,8 @@ def format_summary(s: dict) -> str:
     for p in s["parameters"]:
         t = f"{p['truth']:11.5g}" if "truth" in p else " " * 11
         e = f"{100 * p['error_rel']:7.2f}%" if p.get("error_rel") is not None else ""
-        lines.append(f"{p['name']:22s} {p['value']:12.6g} {p['se']:11.3g} {p['unit']:6s} {t} {e}")
+        se = f"{p['se']:11.3g}" if p["se"] is not None else f"{'at bound':>11s}"
+        lines.append(f"{p['name']:22s} {p['value']:12.6g} {se} {p['unit']:6s} {t} {e}")
     o = s["errors"]["overall"]
     lines.append(f"force error overall: RMS {o['rms_N']:.4g} N, max {o['max_N']:.4g} N ({o['rel_rms_percent']:.2f} % of the peak force)")
     for name, e in s["errors"]["per_site"].items():
@@ -244,6 +257,8 @@ def format_summary(s: dict) -> str:
     for f in s["identifiability_flags"]:
         if "pair" in f:
             lines.append(f"  flag: {f['pair'][0]} and {f['pair'][1]} correlated {f['correlation']:+.3f}: {f['note']}")
+        elif "at_bound" in f:
+            lines.append(f"  flag: {f['parameter']} {f['note']}")
         else:
             lines.append(f"  flag: {f['parameter']} relative SE {f['rel_se']:.2f}: {f['note']}")
     return "\n".join(lines)
