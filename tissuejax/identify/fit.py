@@ -12,7 +12,7 @@ Methods:
 * ``"lm"`` — Levenberg–Marquardt (the seed's nonlinear least squares, SPEC §2.5):
   (JᵀJ + μ diag(JᵀJ)) Δz = −Jᵀr with the Jacobian from forward-mode products
   (``jax.jacfwd`` through the solves: one tangent solve per parameter and equilibrium, all
-  tangents sharing one factorisation); μ ÷10 on a good success, ×10 on failure; near a bound
+  tangents sharing one factorisation); μ ÷10 on a good success, ×3 on failure; near a bound
   of its transform a component steps linearly in the bounded coordinate and is pinned at the
   bound when a step reaches it, released when the gradient turns away (an active set on top of
   the re-parametrisation); stop on a relative step < ``xtol`` or relative decrease < ``ftol``.
@@ -390,6 +390,11 @@ Z_NEAR = 2.0
 RELEASE_DU = 1e-6
 #: gain ratio (actual / Gauss–Newton-predicted decrease) above which an accepted first trial lowers μ
 RHO_DECREASE = 0.75
+#: μ factor after a rejected trial (μ falls by 10 after a good first trial)
+MU_UP = 3.0
+#: a rejected uncapped trial whose predicted decrease is below PRED_STOP · ftol · cost ends the fit
+#: (status "ftol": the Gauss–Newton model itself promises less than the tolerance)
+PRED_STOP = 0.1
 
 
 def bound_sides(params) -> tuple[np.ndarray, np.ndarray]:
@@ -445,12 +450,15 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
-    of the unconstrained parameters).  A trial that lowers the cost is accepted, else μ ← 10 μ
-    and the step is retried.  On acceptance μ ← μ/10 only if the first trial of this iteration
-    was accepted and the gain ratio ρ = (actual decrease) / (the Gauss–Newton model's
+    of the unconstrained parameters).  A trial that lowers the cost is accepted, else μ ← 3 μ
+    (:data:`MU_UP`; ×10 made the homogeneous LEM fit alternate between a rejected μ and one
+    ten times larger, 83 iterations and 126 calls, against 42 and 72 calls — and a lower final
+    cost — with ×3) and the step is retried; a rejected trial whose (uncapped) model decrease
+    is below :data:`PRED_STOP` · ``ftol`` · cost ends the fit as converged.  On acceptance
+    μ ← μ/10 only if the first trial of this iteration was accepted and the gain ratio ρ = (actual decrease) / (the Gauss–Newton model's
     decrease −gᵀΔ − ½ΔᵀJᵀJΔ) exceeds :data:`RHO_DECREASE`; after a rejection, or on a poor
-    model, μ stays at the value that worked (LEM per site with bound pinning: 43 → 40 calls,
-    14 → 7 rejected trials; mass-spring thigh unchanged).  (The plain ×10/÷10 rule
+    model, μ stays at the value that worked (LEM per site with bound pinning and ×10 on a
+    rejection: 43 → 40 calls, 14 → 7 rejected trials; mass-spring thigh unchanged).  (The plain ×10/÷10 rule
     oscillates, one rejected trial per iteration: mass-spring thigh 106 calls, 33 rejected,
     against 79 and 16 with this rule, at the same final cost; LEM per site 234 against 214.
     Tried and not kept: Nielsen's gain-ratio rule (crept on the thigh fit), ÷3/×2 ("delayed
@@ -576,13 +584,15 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
             else:
                 r_try = fwd_call(z_try)
             f_try = 0.5 * float(r_try @ r_try)
+            pred = -(g @ dz_lin + 0.5 * dz_lin @ (A @ dz_lin))  # the Gauss–Newton model's decrease
+            # converged when the uncapped LM step's model decrease is below the tolerance
+            tiny_pred = bool(np.all(dz_lin == raw) and 0.0 <= pred < PRED_STOP * ftol * f)
             if np.isfinite(f_try) and f_try < f:
                 if warm:
                     r_try, J_try, st_try = prob.residual_and_jacobian_warm(z_try, st_try)
                 elif J_try is None:
                     r_try, J_try = jac_call(z_try)
                 if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
-                    pred = -(g @ dz_lin + 0.5 * dz_lin @ (A @ dz_lin))  # the Gauss–Newton model's decrease
                     rho = (f - f_try) / pred if pred > 0 else 0.0
                     if rejected_here == 0 and rho > RHO_DECREASE:  # no decrease of μ right after an increase, nor on a poor model (docstring)
                         mu = max(mu / 10, 1e-12)
@@ -590,9 +600,11 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
                     break
             rejected += 1
             rejected_here += 1
-            mu *= 10
+            if tiny_pred:  # the model itself promises less than the tolerance: converged
+                break
+            mu *= MU_UP
         if not accepted:
-            status = "no_decrease"
+            status = "ftol" if tiny_pred else "no_decrease"
             break
         pinned |= at
         side[at] = np.sign(z_try[at])
