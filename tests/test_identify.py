@@ -420,7 +420,7 @@ def test_lm_pins_parameters_whose_optimum_lies_at_a_bound():
     """The data need b < 0 and g = 0.6 > 0.45: the constrained optimum has b = 0 and g = 0.45
     (then a is the 1-D least-squares slope).  LM with ``pin_bounds`` reaches it, reports both
     pinned on the right side, with fewer calls than the plain re-parametrised LM and a cost no
-    higher; the report flags both as at their bounds."""
+    higher; the report's covariance leaves both out (closed-form SE of a)."""
     from tissuejax.identify.fit import levenberg_marquardt
 
     t = np.linspace(0.0, 1.0, 41)
@@ -441,6 +441,18 @@ def test_lm_pins_parameters_whose_optimum_lies_at_a_bound():
     z_u, info_u, calls_u, _ = runs[False]
     assert info_u["pinned"] == [] and info["cost"] <= info_u["cost"] * (1 + 1e-12)
     assert calls < calls_u
+    # the report's covariance holds the pinned ones at their bound: SE of a alone, in closed
+    # form s² (tᵀt)⁻¹ with s² = ‖r‖² / (n − 1) (one free parameter)
+    import types
+
+    from tissuejax.identify import report
+
+    prob = _LinearProblem(y, t, h)
+    prob.n_data = t.size
+    cv = report._covariance(types.SimpleNamespace(problem=prob, info=info, z=z))
+    assert cv["free"].tolist() == [True, False, False] and np.isnan(cv["se"][1:]).all()
+    s2 = 2.0 * f_opt / (t.size - 1)
+    assert cv["se"][0] == pytest.approx(math.sqrt(s2 / float(t @ t)), rel=1e-6)
 
 
 def test_lm_releases_a_pinned_parameter_when_the_gradient_turns_away_from_its_bound():
