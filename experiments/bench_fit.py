@@ -39,6 +39,11 @@ from tissuejax import identify as I  # noqa: E402
 from tissuejax.identify.fit import levenberg_marquardt  # noqa: E402
 
 
+#: two final costs within this relative difference are the same (round-off of the sum of
+#: squares: the platen fit's two costs differ by 1.3e-15)
+COST_RTOL = 1e-12
+
+
 def machine():
     return {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__, "load_avg": os.getloadavg()}
 
@@ -106,14 +111,14 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter, scipy_budget_s=No
     ref = {"case": name, "model": model_name, "method": "scipy least_squares trf, 2-point FD Jacobian", "params": len(z0), "samples": prob.n_data,
            "wall_s": round(wall_s, 3), "compile_s": round(compile_r, 3), "simulator_calls": len(trace), "iterations": njev,
            "final_cost": cost_s, "rms_N": float(np.sqrt(np.mean(rs**2))), "status": msg, "stopped_at_budget": stopped,
-           "scipy_s_to_reach_our_final_cost": next((round(t, 3) for t, c in trace if c <= our_cost), None), "machine": machine()}
+           "scipy_s_to_reach_our_final_cost": next((round(t, 3) for t, c in trace if c <= our_cost * (1 + COST_RTOL)), None), "machine": machine()}
     print(json.dumps(ref), flush=True)
     # when did our LM first reach scipy's final cost (the "same or lower residual")?
-    reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= cost_s]
+    reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= cost_s * (1 + COST_RTOL)]
     t_reach = reach[0] if reach else None
     t_sc = ref["scipy_s_to_reach_our_final_cost"]
     print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "speedup_is_lower_bound": stopped,
-                      "cost_ratio_ours_over_scipy": info["cost"] / max(cost_s, 1e-300),
+                      "cost_ratio_ours_over_scipy": info["cost"] / max(cost_s, 1e-300), "same_cost_rtol": COST_RTOL,
                       "cost_ratio_both_cold": 0.5 * float(r_cold @ r_cold) / max(cost_s, 1e-300),
                       "ours_s_to_reach_scipy_final_cost": None if t_reach is None else round(t_reach, 3),
                       "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2),

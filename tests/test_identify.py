@@ -359,25 +359,16 @@ def test_lm_joint_trials_take_the_same_steps_with_fewer_calls(platen):
         levenberg_marquardt(I.Problem(model, I.pack(rec, sigma=1.0)), z0, joint="yes")
 
 
-class _LinearProblem:
-    """A duck-typed :class:`~tissuejax.identify.Problem` for the LM alone: the straight line
-    plus a bounded step, m(t) = a t + b + g h(t) with b ≥ 0 ("log"), a > 0 ("log") and
-    g ∈ (0, 0.45) ("bounded"), against data y(t); exact Jacobian by forward mode."""
+class _DuckProblem:
+    """A duck-typed :class:`~tissuejax.identify.Problem` for the LM alone: ``params`` and a
+    residual function ``res(z)``; exact Jacobian by forward mode; calls counted."""
 
     warm_capable = False
 
-    def __init__(self, y, t, h, init=(1.0, 1.0, 0.1)):
+    def _setup(self, res):
         import jax
 
-        self.params = (M.Param("a", "N/m", init[0]), M.Param("b", "N", init[1]),
-                       M.Param("g", "1", init[2], lower=0.0, upper=0.45, transform="bounded"))
-        self.y, self.t, self.h = y, t, h
         self.calls = {"residual": 0, "jacobian": 0, "gradient": 0}
-
-        def res(z):
-            p = M.to_physical(self.params, z)
-            return p["a"] * t + p["b"] + p["g"] * h - y
-
         self._r = jax.jit(res)
         self._J = jax.jit(jax.jacfwd(res))
 
@@ -391,6 +382,22 @@ class _LinearProblem:
     def residual_and_jacobian(self, z):
         self.calls["jacobian"] += 1
         return np.asarray(self._r(jnp.asarray(z))), np.asarray(self._J(jnp.asarray(z)))
+
+
+class _LinearProblem(_DuckProblem):
+    """The straight line plus a bounded step, m(t) = a t + b + g h(t) with b ≥ 0 ("log"),
+    a > 0 ("log") and g ∈ (0, 0.45) ("bounded"), against data y(t)."""
+
+    def __init__(self, y, t, h, init=(1.0, 1.0, 0.1)):
+        self.params = (M.Param("a", "N/m", init[0]), M.Param("b", "N", init[1]),
+                       M.Param("g", "1", init[2], lower=0.0, upper=0.45, transform="bounded"))
+        self.y, self.t, self.h = y, t, h
+
+        def res(z):
+            p = M.to_physical(self.params, z)
+            return p["a"] * t + p["b"] + p["g"] * h - y
+
+        self._setup(res)
 
 
 def test_bounded_step_is_linear_in_the_transforms_bounded_coordinate():
@@ -429,7 +436,7 @@ def test_lm_pins_parameters_whose_optimum_lies_at_a_bound():
     runs = {}
     for pin in (True, False):
         prob = _LinearProblem(y, t, h)
-        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=200, progress=False, warm=False, ftol=1e-12, xtol=1e-12, pin_bounds=pin)
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=200, progress=False, warm=False, ftol=1e-15, xtol=1e-15, pin_bounds=pin)  # (LM stops once its model promises < 0.1 ftol of the cost: parameters exact to ~sqrt(ftol))
         runs[pin] = (z, info, sum(prob.calls.values()), M.to_physical(prob.params, z))
     z, info, calls, p = runs[True]
     assert sorted(info["pinned"]) == [("b", -1), ("g", 1)]
@@ -475,6 +482,141 @@ def test_lm_releases_a_pinned_parameter_when_the_gradient_turns_away_from_its_bo
         its[pin] = (info["iterations"], info["releases"])
     assert its[True][1] >= 1 and its[False][1] == 0
     assert its[True][0] <= its[False][0]
+
+
+class _ColumnsProblem(_DuckProblem):
+    """r(z) = Σ_i p_i c_i(t) + noise(p) − y with p_i = p₀ e^{z_i} ("log") and optional
+    non-smooth noise δ·sign(sin(ω p_0)) (its derivative is 0: the Jacobian does not see it)."""
+
+    def __init__(self, y, cols, names, init, scale=False, noise=0.0):
+        import jax
+
+        self.params = tuple(M.Param(n, "1", v, scale=scale) for n, v in zip(names, init))
+        C = jnp.asarray(np.stack(cols, 1))
+
+        def res(z):
+            p = M.to_physical(self.params, z)
+            v = jnp.stack([p[n] for n in names])
+            out = C @ v - y
+            if noise:
+                out = out + noise * jax.lax.stop_gradient(jnp.sign(jnp.sin(1e5 * v[0])))
+            return out
+
+        self._setup(res)
+
+
+def _collinear_columns(b_true):
+    """Two nearly collinear columns t and t + 0.05 t² (a, b strongly correlated: LM in
+    z = ln p creeps along their curved valley) and data y = 2 t + b_true (t + 0.05 t²) + ripple."""
+    t = np.linspace(0.0, 1.0, 41)
+    c = t + 0.05 * t**2
+    y = 2.0 * t + b_true * c + 0.01 * np.sin(17.0 * t)
+    return t, c, y
+
+
+def test_lm_probes_the_bound_a_creeping_parameter_runs_to():
+    """The data need b < 0 (the ripple): in z the pair (a, b) walks its curved valley for ~40 iterations
+    while b creeps to 0.  After three steady steps of b toward 0 LM probes the bound (the
+    reduced problem with b pinned, solved by LM), adopts it, and ends at the constrained
+    optimum b = 0, a = tᵀy / tᵀt (closed form) in under half the calls of LM without probes."""
+    from tissuejax.identify.fit import levenberg_marquardt
+
+    t, c, y = _collinear_columns(0.0)
+    a_opt = float(t @ y / (t @ t))
+    f_opt = 0.5 * float(np.sum((a_opt * t - y) ** 2))
+    runs = {}
+    for probe in (True, False):
+        prob = _ColumnsProblem(y, [t, c], ["a", "b"], [1.0, 1.0])
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=300, progress=False, ftol=1e-12, xtol=1e-12, probe=probe)
+        p = M.to_physical(prob.params, z)
+        assert info["pinned"] == [("b", -1)], (probe, info["pinned"])
+        assert float(p["a"]) == pytest.approx(a_opt, rel=1e-9) and float(p["b"]) < 1e-10
+        assert info["cost"] == pytest.approx(f_opt, rel=1e-12)
+        runs[probe] = (sum(prob.calls.values()), info)
+    assert [q["params"] for q in runs[True][1]["probes"]] == [["b"]] and runs[True][1]["probes"][0]["adopted"]
+    assert runs[False][1]["probes"] == []
+    assert runs[True][0] <= 0.5 * runs[False][0], (runs[True][0], runs[False][0])
+    with pytest.raises(ValueError, match="pinned0"):  # a "log" parameter has no upper bound
+        levenberg_marquardt(prob, prob.z0(), pinned0=[0, 1], progress=False)
+
+
+def test_lm_releases_a_probed_parameter_whose_optimum_is_inside():
+    """The same valley with b* ≈ 0.14 > 0: the probe pins b at 0 and is adopted (it lowers the
+    cost on the way), the KKT test then releases b — its step solved in the bounded coordinate,
+    so the column of ~1e-13 at z = −30 is not damped away — and LM reaches the unconstrained
+    least-squares optimum, still in fewer calls than without probes."""
+    from tissuejax.identify.fit import levenberg_marquardt
+
+    t, c, y = _collinear_columns(0.2)
+    ab = np.linalg.lstsq(np.stack([t, c], 1), y, rcond=None)[0]
+    assert ab[1] > 0.1
+    f_opt = 0.5 * float(np.sum((np.stack([t, c], 1) @ ab - y) ** 2))
+    calls = {}
+    for probe in (True, False):
+        prob = _ColumnsProblem(y, [t, c], ["a", "b"], [1.0, 1.0])
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=300, progress=False, ftol=1e-12, xtol=1e-12, probe=probe)
+        p = M.to_physical(prob.params, z)
+        assert info["pinned"] == []
+        np.testing.assert_allclose([float(p["a"]), float(p["b"])], ab, rtol=1e-6)
+        assert info["cost"] == pytest.approx(f_opt, rel=1e-12)
+        calls[probe] = (sum(prob.calls.values()), info)
+    assert calls[True][1]["releases"] >= 1 and calls[True][1]["probes"][0]["adopted"]
+    assert calls[True][0] < calls[False][0]
+
+
+def test_scale_step_lands_a_homogeneous_model_in_one_trial():
+    """A force homogeneous of degree one in the ``scale`` parameters, the start 20× too stiff.
+    One parameter, r = k h − y (a modulus under prescribed displacement): the first trial
+    rescales k by the Gauss–Newton factor λ, which is the exact least-squares k, and the next
+    iteration's model promises nothing: 2 simulator calls, against ≥ 4 with the capped LM
+    steps (scale_step=False: 1 e-fold per step).  Two parameters, r = k₁ h₁ + k₂ h₂ − y: the
+    scale trial fixes the overall stiffness, LM the split, in fewer calls than without."""
+    from tissuejax.identify.fit import levenberg_marquardt
+
+    t = np.linspace(0.0, 1.0, 31)
+    h1, h2 = t, t**3
+    ripple = 1e-3 * np.sin(9.0 * t)
+    y = 0.05 * 3.0 * h1 + ripple
+    k_opt = float(h1 @ y / (h1 @ h1))
+    out = {}
+    for on in (True, False):
+        prob = _ColumnsProblem(y, [h1], ["k"], [3.0], scale=True)
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=50, progress=False, ftol=1e-12, xtol=1e-12, scale_step=on)
+        assert float(M.to_physical(prob.params, z)["k"]) == pytest.approx(k_opt, rel=1e-9)
+        out[on] = (sum(prob.calls.values()), info)
+    assert out[True][1]["scale_step"]["lambda"] == pytest.approx(k_opt / 3.0, rel=1e-10) and out[True][1]["scale_step"]["accepted"]
+    assert out[True][0] == 2 and out[True][1]["iterations"] == 1
+    assert out[False][0] >= 4 and out[False][1]["scale_step"] == {}
+    y2 = 0.05 * (3.0 * h1 + 1.0 * h2) + ripple
+    k12 = np.linalg.lstsq(np.stack([h1, h2], 1), y2, rcond=None)[0]
+    calls = {}
+    for on in (True, False):
+        prob = _ColumnsProblem(y2, [h1, h2], ["k1", "k2"], [3.0, 1.0], scale=True)
+        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=50, progress=False, ftol=1e-14, xtol=1e-14, scale_step=on)
+        p = M.to_physical(prob.params, z)
+        np.testing.assert_allclose([float(p["k1"]), float(p["k2"])], k12, rtol=1e-6)
+        calls[on] = sum(prob.calls.values())
+    assert calls[True] < calls[False], calls
+
+
+def test_lm_stops_at_the_noise_floor_of_a_non_smooth_cost():
+    """A cost with a non-smooth ripple of relative size ~1e-5 that the Jacobian cannot see:
+    near the optimum the model promises less than 1e-6 of the cost and the trials fail at
+    random.  LM stops after three such rejections ("noise") instead of raising μ twelve
+    times, within the ripple of the smooth optimum."""
+    from tissuejax.identify.fit import NOISE_REJECTS, levenberg_marquardt
+
+    t = np.linspace(0.0, 1.0, 41)
+    y = 2.0 * t + 0.01 * np.sin(17.0 * t)
+    a_opt = float(t @ y / (t @ t))
+    prob = _ColumnsProblem(y, [t], ["a"], [1.0], noise=1e-4)
+    # (ftol = xtol = 0: no tolerance can end the fit, only the noise test)
+    z, info = levenberg_marquardt(prob, prob.z0(), max_iter=100, progress=False, ftol=0.0, xtol=0.0)
+    assert info["status"] == "noise"
+    assert float(M.to_physical(prob.params, z)["a"]) == pytest.approx(a_opt, rel=1e-3)
+    f_smooth = 0.5 * float(np.sum((a_opt * t - y) ** 2))
+    assert abs(info["cost"] - f_smooth) <= 41 * 2e-4 * 0.05 + 41 * 1e-8
+    assert info["rejected_trials"] <= 4 * NOISE_REJECTS
 
 
 @pytest.mark.slow

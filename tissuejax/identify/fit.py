@@ -15,7 +15,11 @@ Methods:
   tangents sharing one factorisation); μ ÷10 on a good success, ×3 on failure; near a bound
   of its transform a component steps linearly in the bounded coordinate and is pinned at the
   bound when a step reaches it, released when the gradient turns away (an active set on top of
-  the re-parametrisation); stop on a relative step < ``xtol`` or relative decrease < ``ftol``.
+  the re-parametrisation); a component creeping toward a bound is probed there (the reduced
+  problem solved by a nested LM, adopted when it lowers the cost); the first trial rescales
+  the moduli jointly when the start's overall stiffness is far off; stop on a relative step
+  < ``xtol``, a relative decrease < ``ftol``, a model decrease below the tolerance, or at the
+  cost's noise floor (:func:`levenberg_marquardt`).
 * ``"adam-lbfgs"`` — optax Adam for ``adam_steps`` steps, then optax L-BFGS (zoom line search),
   gradients by reverse mode through the solves (one adjoint solve per equilibrium).
 
@@ -388,13 +392,39 @@ Z_NEAR = 2.0
 #: a pinned component is released when the Newton step of the bounded coordinate away from its
 #: bound, (du/dz)(−gᵢ/Aᵢᵢ), exceeds this (u = p/p₀ or σ(z)): below it the sign of gᵢ is round-off
 RELEASE_DU = 1e-6
+#: ... and the model's decrease of that step (:func:`_release_test`) exceeds PRED_NOISE · cost, and the last
+#: accepted step lowered the cost by less than this fraction (the reduced problem has nearly
+#: converged: a constraint is dropped only then, not on the way, the active-set rule)
+RELEASE_REL_DECREASE = 1e-3
 #: gain ratio (actual / Gauss–Newton-predicted decrease) above which an accepted first trial lowers μ
 RHO_DECREASE = 0.75
 #: μ factor after a rejected trial (μ falls by 10 after a good first trial)
 MU_UP = 3.0
-#: a rejected uncapped trial whose predicted decrease is below PRED_STOP · ftol · cost ends the fit
-#: (status "ftol": the Gauss–Newton model itself promises less than the tolerance)
+#: an uncapped LM step whose predicted decrease is below PRED_STOP · ftol · cost ends the fit
+#: before its trial is evaluated (status "ftol": the Gauss–Newton model promises less than the
+#: tolerance)
 PRED_STOP = 0.1
+#: NOISE_REJECTS rejected trials in one iteration whose predicted decrease is below PRED_NOISE ·
+#: cost end the fit (status "noise"): the cost is not smooth at that scale (solver tolerances,
+#: contact active sets), so the tolerance cannot be reached
+PRED_NOISE = 1e-6
+NOISE_REJECTS = 3
+#: a free component that moved toward one bound in this many consecutive accepted steps, with a
+#: relative decrease of the cost below PROBE_REL_DECREASE in the last, is probed at that bound
+#: (:func:`levenberg_marquardt`, ``probe``)
+PROBE_AFTER = 3
+PROBE_REL_DECREASE = 0.1
+#: ... and whose last two steps in the bounded coordinate were each at least this fraction of
+#: the one before (a component converging to an interior point takes shrinking steps)
+PROBE_STEADY = 0.8
+#: ... and has covered at least this fraction of its distance to the bound in this run of steps
+PROBE_TRAVEL = 0.1
+#: iterations of LM on the reduced problem of a probe; it is abandoned while above the cost it
+#: started from after PROBE_ITERS_MAX iterations, or when its gap to that cost exceeds PROBE_RATE ×
+#: its last decrease (at its pace it would need more iterations than that)
+PROBE_ITERS = 15
+PROBE_ITERS_MAX = 6
+PROBE_RATE = 1.0
 
 
 def bound_sides(params) -> tuple[np.ndarray, np.ndarray]:
@@ -409,6 +439,60 @@ def _dudz(z: np.ndarray, logistic: np.ndarray) -> np.ndarray:
     """du/dz of the bounded coordinate: e^z ("log"), σ(z)(1 − σ(z)) (the sigmoid transforms)."""
     sig = 1.0 / (1.0 + np.exp(-np.clip(z, -700.0, 700.0)))
     return np.where(logistic, sig * (1.0 - sig), np.exp(np.minimum(z, 700.0)))
+
+
+def _u(z: np.ndarray, logistic: np.ndarray) -> np.ndarray:
+    """The bounded coordinate: u = e^z = p/p₀ ("log"), u = σ(z) (the sigmoid transforms)."""
+    return np.where(logistic, 1.0 / (1.0 + np.exp(-np.clip(z, -700.0, 700.0))), np.exp(np.minimum(z, 700.0)))
+
+
+def _release_test(A: np.ndarray, g: np.ndarray, pinned: np.ndarray, du_dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""For each pinned component i, the Gauss–Newton step of its bounded coordinate u with the
+    free components F re-optimised, and that step's model decrease.
+
+    In u-scaled coordinates (column i × 1/(du/dz)ᵢ: at z = ±Z_BOUND the column is ~1e-13):
+    Sᵢ = Aᵢᵢ − A_iF A_FF⁻¹ A_Fi (the Schur complement), g̃ᵢ = gᵢ − A_iF A_FF⁻¹ g_F,
+    Δuᵢ = −g̃ᵢ / Sᵢ, gain ½ g̃ᵢ² / Sᵢ.  The diagonal alone (Aᵢᵢ) underestimates both when the
+    column is nearly collinear with the free ones (a modulus and a tension that trade off).
+    Returns (Δu (P,), gain (P,)), zero where not pinned."""
+    P = g.size
+    du, gain = np.zeros(P), np.zeros(P)
+    free = ~pinned
+    s = np.where(pinned, 1.0 / np.maximum(du_dz, 1e-300), 1.0)
+    As, gs = A * np.outer(s, s), g * s
+    AFF = As[np.ix_(free, free)]
+    reg = 1e-12 * max(float(np.max(np.diag(AFF))), 1e-300) if free.any() else 0.0
+    for i in np.nonzero(pinned)[0]:
+        if free.any():
+            a = As[free, i]
+            x = np.linalg.solve(AFF + reg * np.eye(AFF.shape[0]), np.stack([a, gs[free]], 1))
+            Si = As[i, i] - a @ x[:, 0]
+            gi = gs[i] - a @ x[:, 1]
+        else:
+            Si, gi = As[i, i], gs[i]
+        Si = max(Si, 1e-12 * max(As[i, i], 1e-300))
+        du[i], gain[i] = -gi / Si, 0.5 * gi * gi / Si
+    return du, gain
+
+
+def _scale_step(J: np.ndarray, r: np.ndarray, S: np.ndarray, min_log: float) -> np.ndarray | None:
+    r"""The Gauss–Newton step along the joint scaling of the parameters ``S`` (p_S → λ p_S).
+
+    With j = Σ_{i∈S} ∂r/∂z_i = dr/dλ at λ = 1 (z = ln(p/p₀)), the one-dimensional model
+    r(λ) ≈ r + (λ − 1) j gives λ = 1 − jᵀr / jᵀj, exact when the force is homogeneous of degree
+    one in p_S (elastic moduli, spring stiffnesses and damping coefficients under a prescribed
+    displacement).  Returns Δz (P,) = ln λ on S, or None when S is empty, λ ∉ [1e-3, 1e3] or
+    |ln λ| ≤ ``min_log`` (LM's cap on a step, ``max_step``: a scale error LM corrects in one step)."""
+    if not S.any():
+        return None
+    j = J[:, S].sum(axis=1)
+    jj = float(j @ j)
+    if not (jj > 0.0 and np.isfinite(jj)):
+        return None
+    lam = 1.0 - float(j @ r) / jj
+    if not (1e-3 <= lam <= 1e3) or abs(math.log(lam)) <= min_log:
+        return None
+    return np.where(S, math.log(lam), 0.0)
 
 
 def bounded_step(z: np.ndarray, dz: np.ndarray, near: np.ndarray, logistic: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -446,15 +530,16 @@ def bounded_step(z: np.ndarray, dz: np.ndarray, near: np.ndarray, logistic: np.n
 
 def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1e-3, xtol: float = 1e-6, ftol: float = 1e-6,
                         max_step: float = 1.0, progress: bool = True, tag: str = "", warm: bool = True,
-                        joint: bool | str = "auto", joint_ratio: float = 1.5, pin_bounds: bool = True) -> tuple[np.ndarray, dict]:
+                        joint: bool | str = "auto", joint_ratio: float = 2.0, pin_bounds: bool = True, pinned0=None,
+                        probe: bool = True, scale_step: bool = True, abort_above: float | None = None,
+                        _probed: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
     of the unconstrained parameters).  A trial that lowers the cost is accepted, else μ ← 3 μ
     (:data:`MU_UP`; ×10 made the homogeneous LEM fit alternate between a rejected μ and one
     ten times larger, 83 iterations and 126 calls, against 42 and 72 calls — and a lower final
-    cost — with ×3) and the step is retried; a rejected trial whose (uncapped) model decrease
-    is below :data:`PRED_STOP` · ``ftol`` · cost ends the fit as converged.  On acceptance
+    cost — with ×3) and the step is retried.  On acceptance
     μ ← μ/10 only if the first trial of this iteration was accepted and the gain ratio ρ = (actual decrease) / (the Gauss–Newton model's
     decrease −gᵀΔ − ½ΔᵀJᵀJΔ) exceeds :data:`RHO_DECREASE`; after a rejection, or on a poor
     model, μ stays at the value that worked (LEM per site with bound pinning and ×10 on a
@@ -462,9 +547,32 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     oscillates, one rejected trial per iteration: mass-spring thigh 106 calls, 33 rejected,
     against 79 and 16 with this rule, at the same final cost; LEM per site 234 against 214.
     Tried and not kept: Nielsen's gain-ratio rule (crept on the thigh fit), ÷3/×2 ("delayed
-    gratification"), geodesic acceleration.)  A trial costs one forward
+    gratification"), geodesic acceleration, a trust-region growth of the cap after good capped
+    steps (homogeneous LEM 35 → 100 calls), steps linear in p/p₀ for every ``"log"``
+    parameter (homogeneous LEM 35 → 181 calls).)  A trial costs one forward
     evaluation (``prob.residual``); the forward-mode Jacobian (``prob.residual_and_jacobian``,
     ≈ 5–8 forward evaluations for 19 parameters) is computed only at accepted points.
+
+    A capped step that is no descent of the model (predicted decrease ≤ 0: the clipping of
+    single components broke the coupled LM step) is not evaluated; μ rises.
+
+    Stops: ``xtol`` / ``ftol`` on an accepted step (relative step, relative decrease), unless a
+    pinned component is due for release at the new point (then LM goes on); before a
+    trial is evaluated, when the uncapped step's model decrease is below :data:`PRED_STOP` ·
+    ``ftol`` · cost (a first-order test, as scipy's ``gtol``: the parameters are then exact to
+    about √ftol); "noise" after :data:`NOISE_REJECTS` rejected trials in one iteration whose
+    model decrease was below :data:`PRED_NOISE` · cost (the cost is not smooth at that scale:
+    the LEM's contact active sets and solver tolerances give a ripple of ~3e-6 of the cost,
+    and the fit used to spend twelve calls raising μ there); an exact fit (cost 0).
+
+    ``scale_step``: parameters marked ``scale`` (:class:`~tissuejax.identify.models.Param`:
+    moduli, stiffnesses, damping coefficients, in which the force is homogeneous of degree one)
+    are first rescaled jointly by the Gauss–Newton factor λ (:func:`_scale_step`), when
+    |ln λ| > ``max_step`` — a start whose overall stiffness is off by more than LM's cap, which
+    capped steps would correct one e-fold at a time.  It is the first trial, uncapped,
+    evaluated with its Jacobian (where not ``warm``); a rejected one costs that call and LM
+    goes on at the same μ.  The FEM platen fit (one modulus, start 4.4× too stiff): 8 → 2
+    calls.  ``info["scale_step"]``: λ and whether it was accepted.
 
     ``warm`` (models with ``curves_state``): trial points start their equilibria from the
     accepted point's, moved by their first-order change, and the Jacobian at an accepted point
@@ -474,8 +582,11 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     forward call (≤ ``joint_ratio`` × the fastest forward call seen, both timed during the fit:
     the tangent solves reuse the forward's factorisation or active set, e.g. the LEM), each
     trial point is evaluated with its Jacobian in one call, so an accepted trial needs no
-    second call; a rejected one wastes the Jacobian part.  ``"auto"`` (default) decides from
-    the timings after the first iteration; True / False force it.
+    second call; a rejected one wastes the Jacobian part.  Joint trials win when
+    t_J (1 − P_accept) < t_F; ``joint_ratio`` = 2 assumes half the trials are accepted (at 1.5
+    the LEM, whose ratio is 1.45, flipped between the two with the timing noise: 70 or 110
+    calls for the same path).  ``"auto"`` (default) decides from the timings after the first
+    iteration; True / False force it.
 
     ``pin_bounds``: a parameter that runs to a bound of its transform (z → −∞ for ``"log"``,
     z → ±∞ for the sigmoid transforms) creeps there: near the bound p(z) saturates, so each
@@ -483,17 +594,45 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     iterations, 60 of them for one elasticity walking to 0 and a Prony weight to its upper
     bound).  So a step toward a bound of a component already near it (|z| > :data:`Z_NEAR`)
     is applied in the transform's bounded coordinate (:func:`bounded_step`: p/p₀ or σ(z),
-    linearly, clipped at the bound), uncapped; a rejected trial raises μ as any other (a
+    linearly, clipped at the bound), uncapped, and its step system is solved in u-scaled
+    columns; a rejected trial raises μ as any other (a
     retry of the plain step at the same μ was tried: in the LEM fit it was always rejected
     too, 12 wasted calls).  A component an accepted trial put at its bound is pinned there:
     z = ±:data:`Z_BOUND`, it leaves the step (the reduced system is solved) and the ``xtol``
     norms.  It is released, and moves freely again, when the gradient turns away from the
-    bound: the KKT sign of (Jᵀr)ᵢ, once the bounded coordinate's Newton step away from the
-    bound exceeds :data:`RELEASE_DU` (below it the sign is round-off).  ``info["pinned"]`` lists the parameters pinned at
-    the end with their side (−1 lower, +1 upper)."""
+    bound (:func:`_release_test`, the Schur complement over the free components): its Newton
+    step in u away from the bound must exceed :data:`RELEASE_DU` (below it the sign is
+    round-off), promise more than :data:`PRED_NOISE` · cost, and the last accepted step must
+    have lowered the cost by less than :data:`RELEASE_REL_DECREASE` (the active-set rule: a
+    bound is dropped once the reduced problem has nearly converged, not on the way — at the
+    start of a probe every pinned component looked releasable).  ``info["pinned"]`` lists the
+    parameters pinned at the end with their side (−1 lower, +1 upper).
+
+    ``probe`` (with ``pin_bounds``): a parameter whose optimum is at a bound it approaches
+    along a curved valley (the homogeneous LEM: the elasticity goes to 0 while the tension
+    takes over the load, 25 iterations of ~0.05 in z each) creeps there for tens of
+    iterations before |z| > :data:`Z_NEAR`.  A free component that moved toward one bound in
+    :data:`PROBE_AFTER` consecutive accepted steps, with steps of its bounded coordinate that
+    do not shrink (≥ :data:`PROBE_STEADY` × the one before, twice), after covering
+    :data:`PROBE_TRAVEL` of its distance to the bound, while the fit's relative decrease is
+    below :data:`PROBE_REL_DECREASE`, is probed once: LM (recursively, without the scale
+    step) solves the reduced problem with it pinned at that bound, from the current point.  The
+    probe is abandoned when its cost, still above the one it started from, falls by less than
+    its gap to it over :data:`PROBE_RATE` (or after :data:`PROBE_ITERS_MAX` iterations);
+    otherwise, once below, it runs to convergence (≤ :data:`PROBE_ITERS` iterations; probes
+    nested in it allowed, each component probed once) and is adopted.  An adopted probe that
+    converged ends the fit (its release tests ran at that point); one stopped by its budget
+    hands its point back to the main iteration.  Homogeneous LEM: 70 → 32 calls, per-site
+    LEM 43 → 15, both ending below scipy's cost; the mass-spring and FEM thigh fits do not
+    probe (:data:`PROBE_STEADY` 0.95 instead of 0.8 gave the homogeneous LEM a false probe of
+    a Prony weight and 44–48 calls).  ``info["probes"]``:
+    each probe's parameters, iterations, cost, status and whether it was adopted.
+
+    ``pinned0``: (P,) sides (−1, 0, +1) of components that start pinned at a bound of their
+    transform (the probes use it; a ``ValueError`` names a side the transform does not have)."""
     if joint not in (True, False, "auto"):
         raise ValueError(f"joint must be True, False or 'auto', got {joint!r}")
-    z = np.asarray(z0, float)
+    z = np.array(z0, float)  # a copy: pinned0 sets components in place
     warm = warm and prob.warm_capable
     state = None
     t_fwd, t_jac = [], []  # wall times of forward-only and Jacobian calls [s]
@@ -521,9 +660,23 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     P = z.size
     lo_side, hi_side = bound_sides(prob.params) if pin_bounds else (np.zeros(P, bool), np.zeros(P, bool))
     logistic = np.array([q.transform != "log" for q in prob.params], bool)
-    pinned = np.zeros(P, bool)
-    side = np.zeros(P)  # pinned components: the bound they sit at (−1: z → −∞, +1: z → +∞)
+    side = np.zeros(P) if pinned0 is None else np.sign(np.asarray(pinned0, float))  # pinned components: the bound they sit at (−1: z → −∞, +1: z → +∞)
+    if side.shape != (P,) or not np.all(np.isfinite(side)) or np.any((side > 0) & ~hi_side) or np.any((side < 0) & ~lo_side):
+        raise ValueError(f"pinned0 must be {P} sides in {{−1, 0, +1}} (a bound each parameter's transform has; "
+                         f"'log' has only −1), with pin_bounds=True; got {pinned0!r}")
+    pinned = side != 0
+    z[pinned] = side[pinned] * Z_BOUND
     bound_trials = releases = 0
+    probe = probe and pin_bounds
+    scale_mask = np.array([bool(getattr(q, "scale", False)) for q in prob.params], bool)
+    scale_info: dict = {}
+    creep = np.zeros(P, int)  # consecutive accepted steps of each component toward one bound side
+    creep_dir = np.zeros(P)  # the side of those steps (−1 / +1)
+    du_prev = np.zeros(P)  # the last accepted step of each component's bounded coordinate u
+    dist0 = np.ones(P)  # distance of u to the bound crept toward where the current run began
+    steady = np.zeros(P, int)  # consecutive accepted steps of u at least PROBE_STEADY × the one before
+    probed = np.zeros(P, bool) if _probed is None else _probed.copy()  # components already probed at their bound (once per fit, probes included)
+    probes = []
     if warm:
         r, J, state = prob.residual_and_jacobian_warm(z)
     else:
@@ -538,16 +691,22 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     status = "max_iter"
     rejected = 0
     joint_used = False
+    rel_dec = math.inf  # the last accepted step's relative decrease
     _progress(f"  {tag}LM   0: cost {f:.6e}", progress)
     for it in range(max_iter):
+        if f == 0.0:  # an exact fit: nothing can lower the cost
+            status = "ftol"
+            break
         A = J.T @ J
         g = J.T @ r
-        # release a pinned parameter whose descent direction −gᵢ points away from its bound
-        # (the Newton step of the bounded coordinate u away from the bound, (du/dz)(−gᵢ/Aᵢᵢ), must
-        # exceed RELEASE_DU: at z = ±30 the column is ~1e-13 and the sign of gᵢ alone is round-off)
+        # release a pinned parameter whose descent direction points away from its bound
+        # (:func:`_release_test`: its Newton step in u with the free ones re-optimised must
+        # exceed RELEASE_DU — at z = ±30 the column is ~1e-13 and the sign of gᵢ alone is
+        # round-off — and promise more than the cost's noise), once the reduced problem has
+        # nearly converged
         du_dz = _dudz(z, logistic)
-        du_newton = -du_dz * g / np.maximum(np.diag(A), 1e-300)
-        release = pinned & (du_newton * side < -RELEASE_DU)
+        du_newton, gain = _release_test(A, g, pinned, du_dz)
+        release = pinned & (du_newton * side < -RELEASE_DU) & (gain > PRED_NOISE * f) & (rel_dec < RELEASE_REL_DECREASE)
         releases += int(release.sum())
         pinned &= ~release
         side[~pinned] = 0.0
@@ -555,38 +714,70 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         if not free.any():
             status = "all_at_bounds"
             break
-        Af, gf = A[np.ix_(free, free)], g[free]
-        D = np.diag(np.maximum(np.diag(Af), 1e-12 * max(np.max(np.diag(Af)), 1e-300)))
-        accepted = False
-        rejected_here = 0
-        for _ in range(12):
-            try:
-                raw = np.zeros(P)
-                raw[free] = -np.linalg.solve(Af + mu * D, gf)
-            except np.linalg.LinAlgError:
-                mu *= 10
-                continue
-            # cap each component in the unconstrained space (|Δz_i| ≤ max_step e-folds): a
-            # parameter running off to a bound (a vanishing damping) must not freeze the others
-            step = np.clip(raw, -max_step, max_step)
+
+        def step_system(free):
             near = free & ((lo_side & (z < -Z_NEAR)) | (hi_side & (z > Z_NEAR)))
-            if near.any():
+            # the step system of a component near its bound in its bounded coordinate u (columns
+            # scaled by 1/(du/dz)): the same LM step in exact arithmetic, but a column of ~1e-13 (a
+            # component just released at z = ±Z_BOUND) is not damped to nothing by the floor on D
+            sc = np.where(near, 1.0 / np.maximum(du_dz, 1e-300), 1.0)[free]
+            Af, gf = A[np.ix_(free, free)] * np.outer(sc, sc), g[free] * sc
+            D = np.diag(np.maximum(np.diag(Af), 1e-12 * max(np.max(np.diag(Af)), 1e-300)))
+            return near, sc, Af, gf, D
+
+        near, sc, Af, gf, D = step_system(free)
+        accepted = False
+        rejected_here = noisy = evals = 0
+        scale_trial = _scale_step(J, r, free & scale_mask, max_step) if (it == 0 and scale_step) else None
+        if scale_trial is not None:
+            scale_info["lambda"] = float(np.exp(np.max(np.abs(scale_trial)) * np.sign(scale_trial[np.argmax(np.abs(scale_trial))])))
+        for _ in range(40):
+            if evals >= 13:
+                break
+            if scale_trial is not None:
+                # the first trial of a fit: all scale parameters × λ (docstring), uncapped
+                raw = step = scale_trial
+            else:
+                try:
+                    raw = np.zeros(P)
+                    raw[free] = -sc * np.linalg.solve(Af + mu * D, gf)
+                except np.linalg.LinAlgError:
+                    mu *= 10
+                    continue
+                # cap each component in the unconstrained space (|Δz_i| ≤ max_step e-folds): a
+                # parameter running off to a bound (a vanishing damping) must not freeze the others
+                step = np.clip(raw, -max_step, max_step)
+            if scale_trial is not None:
+                z_try, at, dz_lin = z + step, np.zeros(P, bool), step
+            elif near.any():
                 z_try, at, dz_lin = bounded_step(z, np.where(near, raw, step), near, logistic)
                 bound_trials += 1
             else:
                 z_try, at, dz_lin = z + step, np.zeros(P, bool), step
+            pred = -(g @ dz_lin + 0.5 * dz_lin @ (A @ dz_lin))  # the Gauss–Newton model's decrease
+            # converged when the uncapped LM step's model decrease is below the tolerance
+            # (a component clipped at its bound is constrained, not capped: it does not count):
+            # checked before the trial is evaluated (a rejected trial would end the fit the same way)
+            tiny_pred = bool(scale_trial is None and np.all((step == raw) | near) and 0.0 <= pred < PRED_STOP * ftol * f)
+            if tiny_pred:
+                break
+            if pred <= 0.0 and scale_trial is None:
+                # the capped step is no descent of the model (the clipping broke the coupled LM
+                # step): not worth a call, raise μ
+                mu *= MU_UP
+                continue
+            evals += 1
             J_try = None
             if warm:
                 r_try, st_try = prob.residual_warm(z_try, state, dz=dz_lin)
-            elif use_joint():
+            elif use_joint() or (scale_trial is not None and joint is not False):
+                # (the scale trial is exact for a homogeneous model, so it is evaluated with its
+                # Jacobian before the timings have decided)
                 r_try, J_try = jac_call(z_try)
                 joint_used = True
             else:
                 r_try = fwd_call(z_try)
             f_try = 0.5 * float(r_try @ r_try)
-            pred = -(g @ dz_lin + 0.5 * dz_lin @ (A @ dz_lin))  # the Gauss–Newton model's decrease
-            # converged when the uncapped LM step's model decrease is below the tolerance
-            tiny_pred = bool(np.all(dz_lin == raw) and 0.0 <= pred < PRED_STOP * ftol * f)
             if np.isfinite(f_try) and f_try < f:
                 if warm:
                     r_try, J_try, st_try = prob.residual_and_jacobian_warm(z_try, st_try)
@@ -594,21 +785,41 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
                     r_try, J_try = jac_call(z_try)
                 if np.all(np.isfinite(J_try)) and np.all(np.isfinite(r_try)):
                     rho = (f - f_try) / pred if pred > 0 else 0.0
-                    if rejected_here == 0 and rho > RHO_DECREASE:  # no decrease of μ right after an increase, nor on a poor model (docstring)
+                    if scale_trial is not None:
+                        scale_info["accepted"] = True
+                    elif rejected_here == 0 and rho > RHO_DECREASE:  # no decrease of μ right after an increase, nor on a poor model (docstring)
                         mu = max(mu / 10, 1e-12)
                     accepted = True
                     break
             rejected += 1
+            if scale_trial is not None:  # the scale trial failed: the LM step, at the same μ
+                scale_trial = None
+                scale_info["accepted"] = False
+                continue
+            noisy += int(0.0 <= pred < PRED_NOISE * f)
             rejected_here += 1
-            if tiny_pred:  # the model itself promises less than the tolerance: converged
+            if tiny_pred or noisy >= NOISE_REJECTS:  # the model promises less than the tolerance, or than the cost's noise: converged
                 break
             mu *= MU_UP
         if not accepted:
-            status = "ftol" if tiny_pred else "no_decrease"
+            status = "ftol" if tiny_pred else ("noise" if noisy >= NOISE_REJECTS else "no_decrease")
             break
         pinned |= at
         side[at] = np.sign(z_try[at])
         step = z_try - z
+        # creeping toward a bound: count consecutive accepted moves of each free component
+        # toward one of its bound sides
+        d = np.sign(step) * (((step < 0) & lo_side) | ((step > 0) & hi_side))
+        creep = np.where((d != 0) & (d == creep_dir), creep + 1, (d != 0).astype(int))
+        creep_dir = d
+        du = _u(z_try, logistic) - _u(z, logistic)
+        # steps of u that do not shrink (a component converging to an interior point takes
+        # geometrically shrinking steps): the count of consecutive ones
+        steady = np.where((np.abs(du) >= PROBE_STEADY * np.abs(du_prev)) & (du_prev != 0), steady + 1, 0)
+        du_prev = du
+        u_new = _u(z_try, logistic)
+        dist = np.where(creep_dir > 0, 1.0 - u_new, u_new)  # to the bound crept toward, in u
+        dist0 = np.where(creep == 1, dist + np.abs(du), dist0)  # the distance where this run of steps began
         rel_dec = (f - f_try) / max(f, 1e-300)
         rel_step = np.linalg.norm(step[~pinned]) / max(np.linalg.norm(z_try[~pinned]), 1.0)
         z, r, f, J = z_try, r_try, f_try, J_try
@@ -616,14 +827,56 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         hist.append(f)
         elapsed.append(time.perf_counter() - t_start)
         _progress(f"  {tag}LM {it + 1:3d}: cost {f:.6e}  rel. decrease {rel_dec:.2e}  step {rel_step:.2e}  mu {mu:.1e}", progress)
-        if rel_step < xtol:
-            status = "xtol"
+        if rel_step < xtol or rel_dec < ftol:
+            # converged, unless a pinned component is now due for release (checked here: the
+            # next iteration's test would not run)
+            pend = pinned.copy()
+            if pend.any():
+                du_n, gn = _release_test(J.T @ J, J.T @ r, pinned, _dudz(z, logistic))
+                pend &= (du_n * side < -RELEASE_DU) & (gn > PRED_NOISE * f)
+            if not pend.any():
+                status = "xtol" if rel_step < xtol else "ftol"
+                break
+        if abort_above is not None and f >= abort_above and (it + 1 >= PROBE_ITERS_MAX or (it >= 1 and f - abort_above > PROBE_RATE * (hist[-2] - f))):
+            status = "aborted"  # a probe that, at its pace, will not get below the cost it started from
             break
-        if rel_dec < ftol:
-            status = "ftol"
-            break
+        cand = ~pinned & ~probed & (creep >= PROBE_AFTER) & (steady >= PROBE_AFTER - 1) & (dist <= (1.0 - PROBE_TRAVEL) * dist0) & (rel_dec < PROBE_REL_DECREASE)
+        if probe and cand.any():
+            # probe the bound (docstring): the reduced problem with the creeping components
+            # pinned at the side they creep toward, solved from here by LM without probes
+            p0 = side.copy()
+            p0[cand] = creep_dir[cand]
+            probed |= cand
+            names = [prob.params[i].name for i in np.nonzero(cand)[0]]
+            _progress(f"  {tag}LM probe: {', '.join(names)} at the bound", progress)
+            t_p = time.perf_counter() - t_start
+            zp, ip = levenberg_marquardt(prob, z, max_iter=PROBE_ITERS, mu0=mu0, xtol=xtol, ftol=ftol, max_step=max_step, progress=progress,
+                                         tag=tag + "probe ", warm=warm, joint=use_joint() if joint == "auto" else joint, joint_ratio=joint_ratio,
+                                         pin_bounds=True, pinned0=p0, probe=True, scale_step=False, abort_above=f, _probed=probed)
+            rejected += ip["rejected_trials"]
+            bound_trials += ip["bound_trials"]
+            releases += ip["releases"]
+            joint_used |= ip["joint_trials"]
+            adopted = ip["cost"] < f
+            probes.append({"params": names, "iterations": ip["iterations"], "cost": ip["cost"], "status": ip["status"], "adopted": adopted})
+            if adopted:
+                for c, t in zip(ip["history"], ip["elapsed"]):
+                    if c < hist[-1]:
+                        hist.append(c)
+                        elapsed.append(t_p + t)
+                z, r, J, f, mu = zp, ip["r"], ip["J"], ip["cost"], ip["mu"]
+                side = ip["side"].copy()
+                pinned = side != 0
+                state = ip["state"]
+                if ip["status"] in ("ftol", "xtol", "noise"):
+                    # converged, its releases (and further probes) checked at that point: the
+                    # main iteration would repeat its last iteration
+                    status = ip["status"]
+                    break
+                # otherwise the main iteration goes on from the probe's point
     return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "elapsed": elapsed, "J": J, "r": r, "rejected_trials": rejected,
-                "joint_trials": joint_used, "pinned": [(prob.params[i].name, int(side[i])) for i in np.nonzero(pinned)[0]], "bound_trials": bound_trials, "releases": releases}
+               "joint_trials": joint_used, "pinned": [(prob.params[i].name, int(side[i])) for i in np.nonzero(pinned)[0]], "bound_trials": bound_trials, "releases": releases,
+               "probes": probes, "scale_step": scale_info, "side": side, "mu": mu, "state": state}
 
 
 def adam_lbfgs(prob: Problem, z0, *, adam_steps: int = 30, lbfgs_steps: int = 40, lr: float = 0.05, gtol: float = 1e-8,

@@ -362,16 +362,16 @@ class LEMModel(Model):
         tissue = "E_tissue" if self.mode == "sector" else "E"
         ps: list[Param] = []
         if E_mode == "homogeneous":
-            ps.append(Param(tissue, "Pa", E0, doc="LEM elasticity of every long element"))
+            ps.append(Param(tissue, "Pa", E0, doc="LEM elasticity of every long element", scale=True))
         elif E_mode == "sites":
             for k, site in enumerate(rec.sites):
                 e = float(E_site[k])
-                ps.append(Param(f"E_tissue[{site.name}]", "Pa", e, group="E_tissue", doc=f"LEM elasticity at {site.name} (interpolated in angle)"))
+                ps.append(Param(f"E_tissue[{site.name}]", "Pa", e, group="E_tissue", doc=f"LEM elasticity at {site.name} (interpolated in angle)", scale=True))
         else:
             for r in self.regions:
-                ps.append(Param(f"E_{r}", "Pa", E0, doc=f"LEM elasticity of the elements in region {r}"))
+                ps.append(Param(f"E_{r}", "Pa", E0, doc=f"LEM elasticity of the elements in region {r}", scale=True))
         if self.fit_tension:
-            ps.append(Param("tension", "N/m", tension0, doc="surface-tension spring constant k_T between neighbouring elements (uniform)"))
+            ps.append(Param("tension", "N/m", tension0, doc="surface-tension spring constant k_T between neighbouring elements (uniform)", scale=True))
         ps += _prony_params(self.n_prony, _max_time_span(rec))
         self.params = tuple(ps)
         self.n_solves_per_call = S_ * (n_depths - 1)

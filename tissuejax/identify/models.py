@@ -48,7 +48,10 @@ class Param:
     """One fitted parameter.  ``transform``: ``"log"`` p = p₀ e^z (positive, unbounded above);
     ``"bounded"`` p = lo + (hi − lo) σ(z); ``"logbounded"`` ln p = ln lo + (ln hi − ln lo) σ(z).
     ``group``: parameters of one group form a periodic chain around the sites (smoothness
-    prior γ Σ (z_{s+1} − z_s)²)."""
+    prior γ Σ (z_{s+1} − z_s)²).  ``scale``: the model's force is (nearly) homogeneous of degree
+    one in the parameters so marked, jointly — F(λ p_S) = λ F(p_S) for elastic moduli, spring
+    stiffnesses and damping coefficients under a prescribed displacement — so LM's first trial
+    can rescale them together (:func:`tissuejax.identify.fit._scale_step`)."""
 
     name: str
     unit: str
@@ -58,6 +61,7 @@ class Param:
     transform: str = "log"
     group: str | None = None
     doc: str = ""
+    scale: bool = False
 
     def __post_init__(self):
         if self.transform not in ("log", "bounded", "logbounded"):
@@ -330,12 +334,12 @@ class MassSpringThigh(Model):
         if not lo < hi:
             raise ModelError(f"the deepest recorded displacement ({dmax_obs * 1e3:.1f} mm) is beyond the soft-tissue thickness ({self.thickness * 1e3:.1f} mm)")
         ps = [
-            Param("k_s", "N/m", kv0, doc="surface (skin) spring stiffness, uniform"),
-            Param("c_s", "N*s/m", 0.05, doc="surface spring damping, uniform"),
-            Param("c_v", "N*s/m", 0.05, doc="volume spring damping, uniform"),
+            Param("k_s", "N/m", kv0, doc="surface (skin) spring stiffness, uniform", scale=True),
+            Param("c_s", "N*s/m", 0.05, doc="surface spring damping, uniform", scale=True),
+            Param("c_v", "N*s/m", 0.05, doc="volume spring damping, uniform", scale=True),
         ]
         for site in rec.sites:
-            ps.append(Param(f"k_v[{site.name}]", "N/m", kv0, group="k_v", doc=f"volume spring stiffness at {site.name}"))
+            ps.append(Param(f"k_v[{site.name}]", "N/m", kv0, group="k_v", doc=f"volume spring stiffness at {site.name}", scale=True))
         for site in rec.sites:
             ps.append(Param(f"dmax[{site.name}]", "m", float(np.sqrt(lo * hi)), lo, hi, "logbounded", group="dmax", doc=f"hyperbolic limit Δ_max at {site.name}"))
         self.params = tuple(ps)
@@ -581,11 +585,11 @@ class FEMModel(Model):
         for r in tissue_like:
             if E_mode == "sites" and self.mode == "sector" and r == "tissue":
                 for site in rec.sites:
-                    ps.append(Param(f"E_tissue[{site.name}]", "Pa", E_init, group="E_tissue", doc=f"soft-tissue Young's modulus at {site.name}"))
+                    ps.append(Param(f"E_tissue[{site.name}]", "Pa", E_init, group="E_tissue", doc=f"soft-tissue Young's modulus at {site.name}", scale=True))
             else:
-                ps.append(Param(f"E_{r}", "Pa", E_init, doc=f"Young's modulus of region {r}"))
+                ps.append(Param(f"E_{r}", "Pa", E_init, doc=f"Young's modulus of region {r}", scale=True))
         if "skin" in self.regions:
-            ps.append(Param("E_skin", "Pa", 3.0 * E_init, doc="skin Young's modulus"))
+            ps.append(Param("E_skin", "Pa", 3.0 * E_init, doc="skin Young's modulus", scale=True))
         if fit_nu:
             ps.append(Param("nu", "1", nu, 0.0, 0.4999, "bounded", doc="Poisson's ratio"))
         self.nu_fixed = None if fit_nu else nu

@@ -139,6 +139,8 @@ def summarize(res: FitResult) -> dict[str, Any]:
         "status": res.info["status"],
         "iterations": res.info["iterations"],
         "cost": res.info["cost"],
+        "probes": [{k: (bool(v) if k == "adopted" else v) for k, v in q.items()} for q in res.info.get("probes", [])],
+        "scale_step": dict(res.info.get("scale_step", {})),
         "parameters": params,
         "correlation": {"names": names, "matrix": cv["corr"].tolist()},
         "covariance_condition_number": cv["cond"],
