@@ -730,7 +730,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         rejected_here = noisy = evals = 0
         scale_trial = _scale_step(J, r, free & scale_mask, max_step) if (it == 0 and scale_step) else None
         if scale_trial is not None:
-            scale_info["lambda"] = float(np.exp(np.max(np.abs(scale_trial)) * np.sign(scale_trial[np.argmax(np.abs(scale_trial))])))
+            scale_info["lambda"] = float(np.exp(scale_trial[np.argmax(np.abs(scale_trial))]))  # ln λ on the scale parameters, 0 elsewhere
         for _ in range(40):
             if evals >= 13:
                 break
