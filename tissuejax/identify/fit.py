@@ -714,18 +714,13 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
         if not free.any():
             status = "all_at_bounds"
             break
-
-        def step_system(free):
-            near = free & ((lo_side & (z < -Z_NEAR)) | (hi_side & (z > Z_NEAR)))
-            # the step system of a component near its bound in its bounded coordinate u (columns
-            # scaled by 1/(du/dz)): the same LM step in exact arithmetic, but a column of ~1e-13 (a
-            # component just released at z = ±Z_BOUND) is not damped to nothing by the floor on D
-            sc = np.where(near, 1.0 / np.maximum(du_dz, 1e-300), 1.0)[free]
-            Af, gf = A[np.ix_(free, free)] * np.outer(sc, sc), g[free] * sc
-            D = np.diag(np.maximum(np.diag(Af), 1e-12 * max(np.max(np.diag(Af)), 1e-300)))
-            return near, sc, Af, gf, D
-
-        near, sc, Af, gf, D = step_system(free)
+        near = free & ((lo_side & (z < -Z_NEAR)) | (hi_side & (z > Z_NEAR)))
+        # the step system of a component near its bound in its bounded coordinate u (columns
+        # scaled by 1/(du/dz)): the same LM step in exact arithmetic, but a column of ~1e-13 (a
+        # component just released at z = ±Z_BOUND) is not damped to nothing by the floor on D
+        sc = np.where(near, 1.0 / np.maximum(du_dz, 1e-300), 1.0)[free]
+        Af, gf = A[np.ix_(free, free)] * np.outer(sc, sc), g[free] * sc
+        D = np.diag(np.maximum(np.diag(Af), 1e-12 * max(np.max(np.diag(Af)), 1e-300)))
         accepted = False
         rejected_here = noisy = evals = 0
         scale_trial = _scale_step(J, r, free & scale_mask, max_step) if (it == 0 and scale_step) else None
