@@ -8,7 +8,9 @@ finite-difference Jacobians (the classic approach).  One JSON object per line: w
 "Simulator calls" = evaluations of every site's force-depth path (a forward call solves
 S x (n_depths - 1) equilibria; an LM Jacobian call additionally solves one tangent system per
 parameter group and equilibrium, ``jacobian_directions`` groups of parameters that no site
-shares).  Both methods stop on the same tolerances (ftol = xtol = 1e-8).  Our LM warm-starts
+shares).  Both methods stop on the same tolerances (ftol = xtol = 1e-8); besides, our LM stops when its
+model promises < 0.1 ftol of the cost (a first-order test; scipy's is gtol = 1e-10 here) and after
+three rejected trials below 1e-6 of the cost ("noise": the LEM cost's ripple).  Our LM warm-starts
 the equilibria of a trial point from the accepted point's, moved by their first-order change
 (models with ``curves_state``; scipy's black-box residual solves every call cold from rest), so
 ``final_cost_cold`` re-evaluates its final point with cold solves, as scipy's cost is: the two
