@@ -11,7 +11,11 @@ CG + block Jacobi), the sphere pressed to the full 2 mm depth in 8 increments
 Both paths run end to end through tissuejax.batch.run_sweep (build, solve, probes, HDF5
 commit per chunk), after a warm-up sweep that compiles (its time is reported as compile_s).
 
-    python experiments/bench_batch.py [--n 256] [--chunk auto|N] [--n-dask 64] [--workers 2] [--no-dask] [--res small|tiny]
+    python experiments/bench_batch.py [--n 256] [--chunk auto|N] [--threads 2] [--n-dask 64] [--workers 2] [--no-dask] [--res small|tiny]
+
+Both paths run on one thread and on --threads threads of this process (chunks side by side,
+tissuejax.batch.run_sweep(threads=...)); the issue's ratio is the vmapped chunks on all the
+cores against the Python loop on one.
 """
 
 from __future__ import annotations
@@ -114,34 +118,47 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument("--no-loop", action="store_true")
+    ap.add_argument("--threads", type=int, default=batch.default_threads(), help="threads of the multi-threaded runs (default: the CPU cores)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_batch_"))
     chunk = args.chunk if args.chunk == "auto" else int(args.chunk)
     sw = batch.load_sweep(sweep_text(args.n, args.res, str(chunk) if chunk != "auto" else '"auto"'))
     emit(bench="batch", what="machine", note="machine shared with other jobs while measured: timings are pessimistic", **machine())
 
-    # vmapped chunks: the warm-up runs one chunk's worth of the same sweep (compiles)
-    probe_chunk = batch._plan(sw, list(range(sw.n_scenarios)), None if chunk == "auto" else chunk, False, None)[1]["chunk"]
+    # vmapped chunks: the warm-up runs one chunk's worth of the same sweep (compiles).  Each
+    # path runs on one thread and on --threads threads of this process (chunks side by side:
+    # a compiled call releases the GIL); the loop on one thread is the issue's baseline.
+    probe_chunk = batch._plan(sw, list(range(sw.n_scenarios)), None if chunk == "auto" else chunk, False, None, args.threads)[1]["chunk"]
+    # (with one scenario no parameter varies, the varying-leaf split would differ and the
+    # measured sweep would compile again: the warm-up has a chunk's worth)
     warm = batch.load_sweep(sweep_text(probe_chunk, args.res, str(probe_chunk)))
-    r0 = rss_mb()
-    sv, cv, tv = timed_sweep(sw, tmp / "vmap.h5", warm, chunk=probe_chunk)
-    emit(bench="batch", path="vmap", n=sw.n_scenarios, chunk=sv["chunk"], chunks=sv["chunks"], completed=sv["completed"],
-         failed=sv["failed"], compile_s=round(cv, 2), steady_s=round(tv, 2), per_scenario_ms=round(1e3 * tv / sw.n_scenarios, 2),
-         throughput_per_s=round(sw.n_scenarios / tv, 3), retried_single=int(sum(p == "single" for p in batch.read_batch(tmp / "vmap.h5")["path"])),
-         per_scenario_bytes_estimate=sv["per_scenario_bytes"], xla_chunk_bytes=sv["xla_bytes"], peak_rss_mb=round(rss_mb(), 1), rss_before_mb=round(r0, 1))
-    res = {"vmap": tv}
+    res: dict = {}
+    configs = [("vmap", False, 1), ("vmap", False, args.threads)]
     if not args.no_loop:
-        # warm-up with a chunk's worth of scenarios: with one scenario no parameter varies, the
-        # varying-leaf split differs and the measured sweep would compile again
-        warm1 = batch.load_sweep(sweep_text(probe_chunk, args.res, str(probe_chunk)))
-        sl, cl, tl = timed_sweep(sw, tmp / "loop.h5", warm1, loop=True, chunk=probe_chunk)
-        res["loop"] = tl
-        emit(bench="batch", path="loop", n=sw.n_scenarios, completed=sl["completed"], failed=sl["failed"], compile_s=round(cl, 2),
-             steady_s=round(tl, 2), per_scenario_ms=round(1e3 * tl / sw.n_scenarios, 2), throughput_per_s=round(sw.n_scenarios / tl, 3),
-             peak_rss_mb=round(rss_mb(), 1))
-        a, b = batch.read_batch(tmp / "vmap.h5"), batch.read_batch(tmp / "loop.h5")
-        fa, fb = a["tools"]["sphere"]["peak_force"], b["tools"]["sphere"]["peak_force"]
-        emit(bench="batch", what="vmap_vs_loop", throughput_ratio=round(tl / tv, 3), target=4.0, chunk=sv["chunk"],
+        configs += [("loop", True, 1), ("loop", True, args.threads)]
+    for mode, loop, threads in configs:
+        r0 = rss_mb()
+        out = tmp / f"{mode}_{threads}.h5"
+        s, c, t = timed_sweep(sw, out, warm, chunk=probe_chunk, loop=loop, threads=threads)
+        res[(mode, threads)] = (t, out)
+        extra = {}
+        if mode == "vmap":
+            extra = dict(chunk=s["chunk"], chunks=s["chunks"], retried_single=int(sum(p == "single" for p in batch.read_batch(out)["path"])),
+                         per_scenario_bytes_estimate=s["per_scenario_bytes"], xla_chunk_bytes=s["xla_bytes"])
+        emit(bench="batch", path=mode, threads=threads, n=sw.n_scenarios, completed=s["completed"], failed=s["failed"], compile_s=round(c, 2),
+             steady_s=round(t, 2), per_scenario_ms=round(1e3 * t / sw.n_scenarios, 2), throughput_per_s=round(sw.n_scenarios / t, 3),
+             peak_rss_mb=round(rss_mb(), 1), rss_before_mb=round(r0, 1), **extra)
+    if not args.no_loop:
+        T = args.threads
+        base, base_out = res[("loop", 1)]
+        fb = batch.read_batch(base_out)["tools"]["sphere"]["peak_force"]
+        fa = batch.read_batch(res[("vmap", T)][1])["tools"]["sphere"]["peak_force"]
+        emit(bench="batch", what="vmap_vs_loop", target=4.0, chunk=probe_chunk, threads=T,
+             throughput_ratio=round(base / res[("vmap", T)][0], 3),
+             note=f"the issue's ratio: vmapped chunks on {T} threads against the Python loop (one thread)",
+             vmap_one_thread_ratio=round(base / res[("vmap", 1)][0], 3),
+             loop_threads_ratio=round(base / res[("loop", T)][0], 3),
+             vmap_threads_vs_loop_threads=round(res[("loop", T)][0] / res[("vmap", T)][0], 3),
              max_rel_diff_peak_force=float(abs(fa - fb).max() / abs(fb).max()))
     if not args.no_dask:
         try:
@@ -151,28 +168,31 @@ def main() -> None:
             return
         nd = min(args.n_dask, args.n)
         swd = batch.load_sweep(sweep_text(nd, args.res, str(probe_chunk)))
-        # the same sweep in-process as the reference of the overhead
-        t0 = time.perf_counter()
-        batch.run_sweep(swd, tmp / "local_d.h5", overwrite=True, progress=False, chunk=probe_chunk)
-        t_local = time.perf_counter() - t0
         t0 = time.perf_counter()
         cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                            env={"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"})
         client = distributed.Client(cluster)
+        client.wait_for_workers(args.workers)
         t_start = time.perf_counter() - t0
+        addrs = sorted(client.scheduler_info()["workers"])
         for mode in ("vmap", "loop"):
             kw = {"loop": mode == "loop", "chunk": max(1, -(-nd // (2 * args.workers))) if mode == "loop" else probe_chunk}
+            # the same sweep in this process on as many threads as workers: the reference of the overhead
             t0 = time.perf_counter()
-            # warm-up: one chunk per worker (each worker process compiles once)
-            wsw = batch.load_sweep(sweep_text(args.workers * kw["chunk"], args.res, str(kw["chunk"])))
-            batch.run_sweep(wsw, tmp / f"dask_{mode}.warm.h5", overwrite=True, progress=False, dask=client, **kw)
+            batch.run_sweep(swd, tmp / f"local_{mode}.h5", overwrite=True, progress=False, threads=args.workers, **kw)
+            t_local = time.perf_counter() - t0
+            # warm-up: one chunk on every worker (each worker process builds and compiles once)
+            t0 = time.perf_counter()
+            wsw = batch.load_sweep(sweep_text(kw["chunk"], args.res, str(kw["chunk"])))
+            payload = batch._plan(wsw, list(range(wsw.n_scenarios)), kw["chunk"], kw["loop"], None)[0][0]
+            client.gather([client.submit(batch._run_chunk, payload, workers=[a], pure=False) for a in addrs])
             t_warm = time.perf_counter() - t0
             t0 = time.perf_counter()
             s = batch.run_sweep(swd, tmp / f"dask_{mode}.h5", overwrite=True, progress=False, dask=client, **kw)
             t_d = time.perf_counter() - t0
             emit(bench="batch", path=f"dask_local_{mode}", workers=args.workers, threads_per_worker=1, n=nd, chunk=kw["chunk"],
                  completed=s["completed"], cluster_start_s=round(t_start, 2), warmup_compile_s=round(t_warm, 2), steady_s=round(t_d, 2),
-                 per_scenario_ms=round(1e3 * t_d / nd, 2), in_process_vmap_per_scenario_ms=round(1e3 * t_local / nd, 2),
+                 per_scenario_ms=round(1e3 * t_d / nd, 2), in_process_threads_per_scenario_ms=round(1e3 * t_local / nd, 2),
                  dask_minus_in_process_per_scenario_ms=round(1e3 * (t_d - t_local) / nd, 2))
         # the pure Dask cost of a chunk task: submit + run + gather of a no-op with the same payload
         pl = batch._plan(swd, list(range(nd)), probe_chunk, False, None)[0]

@@ -53,7 +53,7 @@ def sweep():
 def full(sweep, tmp_path_factory):
     """The uninterrupted vmapped run (the reference of the other tests)."""
     path = tmp_path_factory.mktemp("batch") / "full.h5"
-    summary = batch.run_sweep(sweep, path, progress=False)
+    summary = batch.run_sweep(sweep, path, progress=False, threads=1)
     return path, summary
 
 
@@ -103,7 +103,7 @@ def test_resume_after_interrupt_equals_uninterrupted(sweep, full, tmp_path):
         first.extend(rows)
         raise KeyboardInterrupt  # after the first committed chunk
 
-    s1 = batch.run_sweep(sweep, path, on_chunk=stop, progress=False)
+    s1 = batch.run_sweep(sweep, path, on_chunk=stop, progress=False, threads=1)
     assert s1["status"] == "interrupted" and s1["done"] == 4 and s1["pending"] == 2
     with h5py.File(path, "r") as f:
         assert int(np.sum(f["done"][()])) == 4
@@ -125,6 +125,99 @@ def test_resume_after_interrupt_equals_uninterrupted(sweep, full, tmp_path):
     other = batch.load_sweep(SWEEP.replace("80e3", "90e3"))
     with pytest.raises(batch.SweepError, match="different sweep"):
         batch.run_sweep(other, path, resume=True, progress=False)
+
+
+def test_threads_equal_one_thread_and_survive_interrupts(sweep, full, tmp_path):
+    """Chunks on two threads of this process give the rows of the one-thread run; an
+    interrupt after the first commit keeps exactly the committed chunks, and --resume ends
+    with the same file."""
+    ref = _rows(full[0])
+    path = tmp_path / "t.h5"
+    s = batch.run_sweep(sweep, path, progress=False, threads=2)
+    assert s["status"] == "completed" and s["threads"] == 2 and s["chunks"] == 2 and s["completed"] == 6
+    r = _rows(path)
+    assert list(r["path"]) == ["vmap"] * 6
+    np.testing.assert_allclose(r["probes"]["tip_deflection"], ref["probes"]["tip_deflection"], rtol=1e-9)
+    np.testing.assert_allclose(r["probes"]["clamp_reaction"], ref["probes"]["clamp_reaction"], rtol=1e-7, atol=1e-9)
+    committed: list[list[int]] = []
+
+    def stop(number, rows):
+        committed.append(sorted(rows))
+        raise KeyboardInterrupt
+
+    path2 = tmp_path / "t2.h5"
+    s1 = batch.run_sweep(sweep, path2, on_chunk=stop, progress=False, threads=2)
+    assert s1["status"] == "interrupted" and len(committed) == 1
+    with h5py.File(path2, "r") as f:
+        assert sorted(np.flatnonzero(f["done"][()]).tolist()) == committed[0]  # the committed chunk, nothing else
+    s2 = batch.run_sweep(sweep, path2, resume=True, progress=False, threads=2)
+    assert s2["ran"] == 6 - len(committed[0]) and s2["completed"] == 6
+    np.testing.assert_allclose(_rows(path2)["probes"]["tip_deflection"], ref["probes"]["tip_deflection"], rtol=1e-9)
+
+
+def test_thread_errors_propagate_and_bad_threads(sweep, tmp_path, monkeypatch):
+    real = batch._run_chunk
+
+    def broken(payload):
+        if payload["number"] == 1:
+            raise RuntimeError("chunk 1 broke")
+        return real(payload)
+
+    monkeypatch.setattr(batch, "_run_chunk", broken)
+    with pytest.raises(RuntimeError, match="chunk 1 broke"):
+        batch.run_sweep(sweep, tmp_path / "e.h5", progress=False, threads=2)
+    with h5py.File(tmp_path / "e.h5", "r") as f:  # what was committed stays, the broken chunk is not marked done
+        done = np.asarray(f["done"][()], bool)
+    assert not np.all(done)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(batch.SweepError, match="threads must be an integer"):
+            batch.run_sweep(sweep, tmp_path / "b.h5", progress=False, threads=bad, overwrite=True)
+    with pytest.raises(batch.SweepError, match="workers"):
+        batch.run_sweep(sweep, tmp_path / "b.h5", progress=False, threads=2, dask="local", overwrite=True)
+
+
+def test_static_step_calls_no_lapack_kernel():
+    """The compiled solve of a contact scene has no LAPACK custom call.  LAPACK's batched
+    eigh (once the contact Hessian's PSD clamp) splits its batch over XLA's intra-op pool and
+    blocks a pool thread meanwhile: two chunks running on two threads of a 2-core machine
+    then deadlocked, both pool threads waiting for each other (bench_batch.py hung with the
+    CPU idle)."""
+    assert "lapack" in jax.jit(jax.numpy.linalg.eigh).lower(jax.numpy.eye(3)[None]).as_text()  # the check can see one
+    b = sc.build(batch.load_sweep("slab_materials").scene(0))
+    assert b.scene.solver.newton.project == "auto" and b.tools  # the PSD re-solve branch and contact are compiled in
+    leaves, treedef = batch._leaves(b)
+    names = tuple(t.name for t in b.tools)
+    fn = batch._step_fn(b.scene.solver.newton, treedef, (), len(leaves), names, False)
+    tnodes = tuple(jax.numpy.asarray(t.nodes, jax.numpy.int32) for t in b.tools)
+    tweights = tuple(jax.numpy.asarray(t.weights, b.x_rest.dtype) for t in b.tools)
+    ab = jax.numpy.asarray([0.0, 0.0], b.x_rest.dtype), jax.numpy.asarray([0.125, 1.0], b.x_rest.dtype)
+    text = fn.lower([], leaves, tnodes, tweights, b.x_rest, *ab).as_text()
+    assert "lapack" not in text.lower()
+
+
+def test_similar_order_makes_chunks_of_neighbours():
+    rng = np.random.default_rng(0)
+    # two well separated clusters in (E, nu), interleaved in index order
+    a = [(float(e), float(n)) for e, n in zip(rng.uniform(1e3, 2e3, 12), rng.uniform(0.30, 0.31, 12))]
+    b = [(float(e), float(n)) for e, n in zip(rng.uniform(1e5, 2e5, 12), rng.uniform(0.45, 0.46, 12))]
+    values = [v for pair in zip(a, b) for v in pair]
+    order = batch.similar_order(values, [0, 1], 4)
+    assert sorted(order) == list(range(24))  # a permutation: nothing lost or repeated
+    chunks = [order[k:k + 4] for k in range(0, 24, 4)]
+    assert all(len({i % 2 for i in c}) == 1 for c in chunks)  # every chunk from one cluster
+    # on uniform random points the chunks are compact: their mean extent (sum of the
+    # coordinate ranges) is about half that of index-order chunks (2 x 2 x 2 boxes of 8 points)
+    pts = [tuple(map(float, p)) for p in rng.uniform(0.0, 1.0, (64, 3))]
+    extent = lambda chs: np.mean([np.ptp(np.asarray([pts[i] for i in c]), axis=0).sum() for c in chs])  # noqa: E731
+    o = batch.similar_order(pts, [0, 1, 2], 8)
+    assert extent([o[k:k + 8] for k in range(0, 64, 8)]) < 0.6 * extent([list(range(k, k + 8)) for k in range(0, 64, 8)])
+    # chunk-aligned splits: 20 scenarios in chunks of 8 give 8 + 8 + 4
+    o = batch.similar_order([(float(k),) for k in range(20)], [0], 8)
+    assert o == list(range(20))
+    # non-numeric values are ranked by their text; no dims or tiny sweeps keep the index order
+    assert sorted(batch.similar_order([([0, 0, -9.8],), ([0, 0, -15.0],), ([0, 0, -9.8],)], [0], 2)) == [0, 1, 2]
+    assert batch.similar_order(values, [], 4) == list(range(24))
+    assert batch.similar_order(values[:3], [0, 1], 4) == [0, 1, 2]
 
 
 def test_cli_batch_resume_and_json(sweep, full, tmp_path, capsys):

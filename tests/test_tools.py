@@ -313,6 +313,8 @@ def test_projected_hessian_blocks_are_psd(name):
     np.testing.assert_allclose(Hp, np.swapaxes(Hp, 1, 2), atol=1e-12)
     psd = np.all(np.linalg.eigvalsh(H) >= 0, axis=1)
     np.testing.assert_allclose(Hp[psd], H[psd], atol=1e-9 * k)  # already-PSD blocks are unchanged
+    lam, V = np.linalg.eigh(H)  # LAPACK reference of the clamp (the library uses 3x3 Jacobi)
+    np.testing.assert_allclose(Hp, np.einsum("cij,cj,ckj->cik", V, np.maximum(lam, 0.0), V), atol=1e-9 * k)
     if name in ("sphere", "capsule"):
         assert not np.all(psd)  # convex curved tool: the curvature term is indefinite
     body = r["nodes"] < r["nb"]

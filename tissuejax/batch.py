@@ -63,7 +63,10 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   CG products run in the block-DIA layout, :func:`tissuejax.solvers.sparse.operator`: 0.21
   against 0.11 s per scenario; it was 1.01 before, ``experiments/bench_batch.py``); it pays
   off where one member's arrays are too small to fill the machine (GPU).  On a CPU use
-  ``loop=True`` / ``--loop``.  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
+  ``loop=True`` / ``--loop``.  Without any waiting (a chunk of 8 copies of one scenario) a
+  chunk costs 177 ms per member against 154 ms alone, and one block-Jacobi CG iteration 12.9
+  against 14.7 µs per member: one member's solve already fills the vector units, so on a
+  CPU batching can only save dispatch overhead.  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
   member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
   iteration; the chunk runs 5–9 Newton iterations per point (its slowest member's) with
   130–390 CG iterations each, ≈ 6× one member's CG work, while one batched CG iteration
@@ -92,14 +95,29 @@ budget (a quarter of the available memory, at most 2 GiB, see :func:`choose_chun
 64 scenarios (8 on the CPU backend, where larger chunks wait longer for their slowest member:
 on the small slab sweep chunks of 2 / 4 / 8 took 1.03 / 1.22 / 1.37 s per scenario in one run,
 a chunk of 64 2.44 s in another; the loop is faster still, 0.36 s against 1.50 s for chunks
-of 16 in a third, so on a CPU use ``loop=True`` / ``--loop``) and at the group size (with several Dask workers: at least one chunk per
-worker).  XLA's own estimate of a compiled chunk's buffers (``Compiled.memory_analysis``) is
+of 16 in a third, so on a CPU use ``loop=True`` / ``--loop``) and at the group size (with several threads or Dask workers: at least one chunk
+per thread or worker).  XLA's own estimate of a compiled chunk's buffers (``Compiled.memory_analysis``) is
 reported as ``xla_bytes`` in the summary for comparison (it is not used to resize chunks).
 
-Parallelism: in one process XLA spreads each vmapped chunk's array work over the cores
-(intra-op threads).  ``dask = "local"`` instead runs chunks as tasks on a
-``distributed.LocalCluster`` (one single-threaded process per core, process-level
-parallelism); ``experiments/bench_batch.py`` measures both.
+Chunks of similar scenarios: a chunk iterates until its slowest member has converged, so
+the members of a vmapped group are ordered by :func:`similar_order` (a k-d split of the
+swept parameters' ranks) before they are cut into chunks; the chunks are cut from the whole
+group, so a resumed sweep re-forms the same ones (64 random slab materials, chunks of 8:
+212 ms per scenario in index order, 188 ms in k-d chunks, 177 ms for 8 copies of one
+scenario, i.e. no waiting at all).
+
+Parallelism: ``threads`` (default :func:`default_threads`: the CPU cores on the CPU backend)
+runs chunks side by side on worker threads of this process — a compiled XLA call releases
+the GIL — and commits each as it finishes (256 slab scenarios on 2 cores: loop 151 → 96 ms,
+vmapped chunks 269 → 154 ms per scenario).  Two hazards of XLA's CPU runtime are handled:
+LAPACK's batched kernels (``eigh``, ``inv``, ``det``, ``cholesky`` …) split their batch over
+XLA's intra-op pool and block a pool thread until it is done, so two at once on a 2-core
+machine deadlocked (both pool threads waiting, the CPU idle).  The built-in solves call no
+LAPACK kernel (3×3 closed forms and Jacobi instead), and any compiled step whose HLO has a
+LAPACK call, and every scene-runner scenario, runs under one process-wide lock.
+``dask = "local"`` instead runs chunks as tasks on a ``distributed.LocalCluster`` (one
+single-threaded process per core, process-level parallelism); ``experiments/bench_batch.py``
+measures both.
 
 Results file (HDF5, ``format = "tissuejax-batch"``, one row per scenario)
 -------------------------------------------------------------------------
@@ -143,7 +161,9 @@ import itertools
 import json
 import math
 import os
+import queue
 import shutil
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -170,6 +190,8 @@ __all__ = [
     "read_batch",
     "choose_chunk",
     "scenario_bytes",
+    "similar_order",
+    "default_threads",
     "FORMAT",
 ]
 
@@ -599,6 +621,14 @@ def _step_fn(options, treedef, varying: tuple[int, ...], n_leaves: int, tool_nam
 
 
 _COMPILED: dict = {}
+_COMPILE_LOCK = threading.Lock()  # chunk threads share compiled calls: compile each key once
+#: held while a computation that may call a LAPACK kernel runs (and around every scene-runner
+#: scenario): LAPACK's batched kernels split their batch over XLA's intra-op pool and block a
+#: pool thread until it is done, so two of them at once on as many pool threads as cores
+#: deadlock (seen on 2 cores: both pool threads waiting, the CPU idle).  The built-in static
+#: solves call none (tests/test_batch.py::test_static_step_calls_no_lapack_kernel).
+_EXCLUSIVE = threading.Lock()
+_LAPACK: dict = {}
 
 
 def scenario_bytes(built: sc.Built, varying: Sequence[int] = ()) -> int:
@@ -650,9 +680,22 @@ def choose_chunk(per_scenario: int, n: int, budget: int | None = None, max_chunk
 def _compiled(fn: Callable, key: tuple, args: tuple) -> Any:
     shapes = tuple((np.shape(a), _dtype(a)) for a in jax.tree_util.tree_leaves(args))
     k = (key, shapes)
-    if k not in _COMPILED:
-        _COMPILED[k] = fn.lower(*args).compile()
-    return _COMPILED[k]
+    with _COMPILE_LOCK:
+        if k not in _COMPILED:
+            _COMPILED[k] = fn.lower(*args).compile()
+        return _COMPILED[k]
+
+
+def _exclusive(compiled: Any) -> Any:
+    """The context a call of ``compiled`` runs in: :data:`_EXCLUSIVE` if its HLO has a LAPACK
+    custom call, else none."""
+    k = id(compiled)
+    if k not in _LAPACK:
+        try:
+            _LAPACK[k] = "lapack" in compiled.as_text().lower()
+        except Exception:  # noqa: BLE001 - no HLO text: assume the worst
+            _LAPACK[k] = True
+    return _EXCLUSIVE if _LAPACK[k] else contextlib.nullcontext()
 
 
 def _memory_of(compiled: Any) -> int | None:
@@ -769,9 +812,10 @@ def _run_static_group(builts: Sequence[sc.Built], varying: tuple[int, ...], chun
         info["xla_bytes"] = _memory_of(comp)
         per = [{"x": [], "F": [], "P": [], "iterations": [], "converged": []} for _ in range(m)]
         for k in range(n_pts):
-            x, st, F, P = comp(vary, rest_fixed, tnodes, tweights, x, jnp.asarray(ab[:, k], dt), jnp.asarray(ab[:, k + 1], dt))
-            xh, Fh, Ph = np.asarray(x), np.asarray(F), np.asarray(P)
-            its, conv = np.asarray(st["iterations"]), np.asarray(st["converged"])
+            with _exclusive(comp):
+                x, st, F, P = comp(vary, rest_fixed, tnodes, tweights, x, jnp.asarray(ab[:, k], dt), jnp.asarray(ab[:, k + 1], dt))
+                xh, Fh, Ph = np.asarray(x), np.asarray(F), np.asarray(P)
+                its, conv = np.asarray(st["iterations"]), np.asarray(st["converged"])
             for j in range(m):
                 per[j]["x"].append(xh[j]), per[j]["F"].append(Fh[j]), per[j]["P"].append(Ph[j])
                 per[j]["iterations"].append(its[j]), per[j]["converged"].append(bool(conv[j]))
@@ -787,9 +831,11 @@ def _run_static_group(builts: Sequence[sc.Built], varying: tuple[int, ...], chun
             d = {"x": [], "F": [], "P": [], "iterations": [], "converged": []}
             for k in range(n_pts):
                 args = (vary, restb, tnodes, tweights, x, jnp.asarray(ab[k], dt), jnp.asarray(ab[k + 1], dt))
-                x, st, F, P = _compiled(fn, key, args)(*args)
-                d["x"].append(np.asarray(x)), d["F"].append(np.asarray(F)), d["P"].append(np.asarray(P))
-                d["iterations"].append(int(st["iterations"])), d["converged"].append(bool(st["converged"]))
+                comp = _compiled(fn, key, args)
+                with _exclusive(comp):
+                    x, st, F, P = comp(*args)
+                    d["x"].append(np.asarray(x)), d["F"].append(np.asarray(F)), d["P"].append(np.asarray(P))
+                    d["iterations"].append(int(st["iterations"])), d["converged"].append(bool(st["converged"]))
             per.append(d)
     out = []
     for b, d, (pts, _, rec, rest) in zip(builts, per, pts_all):
@@ -884,7 +930,8 @@ def _run_chunk(payload: Mapping[str, Any]) -> dict:
     for i in sorted(single):
         t1 = time.perf_counter()
         try:
-            r = _run_single(builts[i])
+            with _EXCLUSIVE:  # the scene runner's own compiled steps are not inspected
+                r = _run_single(builts[i])
         except (SceneError, ValueError) as err:
             r = {"status": "failed", "message": f"{type(err).__name__}: {err}", "row": None, "iterations": 0}
         except FloatingPointError as err:
@@ -1104,15 +1151,116 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
         mode = "loop" if (loop and varying is not None) else ("vmap" if varying is not None else "single")
         if mode == "single":
             size = max(1, min(chunk or 8, -(-len(members) // max(parts, 1))))
-        for s in range(0, len(members), size):
-            payloads.append(_chunk_payload(sweep, members[s:s + size], mode, size, varying, number))
-            number += 1
+            parts_of = [members[s:s + size] for s in range(0, len(members), size)]
+        else:
+            # chunks of similar scenarios (a chunk iterates until its slowest member has
+            # converged), cut from the whole group so a resumed sweep re-forms the same chunks
+            order = [group[j] for j in similar_order([sweep.values[i] for i in group], [k for k in range(len(sweep.parameters)) if k not in structural], size)]
+            parts_of = [[i for i in order[s:s + size] if i in todo] for s in range(0, len(order), size)]
+        for part in parts_of:
+            if part:
+                payloads.append(_chunk_payload(sweep, part, mode, size, varying, number))
+                number += 1
     cache.clear()
     return payloads, plan_info
 
 
+def _ranks(column: Sequence[Any]) -> np.ndarray:
+    """Each value's rank among the distinct values of ``column``, scaled to [0, 1] (numbers
+    by value, anything else by its TOML text)."""
+    try:
+        keys = np.asarray([float(v) for v in column])
+    except (TypeError, ValueError):
+        keys = np.asarray([_toml(v) for v in column])
+    distinct, inverse = np.unique(keys, return_inverse=True)
+    return inverse.reshape(-1) / max(distinct.size - 1, 1)
+
+
+def similar_order(values: Sequence[tuple], dims: Sequence[int], size: int) -> list[int]:
+    """An order of the scenarios ``values`` (one tuple of parameter values each) whose
+    consecutive runs of ``size`` are chunks of similar scenarios: a k-d split of the
+    parameters' ranks (over ``dims``), each time along the parameter whose ranks spread most,
+    at a multiple of ``size`` near the middle, down to groups of ``size``.
+
+    Under ``vmap`` a chunk runs until its slowest member has converged (Newton, CG, line
+    search), so mixing easy and hard scenarios makes the easy ones wait; on the example slab
+    sweep (64 random materials, chunks of 8) chunks in index order took 212 ms per scenario,
+    k-d chunks 188 ms, and 8 copies of one scenario (no waiting at all) 177 ms."""
+    n = len(values)
+    if size <= 1 or n <= size or not dims:
+        return list(range(n))
+    R = np.column_stack([_ranks([v[k] for v in values]) for k in dims])
+
+    def split(idx: np.ndarray) -> list[int]:
+        if idx.size <= size:
+            return idx.tolist()
+        spread = np.ptp(R[idx], axis=0)
+        if not np.any(spread > 0):
+            return idx.tolist()
+        d = int(np.argmax(spread))
+        o = idx[np.argsort(R[idx, d], kind="stable")]
+        h = size * max(1, int(round(idx.size / (2 * size))))  # < idx.size since idx.size > size
+        return split(o[:h]) + split(o[h:])
+
+    return split(np.arange(n))
+
+
 # ========================================================================================
 # Running a sweep
+def default_threads() -> int:
+    """Chunk threads of an in-process sweep: the usable CPU cores on the CPU backend, one on
+    an accelerator (one device: its chunks queue anyway)."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _run_threads(payloads: Sequence[dict], n: int, commit: Callable[[dict], None]) -> None:
+    """Run the chunk payloads on ``n`` worker threads (a compiled XLA call releases the GIL,
+    so the chunks' solves run on separate cores) and ``commit`` each result in this thread as
+    it arrives.  An exception in a worker, in ``commit`` or a KeyboardInterrupt stops the
+    workers from starting new chunks and propagates; chunks still running then finish in the
+    background (daemon threads) and are discarded: only committed chunks count."""
+    todo: queue.Queue = queue.Queue()
+    for p in payloads:
+        todo.put(p)
+    done: queue.Queue = queue.Queue()
+    stop = threading.Event()
+
+    def work() -> None:
+        while not stop.is_set():
+            try:
+                p = todo.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                done.put(("ok", _run_chunk(p)))
+            except BaseException as err:  # noqa: BLE001 - handed to the committing thread
+                done.put(("error", err))
+                return
+
+    workers = [threading.Thread(target=work, name=f"tissuejax-batch-{k}", daemon=True) for k in range(max(1, min(n, len(payloads))))]
+    for w in workers:
+        w.start()
+    try:
+        for _ in range(len(payloads)):
+            while True:
+                try:
+                    kind, res = done.get(timeout=0.25)  # a timeout keeps Ctrl-C responsive
+                    break
+                except queue.Empty:
+                    if not any(w.is_alive() for w in workers) and done.empty():
+                        raise RuntimeError("batch: the chunk threads stopped before every chunk was run") from None
+            if kind == "error":
+                raise res
+            commit(res)
+    finally:
+        stop.set()
+
+
 def _executor(dask: Any, workers: int | None):
     """(submit(payload) -> future-like, as_completed(futures), close()) for a Dask client."""
     try:
@@ -1153,6 +1301,7 @@ def run_sweep(
     loop: bool = False,
     dask: Any = None,
     workers: int | None = None,
+    threads: int | None = None,
     progress: bool = True,
     memory_budget: int | None = None,
     on_chunk: Callable[[int, Mapping[int, dict]], None] | None = None,
@@ -1170,7 +1319,9 @@ def run_sweep(
     :func:`choose_chunk`, with ``memory_budget`` bytes).  ``loop``: run vmappable scenarios one
     by one through the same jitted step (the reference the vmapped path is tested against).
     ``dask``: ``"local"`` (a ``LocalCluster`` of ``workers`` single-threaded processes), a
-    scheduler address, or a ``distributed.Client``.  ``on_chunk(number, rows)`` is called after
+    scheduler address, or a ``distributed.Client``.  ``threads``: without ``dask``, chunks run
+    on this many threads of this process (default :func:`default_threads`: the CPU cores on
+    the CPU backend, else 1), committed as they finish.  ``on_chunk(number, rows)`` is called after
     each chunk is committed (an exception it raises stops the sweep like Ctrl-C: what is
     committed stays)."""
     t0 = time.perf_counter()
@@ -1190,7 +1341,12 @@ def run_sweep(
         _create_file(path, sweep)
         done = np.zeros(sweep.n_scenarios, bool)
     pending = [i for i in range(sweep.n_scenarios) if not done[i]]
-    parts = 1
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise SweepError(f"threads must be an integer >= 1, got {threads!r}")
+    if dask is not None and threads not in (None, 1):
+        raise SweepError("threads runs chunks in this process; on a Dask cluster set the worker processes instead (workers=N, --workers N)")
+    n_threads = 1 if dask is not None else (threads or default_threads())
+    parts = n_threads
     if dask is not None:
         parts = workers or (os.cpu_count() or 1) if isinstance(dask, str) and dask.startswith("local") else max(1, workers or 1)
     payloads, plan_info = _plan(sweep, pending, chunk, loop, memory_budget, parts)
@@ -1211,9 +1367,11 @@ def run_sweep(
 
     with results.Progress(len(pending), f"batch {sweep.name}", enabled=progress, unit="scenario") as bar:
         try:
-            if dask is None:
+            if dask is None and (n_threads == 1 or len(payloads) <= 1):
                 for p in payloads:
                     commit(_run_chunk(p))
+            elif dask is None:
+                _run_threads(payloads, n_threads, commit)
             else:
                 client, as_completed, close = _executor(dask, workers)
                 futures = []
@@ -1233,7 +1391,7 @@ def run_sweep(
         "status": status, "ran": ran, "skipped": int(done.sum()), "chunks": len(payloads), "chunk": plan_info["chunk"],
         "groups": plan_info["groups"], "structural": plan_info["structural"], "per_scenario_bytes": plan_info["per_scenario_bytes"],
         "xla_bytes": max(xla) if xla else None, "wall_s": round(time.perf_counter() - t0, 3), "file": str(path), "sweep": sweep.name,
-        "dask": None if dask is None else str(dask),
+        "dask": None if dask is None else str(dask), "threads": n_threads,
     })
     return summary
 

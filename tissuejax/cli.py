@@ -5,7 +5,7 @@
   (XDMF series, HDF5 results, PNG plot) into ``DIR`` (default ``./tissuejax-out/<name>``).
 * ``tissuejax scenes`` — list the built-in scenes.
 * ``tissuejax batch SWEEP [--out FILE] [--resume | --overwrite] [--chunk N] [--loop] [--dask
-  ADDRESS|local] [--workers N] [--no-progress] [--json]`` — run a grid or random sweep over
+  ADDRESS|local] [--workers N] [--threads N] [--no-progress] [--json]`` — run a grid or random sweep over
   parameters of one scene (:mod:`tissuejax.batch`) into one HDF5 file, one row per scenario.
 * ``tissuejax demo [--out DIR] [--res small|full] [--no-progress] [--json]`` — run the
   built-in ``slab_indentation`` scene (at a small resolution by default, well under 30 s on
@@ -166,7 +166,7 @@ def _batch(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _term)
     try:
         summary = batch.run_sweep(sweep, out, resume=args.resume, overwrite=args.overwrite, loop=args.loop,
-                                  dask=args.dask, workers=args.workers, progress=not args.no_progress)
+                                  dask=args.dask, workers=args.workers, threads=args.threads, progress=not args.no_progress)
     except ImportError as err:  # --dask without the distributed package
         print(f"tissuejax: error: {err}", file=sys.stderr)
         return EXIT_BAD_SCENE
@@ -264,6 +264,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true", help="run scenarios one by one through the same jitted solve instead of vmapped chunks (the faster path on a CPU: 0.11 against 0.21 s per scenario on the example sweep)")
     p.add_argument("--dask", default=None, metavar="ADDRESS|local", help="run the chunks on a Dask distributed cluster: a scheduler address (tcp://host:8786) or 'local'")
     p.add_argument("--workers", type=int, default=None, help="with --dask local: worker processes (default: the CPU count)")
+    p.add_argument("--threads", type=int, default=None, help="without --dask: chunks run on this many threads of this process (default: the CPU cores on a CPU, 1 on an accelerator)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_batch)

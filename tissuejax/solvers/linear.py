@@ -45,6 +45,7 @@ iterations: the static and implicit solvers differentiate the equilibrium implic
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import Callable, NamedTuple
 
 import jax
@@ -175,14 +176,35 @@ def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e
     return u, CGInfo(k, res, neg)
 
 
+def _det3_cofactors(D):
+    """det D and the cofactor matrix C (C[i][j] = (−1)^{i+j} minor_ij) of (…,3,3) blocks, in
+    closed form (elementwise: no LAPACK call, see :func:`_safe_inv3`)."""
+    a = [[D[..., i, j] for j in range(3)] for i in range(3)]
+    C = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3] - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3]
+          for j in range(3)] for i in range(3)]
+    det = a[0][0] * C[0][0] + a[0][1] * C[0][1] + a[0][2] * C[0][2]
+    return det, C
+
+
 def _safe_inv3(D):
-    """Batched inverse of 3×3 blocks; singular blocks (zero stiffness, e.g. an isolated node)
-    fall back to a scaled identity so the preconditioner stays finite."""
-    det = jnp.linalg.det(D)
-    scale = jnp.maximum(jnp.abs(jnp.trace(D, axis1=-2, axis2=-1)) / 3.0, 1e-300)
-    ok = jnp.abs(det) > 1e-12 * scale**3
-    Dsafe = jnp.where(ok[:, None, None], D, jnp.eye(3, dtype=D.dtype) * scale[:, None, None])
-    return jnp.linalg.inv(Dsafe)
+    """Batched inverse of 3×3 blocks, D⁻¹ = Cᵀ / det D (cofactors C); singular blocks (zero
+    stiffness, e.g. an isolated node) fall back to a scaled identity so the preconditioner
+    stays finite.
+
+    Closed form rather than ``jnp.linalg.inv``/``det``: those call LAPACK's batched getrf,
+    which splits its batch over XLA's intra-op thread pool and blocks a pool thread until the
+    pieces finish — two such solves running at once on a 2-core machine (sweep chunks on two
+    threads, :func:`tissuejax.batch.run_sweep`) each held one pool thread and waited for the
+    other, a deadlock.  The cofactor inverse is backward stable enough for a preconditioner
+    (relative error ~ κ(D)·ε per block)."""
+    scale = jnp.maximum(jnp.abs(jnp.trace(D, axis1=-2, axis2=-1)) / 3.0, jnp.sqrt(jnp.finfo(D.dtype).tiny))
+    Dn = D / scale[..., None, None]  # unit scale: det and cofactors neither over- nor underflow
+    det, _ = _det3_cofactors(Dn)
+    ok = jnp.abs(det) > 1e-12
+    Dn = jnp.where(ok[..., None, None], Dn, jnp.eye(3, dtype=D.dtype))
+    det, C = _det3_cofactors(Dn)
+    inv = jnp.stack([jnp.stack([C[j][i] for j in range(3)], -1) for i in range(3)], -2)
+    return inv / (det * scale)[..., None, None]
 
 
 def make_preconditioner(kind: str, pattern, values, amg=None, *, components: bool = False) -> Callable:
@@ -398,18 +420,20 @@ def _host_direct(row, col, values, b):
 _FACTORS: dict[int, object] = {}
 _NEXT = [1]
 _KEEP = 8  # factorisations kept alive (oldest evicted)
+_FACTORS_LOCK = threading.Lock()  # solves on several threads (batch chunks) share the cache
 
 
 def _host_factor(row, col, values, n_nodes, x_ref):
     # float32 factors: half the memory traffic per triangular solve; CG runs in the caller's
     # precision, so only the preconditioner is single precision
     lu = _host_lu(row, col, values, int(np.asarray(n_nodes)), np.float32)
-    h = _NEXT[0]
-    _NEXT[0] += 1
-    if lu is not None:
-        _FACTORS[h] = (lu, np.array(x_ref))
-        for old in sorted(_FACTORS)[:-_KEEP]:
-            del _FACTORS[old]
+    with _FACTORS_LOCK:
+        h = _NEXT[0]
+        _NEXT[0] += 1
+        if lu is not None:
+            _FACTORS[h] = (lu, np.array(x_ref))
+            for old in sorted(_FACTORS)[:-_KEEP]:
+                del _FACTORS[old]
     return np.asarray(h if lu is not None else -1, np.int32)
 
 
