@@ -187,11 +187,17 @@ def main() -> None:
             payload = batch._plan(wsw, list(range(wsw.n_scenarios)), kw["chunk"], kw["loop"], None)[0][0]
             client.gather([client.submit(batch._run_chunk, payload, workers=[a], pure=False) for a in addrs])
             t_warm = time.perf_counter() - t0
+            # the first run of the measured sweep itself is still slower on the workers (measured
+            # 8.8 against 4.4 s for 64 loop scenarios): reported, then the sweep runs again
+            t0 = time.perf_counter()
+            batch.run_sweep(swd, tmp / f"dask_{mode}.first.h5", overwrite=True, progress=False, dask=client, **kw)
+            t_first = time.perf_counter() - t0
             t0 = time.perf_counter()
             s = batch.run_sweep(swd, tmp / f"dask_{mode}.h5", overwrite=True, progress=False, dask=client, **kw)
             t_d = time.perf_counter() - t0
             emit(bench="batch", path=f"dask_local_{mode}", workers=args.workers, threads_per_worker=1, n=nd, chunk=kw["chunk"],
-                 completed=s["completed"], cluster_start_s=round(t_start, 2), warmup_compile_s=round(t_warm, 2), steady_s=round(t_d, 2),
+                 completed=s["completed"], cluster_start_s=round(t_start, 2), warmup_compile_s=round(t_warm, 2),
+                 first_run_s=round(t_first, 2), steady_s=round(t_d, 2),
                  per_scenario_ms=round(1e3 * t_d / nd, 2), in_process_threads_per_scenario_ms=round(1e3 * t_local / nd, 2),
                  dask_minus_in_process_per_scenario_ms=round(1e3 * (t_d - t_local) / nd, 2))
         # the pure Dask cost of a chunk task: submit + run + gather of a no-op with the same payload

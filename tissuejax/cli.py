@@ -261,7 +261,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out (only unfinished scenarios run)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--chunk", type=int, default=None, help="scenarios per vmapped call (default: the sweep's chunk, else from a memory estimate)")
-    p.add_argument("--loop", action="store_true", help="run scenarios one by one through the same jitted solve instead of vmapped chunks (the faster path on a CPU: 0.114 against 0.131 s per scenario on 2 threads, bench_batch.py)")
+    p.add_argument("--loop", action="store_true", help="run scenarios one by one through the same jitted solve instead of vmapped chunks (the faster path on a CPU: 73-114 against 89-154 ms per scenario on 2 threads in three bench_batch.py runs)")
     p.add_argument("--dask", default=None, metavar="ADDRESS|local", help="run the chunks on a Dask distributed cluster: a scheduler address (tcp://host:8786) or 'local'")
     p.add_argument("--workers", type=int, default=None, help="with --dask local: worker processes (default: the CPU count)")
     p.add_argument("--threads", type=int, default=None, help="without --dask: chunks run on this many threads of this process (default: the CPU cores on a CPU, 1 on an accelerator)")
