@@ -109,7 +109,7 @@ scenario, i.e. no waiting at all).
 Parallelism: ``threads`` (default :func:`default_threads`: the CPU cores on the CPU backend)
 runs chunks side by side on worker threads of this process — a compiled XLA call releases
 the GIL — and commits each as it finishes (256 slab scenarios on 2 cores: loop 151 → 96 ms,
-vmapped chunks 269 → 154 ms per scenario).  Two hazards of XLA's CPU runtime are handled:
+vmapped chunks 269 → 154 ms per scenario).  One hazard of XLA's CPU runtime is handled:
 LAPACK's batched kernels (``eigh``, ``inv``, ``det``, ``cholesky`` …) split their batch over
 XLA's intra-op pool and block a pool thread until it is done, so two at once on a 2-core
 machine deadlocked (both pool threads waiting, the CPU idle).  The built-in solves call no
