@@ -648,3 +648,21 @@ def test_lu_solve_derivative_reuses_its_factor_and_matches_direct():
     g_direct = jax.jit(jax.grad(lambda t: tip_of(t, DIRECT)))(theta)
     assert float(jnp.linalg.norm(g_direct)) > 1e-4  # the tip moves with the stiffness
     np.testing.assert_allclose(float(jf), float(g_direct @ d), rtol=1e-7)
+
+
+def test_block_inverse_closed_form_matches_lapack_and_stays_finite():
+    """The block-Jacobi 3x3 inverse (cofactors, no LAPACK call: see linear._safe_inv3) equals
+    numpy's LU inverse on SPD blocks of any scale; a zero block gives a finite fallback."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(40, 3, 3))
+    D = A @ np.swapaxes(A, 1, 2) + 0.05 * np.eye(3)
+    D[5] *= 1e-200
+    D[6] *= 1e200
+    D[7] = 0.0
+    inv = np.asarray(linear._safe_inv3(jnp.asarray(D)))
+    ok = np.arange(40) != 7
+    ref = np.linalg.inv(D[ok])
+    err = np.abs(inv[ok] - ref).max(axis=(1, 2)) / np.abs(ref).max(axis=(1, 2))
+    assert err.max() < 1e-10
+    assert np.all(np.isfinite(inv[7])) and np.allclose(inv[7], np.diag(np.diag(inv[7])))
+    assert "lapack" not in jax.jit(linear._safe_inv3).lower(jnp.asarray(D)).as_text().lower()

@@ -197,14 +197,17 @@ def _safe_inv3(D):
     threads, :func:`tissuejax.batch.run_sweep`) each held one pool thread and waited for the
     other, a deadlock.  The cofactor inverse is backward stable enough for a preconditioner
     (relative error ~ κ(D)·ε per block)."""
-    scale = jnp.maximum(jnp.abs(jnp.trace(D, axis1=-2, axis2=-1)) / 3.0, jnp.sqrt(jnp.finfo(D.dtype).tiny))
+    tiny = jnp.finfo(D.dtype).tiny
+    scale = jnp.maximum(jnp.abs(jnp.trace(D, axis1=-2, axis2=-1)) / 3.0, tiny)
     Dn = D / scale[..., None, None]  # unit scale: det and cofactors neither over- nor underflow
     det, _ = _det3_cofactors(Dn)
     ok = jnp.abs(det) > 1e-12
     Dn = jnp.where(ok[..., None, None], Dn, jnp.eye(3, dtype=D.dtype))
     det, C = _det3_cofactors(Dn)
-    inv = jnp.stack([jnp.stack([C[j][i] for j in range(3)], -1) for i in range(3)], -2)
-    return inv / (det * scale)[..., None, None]
+    inv = jnp.stack([jnp.stack([C[j][i] for j in range(3)], -1) for i in range(3)], -2) / (det * scale)[..., None, None]
+    # singular block: (scale·I)⁻¹ with the scale floored at √tiny, so the fallback stays far from overflow
+    fallback = jnp.eye(3, dtype=D.dtype) / jnp.maximum(scale, jnp.sqrt(tiny))[..., None, None]
+    return jnp.where(ok[..., None, None], inv, fallback)
 
 
 def make_preconditioner(kind: str, pattern, values, amg=None, *, components: bool = False) -> Callable:
