@@ -69,6 +69,7 @@ static metadata, so :func:`amg_refresh` returns a hierarchy that reuses every co
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, Literal, Sequence
 
@@ -168,12 +169,72 @@ def _mv(op: BlockOp, X: jax.Array) -> jax.Array:
     nr, nc = op.shape
     bi, bj = op.block
     if op.fmt == "dia":
-        V = op.values[0]  # (bi, bj, n_diag, n)
-        lo, hi = _dia_pad(op)
-        Xp = jnp.pad(X, ((0, 0), (lo, hi))) if (lo or hi) else X
-        shifted = [[jax.lax.slice_in_dim(Xp[j], lo + o, lo + o + nr) for o in op.offsets] for j in range(bj)]
-        return _dia_sum(V, shifted, bi, bj, len(op.offsets), axis=0)
+        return _dia_product(op.offsets, nr, bi, bj)(op.values[0], X)
     return _ell_rows(op, X.T).T
+
+
+def _dia_plain(offsets: tuple[int, ...], nr: int, bi: int, bj: int, V: jax.Array, X: jax.Array) -> jax.Array:
+    """The block-DIA product Y = A X in component-major layout, V (bi, bj, n_diag, nr),
+    X (bj, n_cols) → Y (bi, nr): a sum of statically shifted slices (no gather)."""
+    lo, hi = max(0, -min(offsets)), max(0, max(offsets))
+    Xp = jnp.pad(X, ((0, 0), (lo, hi))) if (lo or hi) else X
+    shifted = [[jax.lax.slice_in_dim(Xp[j], lo + o, lo + o + nr) for o in offsets] for j in range(bj)]
+    return _dia_sum(V, shifted, bi, bj, len(offsets), axis=0)
+
+
+def _dia_batched(offsets: tuple[int, ...], nr: int, bi: int, bj: int, V: jax.Array, X: jax.Array, v_batched: bool) -> jax.Array:
+    """:func:`_dia_plain` for a batch written out by hand: X (m, bj, n_cols) → (m, bi, nr), V
+    (m, bi, bj, n_diag, nr) (``v_batched``) or shared (bi, bj, n_diag, nr).  The padded X is
+    kept a buffer and the components are stacked on axis 1 in place: ``jax.vmap`` of the
+    unbatched product stacks them first and transposes the batch in front inside the fused
+    loop, which XLA:CPU emits 3–6× slower per member than the unbatched product (measured on
+    24 diagonals × 405 rows, float64: 14 µs unbatched; vmapped over 8, 61 µs per member; this
+    form 9.4 µs per member)."""
+    lo, hi = max(0, -min(offsets)), max(0, max(offsets))
+    Xp = jnp.pad(X, ((0, 0), (0, 0), (lo, hi))) if (lo or hi) else X
+    Xp = Xp.at[0, 0, 0].set(Xp[0, 0, 0])  # a buffer: not re-padded inside every shifted read
+    ys = []
+    for i in range(bi):
+        acc = None
+        for d, o in enumerate(offsets):
+            for j in range(bj):
+                v = V[:, i, j, d] if v_batched else V[i, j, d][None]
+                term = v * jax.lax.slice_in_dim(Xp[:, j], lo + o, lo + o + nr, axis=1)
+                acc = term if acc is None else acc + term
+        ys.append(acc)
+    return jnp.stack(ys, axis=1)
+
+
+@functools.lru_cache(maxsize=None)
+def _dia_product(offsets: tuple[int, ...], nr: int, bi: int, bj: int) -> Callable:
+    """(V, X) ↦ the block-DIA product (:func:`_dia_plain`) with its own batching rule
+    (:func:`_dia_batched`, under ``jax.vmap``: CG of a vmapped chunk of Newton solves) and a
+    JVP rule that differentiates the plain product (bilinear: dY = A(dV) X + A(V) dX), so
+    forward and reverse derivatives of every order use JAX's own transposable rules
+    (``custom_vmap`` alone is not reverse-differentiable)."""
+
+    @jax.custom_batching.custom_vmap
+    def prod(V, X):
+        return _dia_plain(offsets, nr, bi, bj, V, X)
+
+    @prod.def_vmap
+    def _rule(axis_size, in_batched, V, X):
+        v_b, x_b = in_batched
+        if not x_b:
+            X = jnp.broadcast_to(X, (axis_size,) + X.shape)
+        return _dia_batched(offsets, nr, bi, bj, V, X, v_b), True
+
+    @jax.custom_jvp
+    def f(V, X):
+        return prod(V, X)
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        V, X = primals
+        dV, dX = tangents
+        return f(V, X), _dia_plain(offsets, nr, bi, bj, dV, X) + _dia_plain(offsets, nr, bi, bj, V, dX)
+
+    return f
 
 
 def _dia_sum(V, shifted, bi: int, bj: int, nd: int, axis: int) -> jax.Array:

@@ -21,6 +21,7 @@ All array code (:func:`assemble`, :func:`matvec`, :func:`diagonal_blocks`,
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Sequence
 
 import jax
@@ -187,22 +188,34 @@ def assemble(pattern: BlockPattern, slots, blocks, diag=None) -> jax.Array:
         raise ValueError("assemble needs at least one (slots, blocks) term or a diag")
     dtypes = [b.dtype for b in blocks] + ([jnp.asarray(diag).dtype] if diag is not None else [])
     dtype = jnp.result_type(*dtypes)
-    values = jnp.zeros((pattern.n_blocks, 3, 3), dtype)
-    offd = None
     for t, (s, h) in enumerate(zip(slots, blocks)):
         if s.ndim != 3 or s.shape[1] != s.shape[2]:
             raise ValueError(f"slots[{t}] must have shape (E, k, k), got {tuple(s.shape)}")
         E, k = s.shape[0], s.shape[1]
         if h.shape != (E, 3 * k, 3 * k):
             raise ValueError(f"blocks[{t}] must have shape ({E}, {3 * k}, {3 * k}) to match slots[{t}] {tuple(s.shape)}, got {tuple(h.shape)}")
-        hb = jnp.transpose(h.astype(dtype).reshape(E, k, 3, k, 3), (0, 1, 3, 2, 4)).reshape(E, k * k, 3, 3)
+    d = None
+    if diag is not None:
+        d = jnp.asarray(diag, dtype)
+        N = pattern.n_nodes
+        if d.shape == (N, 3):
+            d = d[:, :, None] * jnp.eye(3, dtype=dtype)
+        elif d.shape != (N, 3, 3):
+            raise ValueError(f"diag must have shape ({N}, 3) or ({N}, 3, 3), got {tuple(diag.shape)}")
+    fn = _assembler(pattern.n_blocks)
+    return fn(pattern.mirror, pattern.diag, tuple(slots), tuple(h.astype(dtype) for h in blocks), d)
+
+
+def _assemble_plain(nb: int, mirror, diag_slot, slots, blocks, d) -> jax.Array:
+    """:func:`assemble`'s sum for one matrix (arguments checked, blocks and d in one dtype)."""
+    dtype = blocks[0].dtype if blocks else d.dtype
+    values = jnp.zeros((nb, 3, 3), dtype)
+    offd = None
+    for s, h in zip(slots, blocks):
+        E, k = s.shape[0], s.shape[1]
+        hb = jnp.transpose(h.reshape(E, k, 3, k, 3), (0, 1, 3, 2, 4)).reshape(E, k * k, 3, 3)
         sf = s.reshape(E, k * k)
-        iu, ju = np.triu_indices(k, 1)
-        dia = np.arange(k) * (k + 1)
-        off = iu * k + ju
-        for acc, pick in (("d", dia), ("o", off)):
-            if pick.size == 0:
-                continue
+        for acc, pick in _picks(k):
             # keep the updates a buffer: XLA's CPU scatter is a serial loop, and fusing the
             # element Hessian computation into it (which it does under a joint jit) is ~3x slower
             blk = _materialize(hb[:, pick].reshape(-1, 3, 3))
@@ -213,16 +226,83 @@ def assemble(pattern: BlockPattern, slots, blocks, diag=None) -> jax.Array:
             else:
                 offd = (jnp.zeros_like(values) if offd is None else offd).at[tgt].add(blk, mode="drop")
     if offd is not None:
-        values = values + offd + jnp.swapaxes(offd[pattern.mirror], -1, -2)
-    if diag is not None:
-        d = jnp.asarray(diag, dtype)
-        N = pattern.n_nodes
-        if d.shape == (N, 3):
-            d = d[:, :, None] * jnp.eye(3, dtype=dtype)
-        elif d.shape != (N, 3, 3):
-            raise ValueError(f"diag must have shape ({N}, 3) or ({N}, 3, 3), got {tuple(d.shape)}")
-        values = values.at[pattern.diag].add(d, unique_indices=True)
+        values = values + offd + jnp.swapaxes(offd[mirror], -1, -2)
+    if d is not None:
+        values = values.at[diag_slot].add(d, unique_indices=True)
     return values
+
+
+def _assemble_batched(nb: int, mirror, diag_slot, slots, blocks, d) -> jax.Array:
+    """:func:`_assemble_plain` for a batch of m matrices on one pattern — blocks (m, E, 3k, 3k),
+    d (m, N, 3, 3) or None → (m, B, 3, 3) — scattered with the batch as the trailing axis of
+    every update, so each update is one contiguous 9m-value window.  ``jax.vmap`` of the plain
+    sum scatters m·E·k² separate 3×3 windows instead: on the 405-node slab (1,536 tets) over 8
+    members, 430–740 µs per member against 120–250 µs unbatched and 200–270 µs here."""
+    m = blocks[0].shape[0] if blocks else d.shape[0]
+    dtype = blocks[0].dtype if blocks else d.dtype
+    values = jnp.zeros((nb, 3, 3, m), dtype)
+    offd = None
+    for s, h in zip(slots, blocks):
+        E, k = s.shape[0], s.shape[1]
+        hb = jnp.transpose(h.reshape(m, E, k, 3, k, 3), (1, 2, 4, 3, 5, 0)).reshape(E, k * k, 3, 3, m)
+        sf = s.reshape(E, k * k)
+        for acc, pick in _picks(k):
+            blk = _materialize(hb[:, pick].reshape(-1, 3, 3, m))
+            tgt = sf[:, pick].reshape(-1)
+            if acc == "d":
+                values = values.at[tgt].add(blk, mode="drop")
+            else:
+                offd = (jnp.zeros_like(values) if offd is None else offd).at[tgt].add(blk, mode="drop")
+    if offd is not None:
+        values = values + offd + jnp.swapaxes(offd[mirror], 1, 2)
+    if d is not None:
+        values = values.at[diag_slot].add(jnp.moveaxis(d, 0, -1), unique_indices=True)
+    return jnp.moveaxis(values, -1, 0)
+
+
+def _picks(k: int) -> list[tuple[str, np.ndarray]]:
+    """The local blocks (a, b) of a k-node element that are scatter-added: the diagonal ones
+    ("d", a = b) and the upper ones ("o", a < b), as flat indices a·k + b."""
+    iu, ju = np.triu_indices(k, 1)
+    return [(acc, pick) for acc, pick in (("d", np.arange(k) * (k + 1)), ("o", iu * k + ju)) if pick.size]
+
+
+@functools.lru_cache(maxsize=None)
+def _assembler(nb: int):
+    """(mirror, diag slots, slots, blocks, d) ↦ :func:`_assemble_plain`, with its own batching
+    rule (:func:`_assemble_batched`: a vmapped chunk of Newton solves on one pattern; any other
+    batching — a batched pattern or slot array — vmaps the plain sum) and a JVP rule through the
+    plain sum, which is linear in (blocks, d), so derivatives of every order use JAX's own
+    transposable rules (``custom_vmap`` alone is not reverse-differentiable)."""
+
+    @jax.custom_batching.custom_vmap
+    def summed(mirror, diag_slot, slots, blocks, d):
+        return _assemble_plain(nb, mirror, diag_slot, slots, blocks, d)
+
+    @summed.def_vmap
+    def _rule(axis_size, in_batched, mirror, diag_slot, slots, blocks, d):
+        mb, db, sb, bb, ddb = in_batched
+        if mb or db or any(sb):
+            def full(a, b):
+                return a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+            args = jax.tree.map(full, (mirror, diag_slot, slots, blocks, d), in_batched)
+            return jax.vmap(lambda *a: _assemble_plain(nb, *a))(*args), True
+        blocks = tuple(h if b else jnp.broadcast_to(h, (axis_size,) + h.shape) for h, b in zip(blocks, bb))
+        if d is not None and not ddb:
+            d = jnp.broadcast_to(d, (axis_size,) + d.shape)
+        return _assemble_batched(nb, mirror, diag_slot, slots, blocks, d), True
+
+    @jax.custom_jvp
+    def f(mirror, diag_slot, slots, blocks, d):
+        return summed(mirror, diag_slot, slots, blocks, d)
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        mirror, diag_slot, slots, blocks, d = primals
+        _, _, _, dblocks, dd = tangents
+        return f(*primals), _assemble_plain(nb, mirror, diag_slot, slots, dblocks, dd)
+
+    return f
 
 
 def matvec(pattern: BlockPattern, values, v) -> jax.Array:
