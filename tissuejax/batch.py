@@ -66,7 +66,11 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   ``loop=True`` / ``--loop``.  Without any waiting (a chunk of 8 copies of one scenario) a
   chunk costs 177 ms per member against 154 ms alone, and one block-Jacobi CG iteration 12.9
   against 14.7 µs per member: one member's solve already fills the vector units, so on a
-  CPU batching can only save dispatch overhead.  The profile below predates that fix.  Measured on the small slab sweep (chunk of 8, 8 load points): a
+  CPU batching can only save dispatch overhead.  Since the block-DIA product and the tangent
+  assembly carry their own batching rules (:func:`tissuejax.solvers.sparse.assemble`,
+  :func:`tissuejax.solvers.amg.block_matvec`) such a chunk costs 1.03–1.15× a member alone
+  (1.21–1.25× before); a chunk's arrays no longer fit the L2 cache that one member's do.
+  The profile below predates these fixes.  Measured on the small slab sweep (chunk of 8, 8 load points): a
   member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
   iteration; the chunk runs 5–9 Newton iterations per point (its slowest member's) with
   130–390 CG iterations each, ≈ 6× one member's CG work, while one batched CG iteration
