@@ -178,6 +178,10 @@ def assemble(pattern: BlockPattern, slots, blocks, diag=None) -> jax.Array:
     lower or the upper one; its transpose belongs to the mirror slot).  This halves the
     scatter — the cost of the assembly on CPU (measured 3.4 vs 7 ms at r2) — and the result
     is exactly symmetric.
+
+    Under ``jax.vmap`` over the blocks (and diag) the sum has its own batching rule, a scatter
+    with the batch as the trailing axis of every update (:func:`_assemble_batched`); it is
+    differentiable to any order through the plain sum (:func:`_assembler`).
     """
     if not isinstance(slots, (list, tuple)):
         slots, blocks = (slots,), (blocks,)
