@@ -501,13 +501,13 @@ def test_operator_layout_with_anchored_spring_terms():
 # the hand-written batching rules (a vmapped chunk of Newton solves): the block-DIA product and
 # the assembly scatter, against the per-member results, and their derivatives
 def test_batched_dia_product_equals_per_member_products_and_differentiates():
-    base = tmesh.beam("base")
-    pattern, _ = sparse.make_pattern(base.n_nodes, [np.asarray(base.tets)])
+    small = tmesh.beam("base")  # 525 nodes: the smallest beam stored block-DIA
+    pattern, _ = sparse.make_pattern(small.n_nodes, [np.asarray(small.tets)])
     assert pattern.layout.fmt == "dia"
     rng = np.random.default_rng(1)
     m = 3
     V = jnp.asarray(rng.standard_normal((m, pattern.n_blocks, 3, 3)))
-    U = jnp.asarray(rng.standard_normal((m, 3, base.n_nodes)))
+    U = jnp.asarray(rng.standard_normal((m, 3, small.n_nodes)))
     Ks = [sparse.to_scipy(pattern, V[i]) for i in range(m)]
 
     def ref(i, u):
@@ -523,7 +523,7 @@ def test_batched_dia_product_equals_per_member_products_and_differentiates():
         np.testing.assert_allclose(shared_v[i], ref(0, U[i]), **tol)
         np.testing.assert_allclose(shared_u[i], ref(i, U[0]), **tol)
     # nested vmap (an outer batch over the inner one) falls back to JAX's own rules
-    nested = jax.vmap(jax.vmap(comp))(jnp.stack([V, 2.0 * V]), jnp.stack([U, U]))
+    nested = jax.jit(jax.vmap(jax.vmap(comp)))(jnp.stack([V, 2.0 * V]), jnp.stack([U, U]))
     np.testing.assert_allclose(nested[1], 2.0 * both, **tol)
     # forward and reverse derivatives under vmap: d(wᵀ K u)/du = Kᵀ w, d/dV by finite differences
     W = jnp.asarray(rng.standard_normal(U.shape))
@@ -531,11 +531,11 @@ def test_batched_dia_product_equals_per_member_products_and_differentiates():
     for i in range(m):
         np.testing.assert_allclose(np.asarray(g[1][i]).T.reshape(-1), Ks[i].T @ np.asarray(W[i]).T.reshape(-1), rtol=1e-11, atol=1e-10)
     dV = jnp.asarray(rng.standard_normal(V.shape))
-    f = lambda a: jnp.sum(W * jax.vmap(comp)(a, U))  # noqa: E731
+    f = jax.jit(lambda a: jnp.sum(W * jax.vmap(comp)(a, U)))
     fd = (f(V + 1e-6 * dV) - f(V - 1e-6 * dV)) / 2e-6
-    np.testing.assert_allclose(jnp.sum(jax.grad(f)(V) * dV), fd, rtol=1e-7)
-    _, t = jax.jvp(lambda a: jax.vmap(comp)(a, U), (V,), (dV,))
-    np.testing.assert_allclose(t, jax.vmap(comp)(dV, U), rtol=1e-12, atol=1e-11)
+    np.testing.assert_allclose(jnp.sum(jax.jit(jax.grad(f))(V) * dV), fd, rtol=1e-7)
+    t = jax.jit(lambda a, da: jax.jvp(lambda b: jax.vmap(comp)(b, U), (a,), (da,))[1])(V, dV)
+    np.testing.assert_allclose(t, jax.jit(jax.vmap(comp))(dV, U), rtol=1e-12, atol=1e-11)
 
 
 def test_batched_assembly_equals_per_member_assembly_and_differentiates():
@@ -551,16 +551,16 @@ def test_batched_assembly_equals_per_member_assembly_and_differentiates():
     Hb = jnp.asarray(rng.standard_normal((m, 2, 12, 12)))
     Ha, Hb = Ha + jnp.swapaxes(Ha, -1, -2), Hb + jnp.swapaxes(Hb, -1, -2)  # symmetric element Hessians
     D = jnp.asarray(rng.standard_normal((m, 6, 3)))
-    asm = lambda ha, hb, d: sparse.assemble(pattern, [sa, sb], [ha, hb], diag=d)  # noqa: E731
+    asm = jax.jit(lambda ha, hb, d: sparse.assemble(pattern, [sa, sb], [ha, hb], diag=d))
     tol = dict(rtol=1e-13, atol=1e-12)
     out = jax.jit(jax.vmap(asm))(Ha, Hb, D)
     for i in range(m):
         np.testing.assert_allclose(out[i], asm(Ha[i], Hb[i], D[i]), **tol)
-    shared = jax.vmap(asm, in_axes=(0, None, None))(Ha, Hb[0], D[0])  # one batched term, rest shared
+    shared = jax.jit(jax.vmap(asm, in_axes=(0, None, None)))(Ha, Hb[0], D[0])  # one batched term, rest shared
     for i in range(m):
         np.testing.assert_allclose(shared[i], asm(Ha[i], Hb[0], D[0]), **tol)
-    nodiag = jax.vmap(lambda ha, hb: sparse.assemble(pattern, [sa, sb], [ha, hb]))(Ha, Hb)
-    np.testing.assert_allclose(nodiag[2], asm(Ha[2], Hb[2], None), **tol)
+    nodiag = jax.jit(jax.vmap(lambda ha, hb: sparse.assemble(pattern, [sa, sb], [ha, hb])))(Ha, Hb)
+    np.testing.assert_allclose(nodiag[2], jax.jit(lambda ha, hb: sparse.assemble(pattern, [sa, sb], [ha, hb]))(Ha[2], Hb[2]), **tol)
     # the assembled matrix equals the dense sum of the element matrices (a reference without scatter)
     K = np.zeros((18, 18))
     for conn, H in ((conn_a, Ha[1]), (conn_b, Hb[1])):
@@ -573,11 +573,11 @@ def test_batched_assembly_equals_per_member_assembly_and_differentiates():
     np.testing.assert_allclose(sparse.to_scipy(pattern, out[1]).toarray(), K, **tol)
     # derivatives under vmap: the sum is linear, so d/dH of Σ W ⊙ K(H) is W gathered back
     W = jnp.asarray(rng.standard_normal(out.shape))
-    f = lambda ha, hb, d: jnp.sum(W * jax.vmap(asm)(ha, hb, d))  # noqa: E731
+    f = jax.jit(lambda ha, hb, d: jnp.sum(W * jax.vmap(asm)(ha, hb, d)))
     dHa, dHb, dD = (jnp.asarray(rng.standard_normal(a.shape)) for a in (Ha, Hb, D))
     dHa, dHb = dHa + jnp.swapaxes(dHa, -1, -2), dHb + jnp.swapaxes(dHb, -1, -2)
-    g = jax.grad(f, argnums=(0, 1, 2))(Ha, Hb, D)
+    g = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(Ha, Hb, D)
     lin = jnp.sum(g[0] * dHa) + jnp.sum(g[1] * dHb) + jnp.sum(g[2] * dD)
     np.testing.assert_allclose(lin, f(dHa, dHb, dD), rtol=1e-11)
-    _, t = jax.jvp(lambda *a: jax.vmap(asm)(*a), (Ha, Hb, D), (dHa, dHb, dD))
-    np.testing.assert_allclose(t, jax.vmap(asm)(dHa, dHb, dD), **tol)
+    t = jax.jit(lambda a, da: jax.jvp(lambda *x: jax.vmap(asm)(*x), a, da)[1])((Ha, Hb, D), (dHa, dHb, dD))
+    np.testing.assert_allclose(t, jax.jit(jax.vmap(asm))(dHa, dHb, dD), **tol)
