@@ -205,7 +205,7 @@ def assemble(pattern: BlockPattern, slots, blocks, diag=None) -> jax.Array:
         if d.shape == (N, 3):
             d = d[:, :, None] * jnp.eye(3, dtype=dtype)
         elif d.shape != (N, 3, 3):
-            raise ValueError(f"diag must have shape ({N}, 3) or ({N}, 3, 3), got {tuple(diag.shape)}")
+            raise ValueError(f"diag must have shape ({N}, 3) or ({N}, 3, 3), got {tuple(d.shape)}")
     fn = _assembler(pattern.n_blocks)
     return fn(pattern.mirror, pattern.diag, tuple(slots), tuple(h.astype(dtype) for h in blocks), d)
 
