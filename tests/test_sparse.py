@@ -461,17 +461,17 @@ def test_operator_layout_matches_scipy_and_matvec(order):
     # vmap over values and vectors (a batch of different matrices)
     V2 = jnp.stack([values, 2.0 * values + 1.0])
     v2 = jnp.stack([v, -v])
-    out = jax.vmap(lambda a, b: sparse.operator(pattern, a)(b))(V2, v2)
+    out = jax.jit(jax.vmap(lambda a, b: sparse.operator(pattern, a)(b)))(V2, v2)
     for i in range(2):
         np.testing.assert_allclose(out[i], matvec_j(pattern, V2[i], v2[i]), rtol=1e-12, atol=1e-10)
     # linear in both arguments: jvp with respect to the values and the vector
     dV = jnp.asarray(rng.standard_normal(values.shape))
     dv = jnp.asarray(rng.standard_normal(v.shape))
-    _, t = jax.jvp(lambda a, b: sparse.operator(pattern, a)(b), (values, v), (dV, dv))
+    _, t = jax.jit(lambda *x: jax.jvp(lambda a, b: sparse.operator(pattern, a)(b), x[:2], x[2:]))(values, v, dV, dv)
     np.testing.assert_allclose(t, matvec_j(pattern, dV, v) + matvec_j(pattern, values, dv), rtol=1e-11, atol=1e-10)
     # and the reverse mode: the gradient of wᵀ K v with respect to v is Kᵀ w
     w = jnp.asarray(rng.standard_normal(v.shape))
-    g = jax.grad(lambda b: jnp.sum(w * sparse.operator(pattern, values)(b)))(v)
+    g = jax.jit(jax.grad(lambda b, a: jnp.sum(w * sparse.operator(pattern, a)(b))))(v, values)
     np.testing.assert_allclose(np.asarray(g).reshape(-1), K.T @ np.asarray(w).reshape(-1), rtol=1e-11, atol=1e-10)
     # the component-major product (the layout Newton's CG runs in)
     comp_j = jax.jit(lambda a, b: sparse.operator(pattern, a).components(b))
@@ -501,13 +501,16 @@ def test_operator_layout_with_anchored_spring_terms():
 # the hand-written batching rules (a vmapped chunk of Newton solves): the block-DIA product and
 # the assembly scatter, against the per-member results, and their derivatives
 def test_batched_dia_product_equals_per_member_products_and_differentiates():
-    small = tmesh.beam("base")  # 525 nodes: the smallest beam stored block-DIA
-    pattern, _ = sparse.make_pattern(small.n_nodes, [np.asarray(small.tets)])
-    assert pattern.layout.fmt == "dia"
+    # a chain of 40 nodes with springs to the next and the next-but-one node: block-DIA with
+    # offsets -2..2 (the same product code as a mesh's ~27 offsets, far less to compile)
+    n = 40
+    conn = np.array([[i, i + 1] for i in range(n - 1)] + [[i, i + 2] for i in range(n - 2)])
+    pattern, _ = sparse.make_pattern(n, [conn])
+    assert pattern.layout.fmt == "dia" and pattern.layout.offsets == (-2, -1, 0, 1, 2)
     rng = np.random.default_rng(1)
     m = 3
     V = jnp.asarray(rng.standard_normal((m, pattern.n_blocks, 3, 3)))
-    U = jnp.asarray(rng.standard_normal((m, 3, small.n_nodes)))
+    U = jnp.asarray(rng.standard_normal((m, 3, n)))
     Ks = [sparse.to_scipy(pattern, V[i]) for i in range(m)]
 
     def ref(i, u):
