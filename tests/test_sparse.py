@@ -502,7 +502,7 @@ def test_operator_layout_with_anchored_spring_terms():
 # the assembly scatter, against the per-member results, and their derivatives
 def test_batched_dia_product_equals_per_member_products_and_differentiates():
     # a chain of 40 nodes with springs to the next and the next-but-one node: block-DIA with
-    # offsets -2..2 (the same product code as a mesh's ~27 offsets, far less to compile)
+    # offsets -2..2 (the same product code as a mesh's 15 block diagonals, far less to compile)
     n = 40
     conn = np.array([[i, i + 1] for i in range(n - 1)] + [[i, i + 2] for i in range(n - 2)])
     pattern, _ = sparse.make_pattern(n, [conn])
