@@ -13,50 +13,16 @@ import numpy as np
 import pytest
 
 from tissuejax.haptics import config, devices, local, loop, shm
-from tissuejax.haptics.local import ContactReport
 from tissuejax.haptics.process import PhysicsRecipe
 
-
-class HalfSpace:
-    """Full-model stand-in for the physics process: a linear elastic half-space z < 0 with
-    contact stiffness k [N/m] (F = k·depth along +z), stepping in NumPy with ``work`` seconds
-    of busy CPU per step; ``fail_at`` raises on that step."""
-
-    topology = None
-    sphere_radius = 0.1
-
-    def __init__(self, k=400.0, fail_at=None, work=0.002, rate=60.0):
-        self.k, self.fail_at, self.work, self.rate = k, fail_at, work, rate
-        self.tool_start = np.array([0.0, 0.0, 0.01])
-        self.steps = 0
-
-    def prepare(self):
-        return ContactReport(0.0, self.tool_start, np.zeros(3), None, 0.01, np.array([0.0, 0.0, 1.0]))
-
-    def step(self, x, normal, want=True):
-        self.steps += 1
-        if self.fail_at is not None and self.steps >= self.fail_at:
-            raise RuntimeError(f"solver exploded at step {self.steps} (test)")
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < self.work:
-            pass
-        depth = max(-x[2], 0.0)
-        return ContactReport(self.steps / self.rate, np.array(x), np.array([0.0, 0.0, self.k * depth]), self.k, float(x[2]), np.array([0.0, 0.0, 1.0]))
+from helpers import SCRIPT, HalfSpace  # noqa: F401 - HalfSpace: the physics the recipes build
 
 
-def half_space(broken_build=False, **kw):
-    """Recipe factory (imported by the physics process)."""
-    if broken_build:
-        raise ValueError("mesh file missing (test build failure)")
-    return HalfSpace(**kw)
-
-
-SCRIPT = devices.Script.from_segments([0.0, 0.0, 0.01], [(0.3, [0, 0, -0.02]), (0.3, [0, 0, 0.02])], repeat=True)
 OPTS = loop.LoopOptions(physics_rate=60.0, physics_backend="process", startup_timeout=120.0)
 
 
 def _recipe(**kw):
-    return PhysicsRecipe(f"{__name__}:half_space", kwargs=kw)
+    return PhysicsRecipe("helpers:half_space", kwargs=kw)
 
 
 def _shm_gone(name):
@@ -190,7 +156,7 @@ def test_child_exception_stops_the_loop_with_its_traceback_and_zero_force():
         lp.run(20.0)
     assert ei.value.thread == "physics process"
     msg = str(ei.value)
-    assert "Traceback" in msg and "in step" in msg and "test_haptic_process.py" in msg  # the child's traceback text
+    assert "Traceback" in msg and "in step" in msg and "helpers.py" in msg  # the child's traceback text
     assert np.linalg.norm(dev.force) == 0.0
     assert dev.t < 2.0  # stopped right after the 8th physics step (~0.13 s), not after 20 s
     assert _shm_gone(lp.physics_shm)

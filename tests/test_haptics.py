@@ -10,6 +10,8 @@ import pytest
 from tissuejax.haptics import config, devices, echo, local, loop
 from tissuejax.haptics.local import ContactReport, god_object, kkt_proxy
 
+from helpers import SCRIPT, HalfSpace
+
 # ------------------------------------------------------------------------------------------
 # proxy geometry (SPEC §7.4)
 AXES = np.eye(3)
@@ -163,34 +165,6 @@ def test_passivity_contact_release_cycle_with_simulated_hand():
 
 # ------------------------------------------------------------------------------------------
 # the two-thread loop (real threads; a cheap NumPy physics so the test measures the loop)
-class HalfSpace:
-    """Full model stand-in: a linear elastic half-space z < 0 with contact stiffness k
-    (F = k·depth along +z), stepping in NumPy; ``fail_at`` raises on that step."""
-
-    rate = 60.0
-    topology = None
-    sphere_radius = 0.1
-
-    def __init__(self, k=400.0, fail_at=None, work=0.002):
-        self.k, self.fail_at, self.work = k, fail_at, work
-        self.tool_start = np.array([0.0, 0.0, 0.01])
-        self.steps = 0
-
-    def prepare(self):
-        return ContactReport(0.0, self.tool_start, np.zeros(3), None, 0.01, np.array([0.0, 0.0, 1.0]))
-
-    def step(self, x, normal, want=True):
-        self.steps += 1
-        if self.fail_at is not None and self.steps >= self.fail_at:
-            raise RuntimeError("solver exploded (test)")
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < self.work:  # some CPU work, holding the GIL like Python would
-            pass
-        depth = max(-x[2], 0.0)
-        return ContactReport(self.steps / self.rate, np.array(x), np.array([0.0, 0.0, self.k * depth]), self.k, float(x[2]), np.array([0.0, 0.0, 1.0]))
-
-
-SCRIPT = devices.Script.from_segments([0.0, 0.0, 0.01], [(0.3, [0, 0, -0.02]), (0.3, [0, 0, 0.02])], repeat=True)
 
 
 def test_loop_runs_one_second_at_1khz():  # the thread backend (the process backend: test_haptic_process.py)

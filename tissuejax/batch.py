@@ -855,7 +855,7 @@ def _run_static_group(builts: Sequence[sc.Built], varying: tuple[int, ...], chun
 # The per-scenario path: the scene runner itself
 def _run_single(built: sc.Built) -> dict:
     """Run one built scenario through the scene runner (halving, all solver types)."""
-    rec = sc._Recorder(built, Path("."))
+    rec = sc._Recorder(built, None)
     status, message = "completed", ""
     try:
         with results.Progress(None, enabled=False) as bar:

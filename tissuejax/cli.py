@@ -13,8 +13,20 @@
   [--res base|r2|r4]`` keeps the original model check: build the benchmark beam, evaluate
   every energy model and print a table.
 
-Exit codes: 0 completed, 2 bad scene or arguments (message on stderr), 3 the solve
-diverged (last good state saved), 130 interrupted.
+Exit codes (every command; the message is one line on stderr):
+
+* 0 — completed.
+* 2 — bad scene, sweep, recording or arguments, or a missing input file.
+* 3 — the solve diverged (its last good state saved in ``state.h5``).
+* 4 — ``tissuejax haptic``: a side of the haptic loop failed (the device was left at zero force).
+* 5 — a file-system failure: an output folder that cannot be created or written, ``--out``
+  naming an existing file (a folder for ``batch``), a full disk, a file-size limit (``ulimit
+  -f``), a read-only file system, ...  The output path is checked before any costly work; a
+  failure midway stops the run after saving what still fits (``state.h5``, ``results.h5``
+  with status "failed", without positions if need be) and says what was saved.
+* 130 — interrupted by Ctrl-C (SIGINT) or ``kill`` (SIGTERM), which every command treats
+  alike: a run writes its frames so far, ``state.h5`` and ``results.h5`` with status
+  "interrupted"; a sweep keeps its committed chunks.
 """
 
 from __future__ import annotations
@@ -22,12 +34,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 EXIT_OK, EXIT_BAD_SCENE, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_HAPTIC_LOOP = 4  #: tissuejax haptic: a loop thread or the physics process failed
+EXIT_FILESYSTEM = 5  #: an output that cannot be written (module docstring)
 
 #: overrides that make the demo scene small (slab_indentation, ~500 nodes, 10 steps)
 DEMO_SMALL = (
@@ -99,6 +114,8 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
     print(line)
     for name, value in summary.get("probes", {}).items():
         print(f"  {name} (last frame): {value}")
+    for note in summary.get("notes", []):
+        print(f"  note: {note}")
     if summary["status"] != "completed":
         print(f"  {summary['message']}")
     print("files written:")
@@ -113,6 +130,8 @@ def _exit_code(summary: dict[str, Any]) -> int:
         return EXIT_DIVERGED
     if status == "interrupted":
         return EXIT_INTERRUPTED
+    if status == "failed":  # outputs that could not be written (run_scene raises OutputError first)
+        return EXIT_FILESYSTEM
     return EXIT_OK
 
 
@@ -150,29 +169,19 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _batch(args: argparse.Namespace) -> int:
-    """``tissuejax batch``: run a parameter sweep into one HDF5 file (tissuejax.batch)."""
-    import signal
-
-    from tissuejax import batch
+    """``tissuejax batch``: run a parameter sweep into one HDF5 file (tissuejax.batch).  A kill
+    (SIGTERM, see :func:`main`) stops it like Ctrl-C: the committed chunks stay."""
+    from tissuejax import batch, results
 
     sweep = batch.load_sweep(args.sweep, chunk=args.chunk)
     out = Path(args.out) if args.out else Path("tissuejax-batch") / f"{sweep.name}.h5"
-    prev = signal.getsignal(signal.SIGTERM)
-
-    def _term(signum, frame):  # a kill (SIGTERM) stops like Ctrl-C: committed chunks stay
-        raise KeyboardInterrupt
-
-    with contextlib.suppress(ValueError):  # not in the main thread
-        signal.signal(signal.SIGTERM, _term)
+    results.check_output_file(out, "sweep results file (--out)")  # before any scenario runs
     try:
         summary = batch.run_sweep(sweep, out, resume=args.resume, overwrite=args.overwrite, loop=args.loop,
                                   dask=args.dask, workers=args.workers, threads=args.threads, progress=not args.no_progress)
     except ImportError as err:  # --dask without the distributed package
         print(f"tissuejax: error: {err}", file=sys.stderr)
         return EXIT_BAD_SCENE
-    finally:
-        with contextlib.suppress(ValueError, TypeError):
-            signal.signal(signal.SIGTERM, prev)
     if args.json:
         print(json.dumps(summary, default=str))
     else:
@@ -181,6 +190,16 @@ def _batch(args: argparse.Namespace) -> int:
               f"skipped {summary['skipped']} finished before) in {summary['wall_s']:.1f} s; chunk {summary['chunk']}, {summary['chunks']} chunks")
         print(f"results: {summary['file']}")
     return EXIT_INTERRUPTED if summary["status"] == "interrupted" else EXIT_OK
+
+
+def _safety_line(sf: dict) -> str:
+    """One console line of a haptic session's fail-safe figures (HapticRun.safety())."""
+    f = sf.get("fault")
+    line = f"safety  {sf['invalid_reads']} invalid device reads, {sf['limited_ticks']} ticks limited, {sf['zeroed_ticks']} ticks zeroed"
+    if f:
+        zero = f"zero force at t = {f['zero_force_t_s']:.4f} s" if f.get("zero_force_t_s") is not None else f"zero-force write FAILED ({f.get('zero_force_error')})"
+        line += f"; fault {f['kind']} at t = {f['t_s']:.4f} s ({f['message']}); {zero}"
+    return line
 
 
 def _haptic(args: argparse.Namespace) -> int:
@@ -199,6 +218,9 @@ def _haptic(args: argparse.Namespace) -> int:
     sets = list(args.set or []) + ([f"loop.physics_backend={args.physics_backend}"] if getattr(args, "physics_backend", None) else [])
     hs = hcfg.load_haptic_scene(args.scene, sets, args.physics_set or [])
     out = Path(args.out) if args.out else Path("tissuejax-out") / f"haptic-{hs.name}"
+    from tissuejax.results import check_output_dir
+
+    check_output_dir(out)  # before the physics is built and the device started (exit 5)
     try:
         summary = hcfg.run_haptic(hs, out, device=args.device, duration=args.duration, trajectory=args.trajectory)
     except DeviceError as err:
@@ -206,7 +228,19 @@ def _haptic(args: argparse.Namespace) -> int:
         return EXIT_BAD_SCENE
     except HapticLoopError as err:
         print(f"tissuejax: haptic loop stopped: {str(err).splitlines()[0]}", file=sys.stderr)
+        files = getattr(err, "files", {}) or {}
+        if err.run is not None:
+            print(f"  {_safety_line(err.run.safety())}", file=sys.stderr)
+        if files:
+            print("  recorded up to the fault, written:", file=sys.stderr)
+            for kind, path in files.items():
+                print(f"    {kind:12s} {path}", file=sys.stderr)
         return 4
+    except hcfg.SessionInterrupted as err:
+        print("tissuejax: haptic session interrupted; the device was set to zero force", file=sys.stderr)
+        for kind, path in err.files.items():
+            print(f"    {kind:12s} {path}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if args.json:
         print(json.dumps(summary, default=float))
         return EXIT_OK
@@ -219,6 +253,7 @@ def _haptic(args: argparse.Namespace) -> int:
     print(f"  physics {ph['achieved_rate_hz']:.1f} Hz (target {ph['target_rate_hz']:.0f}), step p50 {ph['step_ms']['p50']:.1f} ms; "
           f"model age p50/max {h['model_age_ms']['p50']:.1f}/{h['model_age_ms']['max']:.1f} ms")
     print(f"  local model RMS force error {lm['rms_error_percent_of_peak']:.2f} % of the peak {lm['peak_force_N']:.3f} N")
+    print(f"  {_safety_line(st['safety'])}")
     print("files written:")
     for kind, path in summary["files"].items():
         print(f"  {kind:14s} {path}")
@@ -291,19 +326,50 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    from tissuejax.mesh import MeshError
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While the command runs, SIGTERM (``kill PID``) raises KeyboardInterrupt in the main
+    thread, so every command stops exactly as on Ctrl-C; the previous handler is restored
+    after.  Outside the main thread (no signal handlers there) nothing changes."""
+    def _term(signum, frame):
+        raise KeyboardInterrupt
 
     try:
-        return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError, MeshError) as exc:  # bad scene / user errors: one clear line
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"tissuejax: error: {msg}", file=sys.stderr)
-        return EXIT_BAD_SCENE
-    except KeyboardInterrupt:
-        print("tissuejax: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        prev = signal.signal(signal.SIGTERM, _term)
+    except ValueError:  # not in the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        with contextlib.suppress(ValueError, TypeError):
+            signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``tissuejax`` command; returns the exit code (module docstring)."""
+    args = _parser().parse_args(argv)
+    from tissuejax.io import describe_os_error, os_error_text
+    from tissuejax.mesh import MeshError
+    from tissuejax.results import OutputError
+
+    with _sigterm_as_interrupt():
+        try:
+            return int(args.func(args) or 0)
+        except (ValueError, KeyError, FileNotFoundError, MeshError) as exc:  # bad scene / user errors: one clear line
+            msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else os_error_text(exc) if isinstance(exc, OSError) else exc
+            print(f"tissuejax: error: {msg}", file=sys.stderr)
+            return EXIT_BAD_SCENE
+        except OSError as exc:  # file-system failures: permissions, an existing file, disk full, a file-size limit, ...
+            if isinstance(exc, OutputError) and exc.summary:  # a run that failed midway: what it computed and saved
+                with contextlib.suppress(Exception):
+                    _print_summary(exc.summary, getattr(args, "json", False))
+            msg = str(exc) if isinstance(exc, OutputError) else describe_os_error(exc)
+            print(f"tissuejax: error: {msg}", file=sys.stderr)
+            return EXIT_FILESYSTEM
+        except KeyboardInterrupt:
+            print("tissuejax: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -139,6 +139,10 @@ def _enable_cache() -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .results import check_output_dir
+
+    out = Path(args.out) if args.out else Path("tissuejax-fit") / args.model
+    check_output_dir(out)  # before the (long) fit: an unwritable --out or a file there is exit 5
     _enable_cache()
     from . import identify
     from .identify import report
@@ -151,7 +155,6 @@ def run(args: argparse.Namespace) -> int:
     init = _pairs(args.init, "option") if args.init else None
     res = identify.fit(rec, args.model, method=args.method, starts=args.starts, smooth=args.smooth, max_iter=args.max_iter, seed=args.seed,
                        progress=progress, init=init, model_options=opts)
-    out = Path(args.out) if args.out else Path("tissuejax-fit") / args.model
     summary = report.write_report(res, out, plot=not args.no_plot)
     if args.json:
         print(json.dumps(report._clean(summary)))

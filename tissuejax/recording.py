@@ -259,7 +259,7 @@ def _check_trial(t: Trial, field: str) -> None:
     dt = np.diff(np.asarray(t.time))
     if np.any(dt <= 0):
         k = int(np.nonzero(dt <= 0)[0][0])
-        raise RecordingError(f"{field}/time: not strictly increasing at sample {k + 1} ({t.time[k]!r} then {t.time[k + 1]!r} s); sort the rows or drop duplicated time stamps")
+        raise RecordingError(f"{field}/time: not strictly increasing at sample {k + 1} ({float(t.time[k])!r} then {float(t.time[k + 1])!r} s); sort the rows or drop duplicated time stamps")
 
 
 def validate(rec: Recording) -> None:
@@ -454,6 +454,18 @@ def _float_row(cells: Sequence[str]) -> list[float] | None:
     return vals if len(vals) >= 2 else None
 
 
+def _one_number(cells: Sequence[str]) -> bool:
+    """True for a row with exactly one non-empty cell, a number (a one-column table)."""
+    vals = [c for c in cells if c.strip() != ""]
+    if len(vals) != 1:
+        return False
+    try:
+        float(vals[0])
+    except ValueError:
+        return False
+    return True
+
+
 def _parse_value_with_unit(text: str) -> tuple[float, str] | None:
     m = re.match(r"^\s*([-+0-9.eE]+)\s*([A-Za-zµ/]*)\s*;?\s*$", text)
     if not m:
@@ -527,6 +539,11 @@ def read_csv(
     rows = list(csv.reader(_io.StringIO(text), delimiter=delim))
     start = next((i for i, r in enumerate(rows) if _float_row(r) is not None), None)
     if start is None:
+        single = next((i for i, r in enumerate(rows) if _one_number(r)), None)
+        if single is not None:
+            raise RecordingError(f"{path}: the numeric rows have one column only (line {single + 1}: {','.join(rows[single]).strip()[:40]!r}); "
+                                 f"the table needs at least two numeric columns (displacement, force) separated by {delim!r} "
+                                 "(another delimiter, e.g. tabs or spaces, is not read: convert the file to CSV)")
         raise RecordingError(f"{path}: no numeric rows found; the table needs at least two numeric columns (displacement, force)")
     header = None
     if start > 0 and _float_row(rows[start - 1]) is None and len([c for c in rows[start - 1] if c.strip()]) >= 2:

@@ -13,12 +13,33 @@
 * :func:`save_state` / :func:`load_state`: a small HDF5 checkpoint of the last good state
   (written when a simulation diverges or is interrupted).
 * :func:`plot_series`: a PNG plot of a scene's main output (needs ``tissuejax[plot]``).
+* :class:`RunFolder`: the output folder of one run, published as a unit (below);
+  :func:`check_output_dir` / :func:`check_output_file`: up-front checks of an output path,
+  raising :class:`OutputError` (one line: the path, the cause, the fix).
 * :class:`Progress`: a dependency-free progress bar.
 
 Atomicity: every writer writes to temporary files in the destination directory and renames
 them into place only once complete (:func:`tissuejax.io.atomic_path`); a failure midway
 leaves neither a partial file nor a temporary file behind.  The XDMF pair is published
 ``.h5`` first, then ``.xdmf``, and the ``.xdmf`` always references the final ``.h5`` name.
+HDF5 files are written through a Python file object, so a failing write (a full disk, a
+file-size limit) raises ``OSError`` with its errno (HDF5's own POSIX driver reports such
+failures only while closing, as unraisable errors, and may crash).
+
+Run folders (:class:`RunFolder`): a run writes every file of its folder under a temporary
+name (*staging*) and publishes them together in :meth:`RunFolder.commit`: (1) the old run's
+entry file (``results.h5``) is removed, then its other files (those of the known run file
+names, in reverse publish order, so an index such as ``frames.xdmf`` goes before its data
+``frames.h5``; stale files the new run does not produce, e.g. an old ``state.h5``, go too);
+(2) the staged files are renamed into place in publish order (``frames.h5`` before
+``frames.xdmf``), the entry file last.  So whenever ``results.h5`` exists, every file of the
+set beside it is the same run's; an interrupted commit leaves either the old set without
+its entry or part of the new set without its entry, which :func:`read_results` refuses
+(``FileNotFoundError`` naming the interrupted write).  Every file of a run carries the run's
+``run_id`` (uuid4 hex: a root attribute of each HDF5 file, an ``Information`` element of the
+``.xdmf``), ``results.h5`` names its companions (root attributes ``frames_file``,
+``xdmf_file``, ``state_file``) and :func:`read_results` refuses a companion with another run
+id.  A new :class:`RunFolder` removes the temporaries that killed runs left behind.
 
 XDMF file layout: the first frame's grid holds the Topology (tetra, int64) and Geometry
 (float64), the later frames include them with an XInclude pointer (the layout of FEniCS's
@@ -36,8 +57,12 @@ path                           shape / type                unit      meaning
 =============================  ==========================  ========  =====================================================
 ``/`` attr ``format``          str                                   ``"tissuejax-results"``
 ``/`` attr ``format_version``  int                                   ``1``
-``/`` attr ``status``          str                                   ``"completed"``, ``"diverged"`` or ``"interrupted"``
+``/`` attr ``status``          str                                   ``"completed"``, ``"diverged"``, ``"interrupted"`` or
+                                                                     ``"failed"`` (outputs could not be written: disk full, ...)
 ``/`` attr ``message``         str                                   human-readable outcome (e.g. why it diverged)
+``/`` attr ``run_id``          str                                   the run's id (optional; every file of the run has it)
+``/`` attr ``<kind>_file``     str                                   a companion file of the same run, by name in this
+                                                                     folder (optional): ``frames_file``, ``xdmf_file``, ...
 ``/`` attr ``created_utc``     str                                   creation time, ISO 8601 UTC (``...+00:00``)
 ``/`` attr ``n_frames``        int                                   F
 ``/`` attr ``<pkg>_version``   str                                   ``tissuejax``, ``jax``, ``numpy``, ``h5py``, ``meshio``,
@@ -57,8 +82,8 @@ path                           shape / type                unit      meaning
 =============================  ==========================  ========  =====================================================
 
 State checkpoint (``save_state``), ``format_version = 1``: root attributes ``format =
-"tissuejax-state"``, ``format_version``, ``t`` [s], ``step``, ``reason``, ``created_utc`` and
-the versions above; datasets ``/x`` (N, 3) [m], optional ``/v`` (N, 3) [m/s], group
+"tissuejax-state"``, ``format_version``, ``t`` [s], ``step``, ``reason``, ``created_utc``,
+optional ``run_id`` and the versions above; datasets ``/x`` (N, 3) [m], optional ``/v`` (N, 3) [m/s], group
 ``/extra`` (nested dict, as ``/params``).
 """
 
@@ -72,23 +97,29 @@ import importlib.metadata
 import math
 import os
 import platform
+import re
 import shutil
 import sys
 import time
+import uuid
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Iterator, Mapping, Sequence, TextIO
+from typing import Any, Callable, ContextManager, Iterator, Mapping, Sequence, TextIO
 from xml.etree import ElementTree as ET
 
 import h5py
 import numpy as np
 from meshio.xdmf import TimeSeriesWriter
 
-from .io import atomic_path, mesh_to_meshio
+from .io import atomic_path, describe_os_error, is_temp_of, mesh_to_meshio, temp_path
 from .mesh import Mesh
 
 __all__ = [
     "ResultsError",
+    "OutputError",
+    "RunFolder",
+    "check_output_dir",
+    "check_output_file",
     "RESULTS_FORMAT",
     "STATE_FORMAT",
     "FORMAT_VERSION",
@@ -109,7 +140,7 @@ PathLike = str | os.PathLike
 RESULTS_FORMAT = "tissuejax-results"
 STATE_FORMAT = "tissuejax-state"
 FORMAT_VERSION = 1
-STATUSES: tuple[str, ...] = ("completed", "diverged", "interrupted")
+STATUSES: tuple[str, ...] = ("completed", "diverged", "interrupted", "failed")
 
 _COMPRESS_MIN_BYTES = 16 * 1024
 _XI_INCLUDE = "{http://www.w3.org/2003/XInclude}include"
@@ -118,6 +149,44 @@ _XDMF_SUFFIXES = (".xdmf", ".xmf")
 
 class ResultsError(ValueError):
     """A results / state file that cannot be written or read; the message says why."""
+
+
+class OutputError(OSError):
+    """An output that cannot be written: a folder that is a file or not writable, a full
+    disk, a file-size limit, ...  ``errno`` and ``filename`` as for ``OSError``; ``str()`` is
+    the one-line message (path, cause, fix; for a run that failed midway also what was still
+    saved).  ``saved``: kind -> path of the files that were written all the same;
+    ``summary``: the run's summary dict (``status`` "failed"), when a run got that far."""
+
+    def __init__(self, message: str, *, code: int | None = None, filename: PathLike | None = None,
+                 saved: Mapping[str, str] | None = None, summary: Mapping[str, Any] | None = None) -> None:
+        super().__init__(code, message, None if filename is None else str(filename))
+        self.message = message
+        self.saved = dict(saved or {})
+        self.summary = summary
+
+    def __str__(self) -> str:
+        return self.message
+
+    def __reduce__(self):  # picklable across processes, keyword arguments included
+        return (_output_error, (self.message, self.errno, self.filename, self.saved, self.summary))
+
+
+def _output_error(message, code, filename, saved, summary) -> OutputError:
+    return OutputError(message, code=code, filename=filename, saved=saved, summary=summary)
+
+
+@contextlib.contextmanager
+def _h5_create(path: PathLike) -> Iterator[h5py.File]:
+    """A new HDF5 file at ``path``, written through a Python file object so that a failing
+    write raises ``OSError`` with its errno (module docstring).  Closed (and flushed) on exit."""
+    fh = open(path, "w+b")
+    try:
+        with h5py.File(fh, "w") as h:
+            yield h
+        fh.flush()
+    finally:
+        fh.close()
 
 
 # ----------------------------------------------------------------------------------------
@@ -198,11 +267,19 @@ class XdmfSeriesWriter:
                 w.write(t, x, force=f)   # t [s], x (N, 3) [m], f (N, 3) [N]
 
     ``cell_data``: static per-tetrahedron arrays (T, ...) written once with the region
-    tags (cell data ``region``) and referenced by every frame.
+    tags (cell data ``region``) and referenced by every frame.  ``run_id``: stored as the
+    root attribute ``run_id`` of ``NAME.h5`` and as ``<Information Name="run_id">`` in the
+    ``.xdmf`` (default: a fresh uuid4 hex, :attr:`run_id`).  ``opener``: the context manager
+    that turns each final path into the temporary path written (default
+    :func:`~tissuejax.io.atomic_path`, which publishes on close); pass
+    :meth:`RunFolder.stage_path` to stage both files in a run folder instead, which publishes
+    them on :meth:`RunFolder.commit`.
     """
 
-    def __init__(self, path: PathLike, mesh: Mesh, *, cell_data: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, path: PathLike, mesh: Mesh, *, cell_data: Mapping[str, Any] | None = None, run_id: str | None = None,
+                 opener: Callable[[Path], ContextManager[Path]] = atomic_path) -> None:
         self.path = _check_xdmf_path(path)
+        self.run_id = run_id or uuid.uuid4().hex
         self.h5_path = self.path.with_suffix(".h5")
         self.mesh = mesh
         self._rest = np.asarray(mesh.nodes, dtype=np.float64)
@@ -216,16 +293,21 @@ class XdmfSeriesWriter:
         self._static_attrs: list[ET.Element] | None = None
         self._times: list[float] = []
         self._closed = False
+        self._fh = None
         self._stack = contextlib.ExitStack()
         try:
-            tmp_xdmf = self._stack.enter_context(atomic_path(self.path))
-            tmp_h5 = self._stack.enter_context(atomic_path(self.h5_path))
+            tmp_xdmf = self._stack.enter_context(opener(self.path))
+            tmp_h5 = self._stack.enter_context(opener(self.h5_path))
             self._tmp_paths = (tmp_xdmf, tmp_h5)
             w = TimeSeriesWriter(tmp_xdmf, data_format="HDF")
             # instead of TimeSeriesWriter.__enter__ (which opens STEM.h5 in the current
-            # directory): data go to the temporary file, references name the final one
+            # directory): data go to the temporary file (through a Python file object, so a
+            # failing write raises OSError), references name the final one
             w.h5_filename = self.h5_path.name
-            w.h5_file = h5py.File(tmp_h5, "w")
+            self._fh = open(tmp_h5, "w+b")
+            w.h5_file = h5py.File(self._fh, "w")
+            w.h5_file.attrs["run_id"] = self.run_id
+            ET.SubElement(w.domain, "Information", Name="run_id", Value=self.run_id)
             self._writer = w
             w.write_points_cells(m.points, [(b.type, b.data) for b in m.cells])
         except BaseException:
@@ -237,6 +319,11 @@ class XdmfSeriesWriter:
     def n_frames(self) -> int:
         """Frames written so far."""
         return len(self._times)
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` or :meth:`abort` ran (or the constructor failed)."""
+        return self._closed
 
     def write(self, t: float, x: Any, **point_data: Any) -> None:
         """Append the frame at time ``t`` [s] with nodal positions ``x`` (N, 3) [m]; stores
@@ -274,11 +361,12 @@ class XdmfSeriesWriter:
         try:
             self._inline_mesh()
             self._writer.__exit__(None, None, None)  # writes the XML, closes the HDF5 file
+            self._fh.close()
         except BaseException:
             self._abort_files(*sys.exc_info())
             raise
         self._closed = True
-        self._stack.close()  # renames .h5, then .xdmf
+        self._stack.close()  # renames (or stages) .h5, then .xdmf
         return self.path
 
     def abort(self) -> None:
@@ -307,6 +395,9 @@ class XdmfSeriesWriter:
         if h5 is not None:
             with contextlib.suppress(Exception):
                 h5.close()
+        if getattr(self, "_fh", None) is not None:
+            with contextlib.suppress(Exception):
+                self._fh.close()
         # atomic_path removes its temporary file when it sees an exception
         with contextlib.suppress(BaseException):
             self._stack.__exit__(exc_type, exc or exc_type(), tb)
@@ -431,12 +522,19 @@ def _open_checked(path: PathLike, fmt: str, what: str) -> tuple[h5py.File, Path]
     with a ``format_version`` this code reads."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(errno.ENOENT, f"{what} file not found: {path}", str(path))
+        orphans = _temporaries_of(path)
+        hint = (f" (an interrupted run left {orphans[0].name} beside it: its outputs were never published; run it again)"
+                if orphans else "")
+        raise FileNotFoundError(errno.ENOENT, f"{what} file not found: {path}{hint}", str(path))
     if path.is_dir():
         raise ResultsError(f"{path} is a directory; give the path of a {what} file (.h5)")
-    if not h5py.is_hdf5(path):
+    try:
+        hdf5 = h5py.is_hdf5(path)
+        f = h5py.File(path, "r") if hdf5 else None
+    except OSError as err:
+        raise _read_error(path, what, err) from None
+    if not hdf5:
         raise ResultsError(f"{path} is not an HDF5 file, so not a tissuejax {what} file (truncated or another format?)")
-    f = h5py.File(path, "r")
     try:
         found = f.attrs.get("format")
         if found != fmt:
@@ -456,6 +554,28 @@ def _open_checked(path: PathLike, fmt: str, what: str) -> tuple[h5py.File, Path]
         f.close()
         raise
     return f, path
+
+
+def _temporaries_of(path: Path) -> list[Path]:
+    """Temporary files of ``path`` (:func:`tissuejax.io.temp_path`) beside it."""
+    try:
+        return sorted(p for p in path.parent.iterdir() if is_temp_of(p.name, path.name))
+    except OSError:
+        return []
+
+
+def _read_error(path: Path, what: str, err: OSError) -> OSError:
+    """h5py's ``OSError`` on reading ``path``, as a clear error: a ``PermissionError`` for an
+    unreadable file, else a :class:`ResultsError` (truncated or corrupt file)."""
+    code = err.errno
+    if code is None:
+        m = re.search(r"errno = (\d+)", str(err))
+        code = int(m.group(1)) if m else None
+    if code in (errno.EACCES, errno.EPERM):
+        return PermissionError(errno.EACCES, f"cannot read the {what} file {path}: permission denied; fix its permissions (chmod u+r)", str(path))
+    first = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return ResultsError(f"{path}: this {what} file cannot be read ({first}); it is truncated or corrupt "
+                        "(an interrupted copy, a full disk?): write it again, e.g. rerun the scene")
 
 
 def _require(f: h5py.File, path: Path, names: Sequence[str], kind: type, what: str) -> None:
@@ -496,6 +616,8 @@ def write_results(
     scene_text: str = "",
     status: str = "completed",
     message: str = "",
+    run_id: str | None = None,
+    run_files: Mapping[str, str] | None = None,
 ) -> Path:
     """Write the results of a run to one HDF5 file (schema: module docstring), atomically;
     returns the path.
@@ -505,7 +627,10 @@ def write_results(
     ``tool0``, ``tool1``, ...); ``solver_stats`` and ``outputs``: name -> (F, ...) arrays;
     ``params``: nested dict (or NamedTuple such as ``FEMParams``) of arrays / strings, one
     HDF5 group per level (``None`` leaves are skipped); ``scene_text``: the scene's TOML;
-    ``status``: one of :data:`STATUSES`; ``message``: free text.  Raises
+    ``status``: one of :data:`STATUSES`; ``message``: free text.  ``run_id``: the run's id
+    (root attribute; :class:`RunFolder.run_id`); ``run_files``: kind -> file name (in the
+    folder of ``path``) of the run's companion files, e.g. ``{"frames": "frames.h5"}``, stored
+    as root attributes ``<kind>_file`` and checked by :func:`read_results`.  Raises
     :class:`ResultsError` for inconsistent shapes and unknown statuses.
     """
     if status not in STATUSES:
@@ -539,12 +664,21 @@ def write_results(
     outs = {_check_key(k, "outputs"): _per_frame(f"outputs[{k!r}]", v, f) for k, v in (outputs or {}).items()}
     if not isinstance(scene_text, str):
         raise ResultsError(f"scene_text must be the scene's TOML text (str), got {type(scene_text).__name__}")
+    companions = {}
+    for kind, name in (run_files or {}).items():
+        kind, name = _check_key(kind, "run_files"), str(name)
+        if not name or Path(name).name != name:
+            raise ResultsError(f"run_files[{kind!r}] = {name!r} must be a file name in the folder of the results file")
+        companions[f"{kind}_file"] = name
 
     path = Path(path)
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as h:
+        with _h5_create(tmp) as h:
             h.attrs.update({"format": RESULTS_FORMAT, "format_version": FORMAT_VERSION})
             h.attrs.update({"status": status, "message": str(message), "n_frames": f})
+            if run_id is not None:
+                h.attrs["run_id"] = str(run_id)
+            h.attrs.update(companions)
             h.attrs.update(_provenance_attrs())
             _create(h, "times", t)
             if pos is not None:
@@ -562,19 +696,69 @@ def write_results(
     return path
 
 
-def read_results(path: PathLike, *, load_positions: bool = True) -> dict[str, Any]:
+def read_results(path: PathLike, *, load_positions: bool = True, check_run: bool = True) -> dict[str, Any]:
     """Read and validate a file of :func:`write_results`.
 
     Returns a dict with the keyword names of :func:`write_results` (``times``,
     ``positions`` (``None`` if absent or ``load_positions=False``), ``tool_forces``,
     ``tool_positions``, ``tool_names`` (list), ``solver_stats``, ``outputs``, ``params``
     (nested dicts), ``scene_text``, ``status``, ``message``) plus ``attrs`` (all root
-    attributes: versions, platform, creation time, ...).  Raises ``FileNotFoundError``
-    for a missing file and :class:`ResultsError` for a file that is not HDF5, not a
-    tissuejax results file, from a newer format version, or lacks datasets / has
-    inconsistent shapes.
+    attributes: versions, platform, creation time, ``run_id``, ...).  Raises
+    ``FileNotFoundError`` for a missing file (naming an interrupted write when temporaries
+    of it lie beside it) and :class:`ResultsError` for a file that is not HDF5, truncated or
+    corrupt, not a tissuejax results file, from a newer format version, or lacks datasets /
+    has inconsistent shapes.  ``check_run``: when the file has a ``run_id``, each companion
+    it names (``<kind>_file`` attributes, e.g. ``frames_file = "frames.h5"``) that exists
+    beside it must carry the same ``run_id``, else :class:`ResultsError` (the files are of
+    different runs: an interrupted write or a copy); a missing companion is allowed.
     """
     h, path = _open_checked(path, RESULTS_FORMAT, "results")
+    try:
+        out = _read_results_file(h, path, load_positions)
+    except OSError as err:  # a dataset that cannot be read: a corrupt file
+        raise _read_error(path, "results", err) from None
+    if check_run:
+        _check_companions(path, out["attrs"])
+    return out
+
+
+def _run_id_of(path: Path) -> str | None:
+    """The ``run_id`` of a run file: an HDF5 root attribute, or the ``Information`` element
+    of an ``.xdmf``; ``None`` when it has none.  Raises :class:`ResultsError` for a file that
+    cannot be read."""
+    try:
+        if path.suffix.lower() in _XDMF_SUFFIXES:
+            info = ET.parse(path).getroot().find("./Domain/Information[@Name='run_id']")
+            return None if info is None else info.get("Value")
+        with h5py.File(path, "r") as h:
+            v = h.attrs.get("run_id")
+    except (OSError, ET.ParseError) as err:
+        raise ResultsError(f"{path} cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__}); "
+                           "it is truncated or corrupt: run the scene again") from None
+    return None if v is None else str(v.decode() if isinstance(v, bytes) else v)
+
+
+def _check_companions(path: Path, attrs: Mapping[str, Any]) -> None:
+    run_id = attrs.get("run_id")
+    if run_id is None:
+        return
+    for key, name in sorted(attrs.items()):
+        if not key.endswith("_file") or not isinstance(name, str) or Path(name).name != name:
+            continue
+        other = path.with_name(name)
+        if not other.is_file():
+            continue
+        found = _run_id_of(other)
+        if found != str(run_id):
+            have = f"run id {found}" if found else "no run id"
+            raise ResultsError(
+                f"{path} and {other} are of different runs ({path.name} has run id {run_id}, {name} has {have}): "
+                "an interrupted or failed write, or files copied together, left them disagreeing; run the scene again "
+                "into this folder (or pass check_run=False to read the results file alone)"
+            )
+
+
+def _read_results_file(h: h5py.File, path: Path, load_positions: bool) -> dict[str, Any]:
     with h:
         _require(h, path, ["times", "scene", "tools/names"], h5py.Dataset, "results")
         _require(h, path, ["solver", "outputs", "params"], h5py.Group, "results")
@@ -625,13 +809,14 @@ def save_state(
     step: int,
     reason: str,
     extra: Mapping[str, Any] | None = None,
+    run_id: str | None = None,
 ) -> Path:
     """Checkpoint the last good state atomically to a small HDF5 file; returns the path.
 
     ``t`` [s]; ``x`` (N, 3) positions [m]; ``v`` (N, 3) velocities [m/s] (optional);
     ``step`` the step index; ``reason`` why it was saved (e.g. ``"diverged: residual is
     NaN at step 12"``); ``extra`` a nested dict of arrays / strings (solver state, tool
-    positions, ...).
+    positions, ...); ``run_id`` the run's id (root attribute, optional).
     """
     xa = np.asarray(x, dtype=np.float64)
     if xa.ndim != 2 or xa.shape[1] != 3:
@@ -643,9 +828,11 @@ def save_state(
             raise ResultsError(f"v has shape {va.shape}; expected the shape of x {xa.shape} [m/s]")
     path = Path(path)
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as h:
+        with _h5_create(tmp) as h:
             h.attrs.update({"format": STATE_FORMAT, "format_version": FORMAT_VERSION})
             h.attrs.update({"t": float(t), "step": int(step), "reason": str(reason)})
+            if run_id is not None:
+                h.attrs["run_id"] = str(run_id)
             h.attrs.update(_provenance_attrs())
             _create(h, "x", xa)
             if va is not None:
@@ -657,8 +844,16 @@ def save_state(
 def load_state(path: PathLike) -> dict[str, Any]:
     """Read a checkpoint of :func:`save_state`: a dict with ``t`` (float, s), ``x`` (N, 3)
     [m], ``v`` ((N, 3) [m/s] or ``None``), ``step`` (int), ``reason`` (str), ``extra``
-    (nested dict) and ``attrs`` (root attributes).  Errors as :func:`read_results`."""
+    (nested dict) and ``attrs`` (root attributes, ``run_id`` among them when saved with one).
+    Errors as :func:`read_results` (a truncated file: :class:`ResultsError`)."""
     h, path = _open_checked(path, STATE_FORMAT, "state")
+    try:
+        return _read_state_file(h, path)
+    except OSError as err:
+        raise _read_error(path, "state", err) from None
+
+
+def _read_state_file(h: h5py.File, path: Path) -> dict[str, Any]:
     with h:
         _require(h, path, ["x"], h5py.Dataset, "state")
         for attr in ("t", "step", "reason"):
@@ -677,6 +872,240 @@ def load_state(path: PathLike) -> dict[str, Any]:
             "extra": _read_tree(h["extra"]) if isinstance(h.get("extra"), h5py.Group) else {},
             "attrs": _attrs(h),
         }
+
+
+# ----------------------------------------------------------------------------------------
+# output folders
+_PROBE = "tissuejax-probe"  # the probe file of check_output_dir: .tissuejax-probe.tmp-<hex>
+
+
+def check_output_dir(path: PathLike, what: str = "output folder") -> Path:
+    """Check that ``path`` can hold a run's files before any work is done: it is not an
+    existing file, it exists or can be created (with its parents), and a file can be
+    created and removed in it (a probe ``.tissuejax-probe.tmp-<hex>``).  Returns ``path``;
+    raises :class:`OutputError` (``errno`` ENOTDIR for a file where the folder goes, else the
+    errno of the failure: EACCES, EROFS, ENOSPC, ...) naming the folder and the fix."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"the {what} {path} is an existing file, not a folder: give a folder path (--out DIR) or move the file away",
+                          code=errno.ENOTDIR, filename=path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(describe_os_error(err, f"create the {what}", path), code=err.errno, filename=path) from None
+    probe = temp_path(path / _PROBE)
+    try:
+        with open(probe, "wb") as fh:
+            fh.write(b"tissuejax")
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as err:
+        raise OutputError(describe_os_error(err, f"write into the {what}", path), code=err.errno, filename=path) from None
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink()
+    return path
+
+
+def check_output_file(path: PathLike, what: str = "output file") -> Path:
+    """Check that the file ``path`` can be written (atomically, beside itself): it is not a
+    folder and its folder passes :func:`check_output_dir`.  Returns ``path``; raises
+    :class:`OutputError` (``errno`` EISDIR for a folder)."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"the {what} {path} is a folder: give a file path (e.g. {path / 'results.h5'})", code=errno.EISDIR, filename=path)
+    check_output_dir(path.parent, f"folder of the {what} {path.name}")
+    return path
+
+
+class RunFolder:
+    """The output folder of one run, published as a unit (module docstring, "Run folders").
+
+    ``RunFolder(path, names, *, entry="results.h5", phase_hook=None, run_id=None)`` checks the
+    folder (:func:`check_output_dir`; creates it) and removes the temporaries of ``names``
+    that earlier, killed runs left (:attr:`orphans_removed`; in sub-folders too when a name
+    has one, e.g. ``"echo/frame.png"``).  ``names``: the file names (relative to ``path``) a
+    run of this kind writes, in publish order (e.g. ``frames.h5`` before ``frames.xdmf``);
+    ``entry`` the file published last (added to ``names`` when missing): its presence means
+    the whole set is this run's.  :attr:`run_id`: ``run_id`` or a fresh uuid4 hex, to be
+    stored in every file of the run.
+
+    Writers write through :meth:`stage` (a name) or :meth:`stage_path` (a path in the folder;
+    the ``opener`` of :class:`XdmfSeriesWriter`): a temporary path whose file is *staged*
+    (fsync-ed and remembered, not renamed) when the block exits normally and removed when
+    it raises.  :meth:`commit` publishes the staged files (module docstring): it removes the
+    old run's entry file, then every other old file of ``names`` (and of the staged names),
+    then renames the staged files in publish order with the entry last.  :meth:`abort`
+    removes whatever is staged.  As a context manager it aborts when the block raises.
+
+    ``phase_hook(name)`` is called at every step, so that tests can stop the process at each
+    one: ``"prepared"`` (checked and cleaned), ``"staged:<name>"`` (a file staged),
+    ``"staged"`` (commit starts), ``"removed:<name>"`` (an old file removed),
+    ``"removed-old"``, ``"published:<name>"`` (a file renamed into place), ``"committed"``.
+    Runners add their own (:func:`tissuejax.scene.run_scene`: ``"frame:<k>"``).
+    """
+
+    def __init__(self, path: PathLike, names: Sequence[str], *, entry: str = "results.h5",
+                 phase_hook: Callable[[str], Any] | None = None, run_id: str | None = None) -> None:
+        self.path = check_output_dir(path)
+        names = [self._check_name(n) for n in names]
+        entry = self._check_name(entry)
+        self.names: tuple[str, ...] = tuple(dict.fromkeys([n for n in names if n != entry] + [entry]))
+        self.entry = entry
+        self.run_id = str(run_id) if run_id else uuid.uuid4().hex
+        self.phase_hook = phase_hook
+        self.committed = False
+        self._staged: dict[str, Path] = {}
+        self._writing: set[Path] = set()
+        self.orphans_removed: list[Path] = self.remove_orphans()
+        self.phase("prepared")
+
+    # -- helpers ------------------------------------------------------------------------
+    @staticmethod
+    def _check_name(name: str) -> str:
+        n = Path(name)
+        if n.is_absolute() or not n.parts or ".." in n.parts or n.name.startswith("."):
+            raise ValueError(f"run file name {name!r} must be a relative path inside the folder, without '..' or a leading dot")
+        return n.as_posix()
+
+    def phase(self, name: str) -> None:
+        """Report the phase ``name`` to the phase hook (if any)."""
+        if self.phase_hook is not None:
+            self.phase_hook(name)
+
+    def remove_orphans(self) -> list[Path]:
+        """Remove the temporary files of the known names (and of the folder probe) that killed
+        runs left behind; returns the paths removed."""
+        removed = []
+        by_dir: dict[Path, set[str]] = {}
+        for n in self.names + (_PROBE,):
+            by_dir.setdefault((self.path / n).parent, set()).add(Path(n).name)
+        for d, finals in by_dir.items():
+            try:
+                entries = list(d.iterdir())
+            except OSError:
+                continue
+            for p in entries:
+                if p.name.startswith(".") and any(is_temp_of(p.name, f) for f in finals) and p.is_file():
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+                        removed.append(p)
+        return removed
+
+    @property
+    def staged(self) -> dict[str, Path]:
+        """name -> temporary path of the files staged so far."""
+        return dict(self._staged)
+
+    def final(self, name: str) -> Path:
+        """The published path of ``name``."""
+        return self.path / self._check_name(name)
+
+    # -- staging -------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def stage(self, name: str, *, required: bool = True) -> Iterator[Path]:
+        """Yield a temporary path for the run file ``name`` (same folder, same extension); when
+        the block exits normally the file is fsync-ed and staged for :meth:`commit` (a file
+        staged earlier under ``name`` is dropped); when it raises, the temporary is removed.
+        ``required=False``: a block that creates no file stages nothing (else
+        ``FileNotFoundError``)."""
+        name = self._check_name(name)
+        tmp = temp_path(self.path / name)
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        self._writing.add(tmp)
+        try:
+            yield tmp
+            if not tmp.is_file():
+                if not required:
+                    return
+                raise FileNotFoundError(errno.ENOENT, f"the writer of {name} did not create its temporary file", str(tmp))
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
+        finally:
+            self._writing.discard(tmp)
+        old = self._staged.pop(name, None)
+        if old is not None:
+            with contextlib.suppress(OSError):
+                old.unlink()
+        self._staged[name] = tmp
+        self.phase(f"staged:{name}")
+
+    def stage_path(self, path: PathLike) -> ContextManager[Path]:
+        """:meth:`stage` for a path inside the folder (``folder.path / name``), e.g. the
+        ``opener`` of :class:`XdmfSeriesWriter`."""
+        rel = os.path.relpath(os.path.abspath(path), os.path.abspath(self.path))
+        if rel.startswith(".."):
+            raise ValueError(f"{path} is not inside the run folder {self.path}")
+        return self.stage(rel)
+
+    def discard(self, name: str) -> None:
+        """Drop the staged file ``name`` (no-op when none is staged)."""
+        tmp = self._staged.pop(self._check_name(name), None)
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+    def abort(self) -> None:
+        """Remove every staged file; the folder keeps the previous run's files (idempotent)."""
+        for name in list(self._staged):
+            self.discard(name)
+
+    # -- publishing ----------------------------------------------------------------------
+    def publish_order(self) -> list[str]:
+        """The staged names in the order :meth:`commit` renames them: ``names`` order, staged
+        names not in ``names`` after them, the entry last."""
+        known = [n for n in self.names if n in self._staged and n != self.entry]
+        extra = [n for n in self._staged if n not in self.names]
+        return known + extra + ([self.entry] if self.entry in self._staged else [])
+
+    def commit(self) -> dict[str, Path]:
+        """Publish the staged files as the folder's run (module docstring); returns name ->
+        published path.  ``OSError`` from a removal or a rename propagates (the folder is then
+        left in one of the interrupted states, all refused by :func:`read_results`)."""
+        if self._writing:
+            raise ResultsError(f"cannot commit {self.path}: {', '.join(p.name for p in sorted(self._writing))} still being written")
+        self.phase("staged")
+        order = self.publish_order()
+        old = [self.entry] + [n for n in reversed(self.names) if n != self.entry] + [n for n in order if n not in self.names]
+        for name in dict.fromkeys(old):
+            p = self.path / name
+            if p.is_file() or p.is_symlink():
+                p.unlink()
+                self.phase(f"removed:{name}")
+        self._sync_dirs()
+        self.phase("removed-old")
+        published = {}
+        for name in order:
+            dst = self.path / name
+            os.replace(self._staged[name], dst)
+            del self._staged[name]
+            published[name] = dst
+            self.phase(f"published:{name}")
+        self._sync_dirs()
+        self.committed = True
+        self.phase("committed")
+        return published
+
+    def _sync_dirs(self) -> None:
+        """fsync the folder (and sub-folders of names) so the renames are durable (POSIX)."""
+        for d in dict.fromkeys((self.path / n).parent for n in self.names):
+            with contextlib.suppress(OSError, AttributeError):
+                fd = os.open(d, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+
+    def __enter__(self) -> RunFolder:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        if exc_type is not None:
+            self.abort()
 
 
 # ----------------------------------------------------------------------------------------

@@ -263,6 +263,9 @@ ODE_METHODS = ("tsit5", "dopri5", "kvaerno5")
 
 #: output file names inside the run directory
 FILES = {"xdmf": "frames.xdmf", "xdmf_data": "frames.h5", "results": "results.h5", "plot": "plot.png", "state": "state.h5"}
+#: the run files in publish order (tissuejax.results.RunFolder): the frames' data before their
+#: index, results.h5 (the entry: present only when the whole set is one run's) last
+RUN_FILES = (FILES["xdmf_data"], FILES["xdmf"], FILES["plot"], FILES["state"], FILES["results"])
 
 
 # ========================================================================================
@@ -1390,7 +1393,12 @@ def _offset_term(term: terms.Term, start: int, n: int) -> terms.Term:
 
 
 def _scene_error(path: str, err: Exception) -> SceneError:
-    msg = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    if isinstance(err, KeyError) and err.args:
+        msg = str(err.args[0])
+    elif isinstance(err, OSError):  # "mesh file not found: P", not "[Errno 2] mesh file not found: P: 'P'"
+        msg = tio.os_error_text(err)
+    else:
+        msg = str(err)
     return SceneError(f"{path}: {msg}")
 
 
@@ -1978,8 +1986,9 @@ _jit_term_energy = jax.jit(sysm.term_energy, static_argnums=3)
 class _Recorder:
     """Collects frames (and streams them to the XDMF series) during a run."""
 
-    def __init__(self, built: Built, out: Path):
-        self.built, self.out = built, out
+    def __init__(self, built: Built, folder: results.RunFolder | None):
+        """``folder`` None: frames are only collected in memory (no XDMF stream; batch)."""
+        self.built, self.folder = built, folder
         self.times: list[float] = []
         self.loads: list[float] = []
         self.positions: list[np.ndarray] = []
@@ -1988,7 +1997,9 @@ class _Recorder:
         self.probes: dict[str, list[np.ndarray]] = {p.name: [] for p in built.probes}
         self.stats: dict[str, list[Any]] = {}
         self.last: dict[str, Any] | None = None
-        self.xdmf = results.XdmfSeriesWriter(out / FILES["xdmf"], built.mesh) if built.scene.output.xdmf else None
+        self.xdmf_error: OSError | None = None
+        self.xdmf = (results.XdmfSeriesWriter(folder.path / FILES["xdmf"], built.mesh, run_id=folder.run_id, opener=folder.stage_path)
+                     if built.scene.output.xdmf and folder is not None else None)
         self.X = np.asarray(built.mesh.nodes)
 
     def frame(self, t: float, s: float, x: Any, v: Any = None, stats: Mapping[str, Any] | None = None, step: int = 0) -> None:
@@ -2013,9 +2024,20 @@ class _Recorder:
         self.tool_positions.append(np.asarray(poss).reshape(len(b.tools), 3))
         for k, val in (stats or {}).items():
             self.stats.setdefault(k, []).append(val)
-        if self.xdmf is not None:
-            self.xdmf.write(t, xn, **({"contact_force": contact} if b.tools else {}))
         self.good(t, s, x, v, step)
+        if self.xdmf is not None:  # an OSError here (disk full, a file-size limit) stops the run
+            try:
+                self.xdmf.write(t, xn, **({"contact_force": contact} if b.tools else {}))
+            except OSError as err:
+                self.xdmf_error = _blame(err, self.xdmf.h5_path)
+                raise
+        if self.folder is not None:
+            self.folder.phase(f"frame:{self.n_frames}")
+
+    def abort_xdmf(self) -> None:
+        """Discard the frames streamed so far (frees their space)."""
+        if self.xdmf is not None:
+            self.xdmf.abort()
 
     def good(self, t: float, s: float, x: Any, v: Any = None, step: int = 0) -> None:
         """Remember the last good state (saved if the run diverges or is interrupted)."""
@@ -2031,8 +2053,8 @@ class _Recorder:
         F = np.asarray(self.tool_forces).reshape(self.n_frames, len(self.built.tools), 3)
         P = np.asarray(self.tool_positions).reshape(self.n_frames, len(self.built.tools), 3)
         for i, bt in enumerate(self.built.tools):
-            if bt.direction is not None:
-                out[bt.name] = ((P[:, i] - bt.start) @ bt.direction, -(F[:, i] @ bt.direction))
+            if bt.direction is not None:  # + 0.0: no -0 N where the tool does not touch
+                out[bt.name] = ((P[:, i] - bt.start) @ bt.direction, -(F[:, i] @ bt.direction) + 0.0)
         return out
 
 
@@ -2141,9 +2163,10 @@ def _solve_segment(solve: Callable, x: Any, a: tuple, b: tuple, levels: int, dep
 
 
 def _hints(s: SolverSpec, info: newton.NewtonInfo, steps: str) -> str:
-    """What to try after a failed Newton solve, given the options in use."""
+    """What to try after a failed Newton solve, given the options in use; ``steps`` names the
+    step count to raise (``"load_steps"``, ``"n_steps"``, or ``"halvings (or a smaller dt)"``)."""
     opts = s.newton
-    tips = [f"more solver.{steps}", "more solver.halvings"]
+    tips = [f"more solver.{steps}"] + ([] if steps.startswith("halvings") else ["more solver.halvings"])
     res = np.asarray(info.residuals)
     fin = res[np.isfinite(res)]
     stalled = int(info.status) == 1 and fin.size > 1 and fin[-1] < 1e-3 * fin[0]
@@ -2204,7 +2227,7 @@ def _run_implicit(built: Built, rec: _Recorder, bar: results.Progress) -> None:
         except _Failure as f:
             good = f.good
             msg = (f"implicit Euler diverged at t = {float(good.t):.4g} s (step {k}, dt = {built.dt:.4g} s halved {s.halvings} time(s)): "
-                   f"{_describe(f.info)}. {_hints(s, f.info, 'halvings (or a smaller dt)')}")
+                   f"{_describe(f.info)}. {_hints(s, f.info, 'halvings (or a smaller solver.dt)')}")
             raise SolverError(msg, state={"t": float(good.t), "x": np.asarray(good.x), "v": np.asarray(good.v), "step": k - 1}, info=f.info) from None
         stats.add(infos)
         rec.good(float(state.t), 1.0, state.x, state.v, k)
@@ -2306,85 +2329,211 @@ def _stack(values: list, tail: tuple[int, ...] = ()) -> np.ndarray:
     return np.asarray(values) if values else np.zeros((0,) + tail)
 
 
-def _write_outputs(built: Built, rec: _Recorder, out: Path, status: str, message: str) -> dict[str, str]:
-    files: dict[str, str] = {}
-    o = built.scene.output
-    if rec.xdmf is not None:
-        if rec.n_frames:
-            files["xdmf"] = str(rec.xdmf.close())
-            files["xdmf_data"] = str(rec.xdmf.h5_path)
-        else:
-            rec.xdmf.abort()
-    nt = len(built.tools)
-    outputs: dict[str, Any] = {name: _stack(v) for name, v in rec.probes.items()}
-    if built.scene.kind == "static":
-        outputs["load_factor"] = np.asarray(rec.loads)
-    for name, (depth, force) in (rec.tool_curves().items() if rec.n_frames else []):
-        outputs[f"{name}_depth"], outputs[f"{name}_force"] = depth, force
-    if o.hdf5:
-        files["results"] = str(results.write_results(
-            out / FILES["results"], times=np.asarray(rec.times), positions=_stack(rec.positions, (built.mesh.n_nodes, 3)) if o.positions else None,
-            tool_forces=_stack(rec.tool_forces, (nt, 3)), tool_positions=_stack(rec.tool_positions, (nt, 3)), tool_names=[t.name for t in built.tools],
-            solver_stats={k: np.asarray(v) for k, v in rec.stats.items()}, outputs=outputs, params=_params_tree(built.params),
-            scene_text=built.scene.text, status=status, message=message,
-        ))
-    if o.plot and rec.n_frames >= 1:
+def _blame(err: OSError, path: Path) -> OSError:
+    """``err`` with ``filename`` set to ``path`` when it has none (a failing ``write()`` names
+    no file), so that the message says which file could not be written."""
+    if err.filename is None:
+        err.filename = str(path)
+    return err
+
+
+def _io_status(status: str, message: str, errors: Sequence[tuple[str, OSError]]) -> tuple[str, str]:
+    """The run's status and message once outputs failed to be written: "failed", the
+    original outcome kept in the message, then what could not be written and why."""
+    if not errors:
+        return status, message
+    what = "; ".join(f"{w} could not be written: {tio.describe_os_error(e)}" for w, e in errors)
+    return "failed", (f"{message}; " if message else "") + what
+
+
+def publish_run(folder: results.RunFolder, status: str, message: str, *, errors: list[tuple[str, OSError]],
+                frames: Callable[[], bool] | None = None, plot: Callable[[Path], Any] | None = None,
+                good: Mapping[str, Any] | None = None, results_kw: Mapping[str, Any] | None = None,
+                positions: Any = None) -> tuple[dict[str, str], str | None, str, str]:
+    """Stage a run's files into ``folder`` and commit them (the commit order of
+    :class:`~tissuejax.results.RunFolder`); shared by the FEM and the long-element runners.
+
+    ``frames()`` stages the XDMF pair (returns False when there are no frames); ``plot(tmp)``
+    writes the PNG to ``tmp`` (may write nothing); ``good`` the last good state (``t`` [s],
+    ``x`` (N, 3) [m], optional ``v``, ``step``), saved to ``state.h5`` when the run did not
+    complete; ``results_kw`` the :func:`~tissuejax.results.write_results` arguments except
+    ``positions``, status, message and the run id; ``positions`` (F, N, 3) [m] or None.
+    Every ``OSError`` of a writer is appended to ``errors`` (what, error) and the run goes on
+    with the files still possible: frames first (their temporaries are removed on failure,
+    which frees their space), the plot, the state, then results (retried without positions
+    when they do not fit).  The status becomes "failed" with a message naming each failure.
+    Returns (kind -> published path, the state file or None, status, message)."""
+    kinds: dict[str, str] = {}
+    if frames is not None:
         try:
-            p = _plot(built, rec, out / FILES["plot"])
-            if p is not None:
-                files["plot"] = str(p)
+            if frames():
+                kinds.update(xdmf=FILES["xdmf"], xdmf_data=FILES["xdmf_data"])
+        except OSError as err:
+            errors.append((f"the frames ({FILES['xdmf']} + {FILES['xdmf_data']})", _blame(err, folder.final(FILES["xdmf_data"]))))
+    if plot is not None:
+        try:
+            with folder.stage(FILES["plot"], required=False) as tmp:
+                plot(tmp)
+            if FILES["plot"] in folder.staged:
+                kinds["plot"] = FILES["plot"]
         except ImportError:
             warnings.warn("matplotlib is not installed, so no plot was written; pip install 'tissuejax[plot]' adds plots", RuntimeWarning, stacklevel=3)
-    return files
+        except OSError as err:
+            errors.append((f"the plot ({FILES['plot']})", _blame(err, folder.final(FILES["plot"]))))
+    st, msg = _io_status(status, message, errors)
+    if st != "completed" and good:
+        try:
+            with folder.stage(FILES["state"]) as tmp:
+                results.save_state(tmp, t=good.get("t", 0.0), x=good["x"], v=good.get("v"), step=good.get("step", 0), reason=msg, run_id=folder.run_id)
+            kinds["state"] = FILES["state"]
+        except OSError as err:
+            errors.append((f"the last good state ({FILES['state']})", _blame(err, folder.final(FILES["state"]))))
+    if results_kw is not None:
+        companions = {"frames": FILES["xdmf_data"], "xdmf": FILES["xdmf"], "state": FILES["state"]}
+        run_files = {k: v for k, v in companions.items() if v in kinds.values()}
+        for pos in ([positions, None] if positions is not None else [None]):
+            st, msg = _io_status(status, message, errors)
+            try:
+                with folder.stage(FILES["results"]) as tmp:
+                    results.write_results(tmp, positions=pos, status=st, message=msg, run_id=folder.run_id, run_files=run_files, **results_kw)
+                kinds["results"] = FILES["results"]
+                break
+            except OSError as err:
+                errors.append((f"the results ({FILES['results']}{' with positions' if pos is not None else ''})", _blame(err, folder.final(FILES["results"]))))
+    try:
+        published = folder.commit()
+    except OSError as err:
+        folder.abort()
+        errors.append((f"publishing the run folder {folder.path}", err))
+        published = {}
+    st, msg = _io_status(status, message, errors)
+    files = {k: str(folder.final(kinds[k])) for k in ("xdmf", "xdmf_data", "results", "plot", "state") if k in kinds and kinds[k] in published}
+    return files, files.get("state"), st, msg
 
 
-def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool = True) -> dict[str, Any]:
+def _io_failure(folder: results.RunFolder, errors: Sequence[tuple[str, OSError]], summary: dict[str, Any]) -> results.OutputError:
+    """The error a runner raises after :func:`publish_run` met file-system failures: the first
+    failure, then what was saved all the same."""
+    what, err = errors[0]
+    files = summary["files"]
+    saved = []
+    if "results" in files:
+        without = any(w.startswith(f"the results ({FILES['results']} with positions") for w, _ in errors)
+        saved.append(f"{FILES['results']} (status \"failed\", {summary['frames']} frames{', without positions' if without else ''})")
+    if "state" in files:
+        saved.append(f"{FILES['state']} (the last good state)")
+    saved += [Path(files[k]).name for k in ("xdmf", "xdmf_data", "plot") if k in files]
+    tail = f"saved in {folder.path}: {', '.join(saved)}" if saved else f"nothing could be saved in {folder.path}"
+    more = f" (and {len(errors) - 1} more failure(s), listed in the results message)" if len(errors) > 1 else ""
+    return results.OutputError(f"{what} could not be written: {tio.describe_os_error(err)}{more}; {tail}",
+                               code=tio._os_errno(err), filename=err.filename, saved=files, summary=summary)
+
+
+def _untouched_tools(names: Sequence[str], forces: np.ndarray, X: np.ndarray) -> list[str]:
+    """Notes (and warnings) for tools whose force is zero in every frame: the trajectory never
+    reaches the body.  ``forces`` (F, n_tools, 3) [N], ``X`` (N, 3) the rest nodes [m]."""
+    notes = []
+    F = np.asarray(forces, dtype=np.float64).reshape(-1, len(names), 3)
+    if not F.shape[0]:
+        return notes
+    lo, hi = np.round(X.min(axis=0), 6).tolist(), np.round(X.max(axis=0), 6).tolist()
+    for i, name in enumerate(names):
+        if not np.any(F[:, i]):
+            note = (f"tool {name!r} never touched the body: its force is 0 N in all {F.shape[0]} frames; check its trajectory "
+                    f"(start, direction, depth) against the body's bounding box {lo}..{hi} m")
+            warnings.warn(note, RuntimeWarning, stacklevel=3)
+            notes.append(note)
+    return notes
+
+
+def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool = True, *, phase_hook: Callable[[str], Any] | None = None) -> dict[str, Any]:
     """Run a scene (or an already :func:`build`-ed one) and write its outputs into
     ``out_dir`` (module docstring).  Returns a summary dict: ``scene``, ``status``
     ("completed" | "diverged" | "interrupted"), ``message``, ``frames``, ``t_end``,
     ``wall_s``, ``files`` (kind → path), ``state_file`` (the saved last good state when the
     run did not complete), ``peak_tool_force_N`` (largest indentation force, with tools),
-    ``probes`` (last value of each probe), ``newton_iterations``.
+    ``probes`` (last value of each probe), ``newton_iterations``, ``notes`` (e.g. a tool that
+    never touched the body, also a ``RuntimeWarning``).
 
     A diverging solve (Newton failure after the halvings, NaN, an explicit blow-up) stops the
-    run with status "diverged", its last good state saved; Ctrl-C stops it with status
-    "interrupted" and the frames so far.  Outputs are written atomically."""
+    run with status "diverged", its last good state saved; Ctrl-C (or SIGTERM through the
+    CLI) stops it with status "interrupted" and the frames so far.
+
+    The folder is checked before the scene is built (:func:`tissuejax.results.check_output_dir`:
+    :class:`~tissuejax.results.OutputError` for a file in its place or a folder that cannot be
+    written) and cleared of the temporaries of killed runs; the outputs are staged and
+    published as a unit (:class:`~tissuejax.results.RunFolder`: results.h5 last, stale files
+    of an earlier run such as its state.h5 removed), so a kill at any moment leaves a folder
+    that :func:`~tissuejax.results.read_results` either reads as one run or refuses.  A
+    file-system failure (disk full, a file-size limit) stops the run; the frames' temporaries
+    are removed, the state and the results (without positions if need be) are still saved
+    with status "failed", and :class:`~tissuejax.results.OutputError` is raised (its
+    ``summary`` and ``saved`` say what was written).  ``phase_hook(name)``: called at each
+    write phase (:class:`~tissuejax.results.RunFolder`, plus ``"frame:<k>"`` after frame k)."""
     t0 = time.perf_counter()
     if not isinstance(scene, Built) and (not isinstance(scene, Scene) or any(b.model == "lem" for b in scene.bodies)):
         from .lem import scene as _lem_scene  # long-element scenes run their own static solves
 
-        return _lem_scene.run_scene(scene, out_dir, progress=progress)
+        return _lem_scene.run_scene(scene, out_dir, progress=progress, phase_hook=phase_hook)
+    folder = results.RunFolder(out_dir, RUN_FILES, entry=FILES["results"], phase_hook=phase_hook)  # before the (costly) build
     built = scene if isinstance(scene, Built) else build(scene)
     scene = built.scene
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    rec = _Recorder(built, out)
-    status, message, state_file = "completed", "", None
+    rec = _Recorder(built, folder)
+    status, message, good = "completed", "", None
+    errors: list[tuple[str, OSError]] = []
     try:
-        with results.Progress(_progress_total(built), scene.name, enabled=progress, unit="step") as bar:
-            _RUNNERS[scene.solver.type](built, rec, bar)
-        message = f"completed {rec.n_frames} frames"
-    except SolverError as err:
-        status, message = "diverged", str(err)
-        good = err.state if isinstance(err.state, dict) else rec.last
-        state_file = _save_state(out, good or rec.last, message)
-    except KeyboardInterrupt:
-        status, message = "interrupted", f"interrupted by the user after {rec.n_frames} frames"
-        state_file = _save_state(out, rec.last, message)
+        try:
+            with results.Progress(_progress_total(built), scene.name, enabled=progress, unit="step") as bar:
+                _RUNNERS[scene.solver.type](built, rec, bar)
+            message = f"completed {rec.n_frames} frames"
+        except SolverError as err:
+            status, message = "diverged", str(err)
+            good = (err.state if isinstance(err.state, dict) else None) or rec.last
+        except KeyboardInterrupt:
+            status, message = "interrupted", f"interrupted by the user after {rec.n_frames} frames"
+            good = rec.last
+        except OSError as err:  # the frames could not be streamed (disk full, a file-size limit, ...) or another file-system failure
+            rec.abort_xdmf()
+            errors.append((f"the frames ({FILES['xdmf']} + {FILES['xdmf_data']})" if err is rec.xdmf_error else "a file of the run", err))
+            status, message, good = "failed", f"the run stopped after {rec.n_frames} frames", rec.last
+        files, state_file, status, message = _write_outputs(built, rec, folder, status, message, good, errors)
     except BaseException:
-        if rec.xdmf is not None:
-            rec.xdmf.abort()
+        rec.abort_xdmf()
+        folder.abort()
         raise
-    files = _write_outputs(built, rec, out, status, message)
-    if state_file:
-        files["state"] = state_file
-    return _summary(built, rec, status, message, files, state_file, time.perf_counter() - t0)
+    summary = _summary(built, rec, status, message, files, state_file, time.perf_counter() - t0)
+    if errors:
+        raise _io_failure(folder, errors, summary)
+    return summary
 
 
-def _save_state(out: Path, good: Mapping[str, Any] | None, reason: str) -> str | None:
-    if not good:
-        return None
-    return str(results.save_state(out / FILES["state"], t=good.get("t", 0.0), x=good["x"], v=good.get("v"), step=good.get("step", 0), reason=reason))
+def _write_outputs(built: Built, rec: _Recorder, folder: results.RunFolder, status: str, message: str, good: Mapping[str, Any] | None,
+                   errors: list[tuple[str, OSError]]) -> tuple[dict[str, str], str | None, str, str]:
+    o = built.scene.output
+    nt = len(built.tools)
+
+    def frames() -> bool:
+        if rec.xdmf is None or rec.xdmf.closed:
+            return False
+        if not rec.n_frames:
+            rec.xdmf.abort()
+            return False
+        rec.xdmf.close()
+        return True
+
+    outputs: dict[str, Any] = {name: _stack(v) for name, v in rec.probes.items()}
+    if built.scene.kind == "static":
+        outputs["load_factor"] = np.asarray(rec.loads)
+    for name, (depth, force) in (rec.tool_curves().items() if rec.n_frames else []):
+        outputs[f"{name}_depth"], outputs[f"{name}_force"] = depth, force
+    kw = None
+    if o.hdf5:
+        kw = dict(times=np.asarray(rec.times), tool_forces=_stack(rec.tool_forces, (nt, 3)), tool_positions=_stack(rec.tool_positions, (nt, 3)),
+                  tool_names=[t.name for t in built.tools], solver_stats={k: np.asarray(v) for k, v in rec.stats.items()}, outputs=outputs,
+                  params=_params_tree(built.params), scene_text=built.scene.text)
+    plot = (lambda tmp: _plot(built, rec, tmp)) if o.plot and rec.n_frames >= 1 else None
+    positions = _stack(rec.positions, (built.mesh.n_nodes, 3)) if o.hdf5 and o.positions else None
+    return publish_run(folder, status, message, errors=errors, frames=frames, plot=plot, good=good, results_kw=kw, positions=positions)
 
 
 def _summary(built: Built, rec: _Recorder, status: str, message: str, files: dict, state_file: str | None, wall: float) -> dict[str, Any]:
@@ -2392,9 +2541,10 @@ def _summary(built: Built, rec: _Recorder, status: str, message: str, files: dic
     if built.tools and rec.n_frames:
         curves = rec.tool_curves()
         if curves:
-            peak = float(max(np.max(c[1]) for c in curves.values()))
+            peak = float(max(np.max(c[1]) for c in curves.values())) + 0.0  # + 0.0: never "-0 N"
         else:
             peak = float(np.max(np.linalg.norm(np.asarray(rec.tool_forces), axis=2)))
+    notes = _untouched_tools([t.name for t in built.tools], np.asarray(rec.tool_forces), rec.X) if built.tools else []
     return {
         "scene": built.scene.name,
         "status": status,
@@ -2407,4 +2557,5 @@ def _summary(built: Built, rec: _Recorder, status: str, message: str, files: dic
         "peak_tool_force_N": peak,
         "probes": {k: np.asarray(v[-1]).tolist() for k, v in rec.probes.items() if v},
         "newton_iterations": int(sum(rec.stats.get("iterations", []))),
+        "notes": notes,
     }

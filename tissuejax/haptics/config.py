@@ -15,14 +15,21 @@ unknown keys are errors that list the valid ones (and suggest the closest).
               ``sphere_radius`` [m] (sphere model; default from the body's size),
               ``physics_backend`` = "process" (default: physics in its own process, snapshots
               through shared memory) | "thread", ``cpu_affinity`` = true (process backend:
-              haptic thread on one core, physics on the others)
+              haptic thread on one core, physics on the others), fail-safe: ``watchdog_ticks``
+              = 10 (haptic periods without a tick before the watchdog zeroes the force),
+              ``physics_timeout`` [s] = 0.5 (longest wait for a new local model)
 ``[device]``  ``type`` = "simulated" (default) | "recorded" | "openhaptics" | "forcedimension",
-              ``max_force`` [N] = 7, ``max_stiffness`` [N/m] = 1000, ``max_force_step`` [N] = 0.5
+              ``max_force`` [N] = 7, ``max_stiffness`` [N/m] = 1000, ``max_force_step`` [N] = 0.5,
+              ``max_speed`` [m/s] = 5 (a faster position change is a jump: fault),
+              ``stale_after`` [s] = 0.02 (devices that report their sample age)
   ``[device.script]``   the simulated probe path: ``start`` [3] m and ``moves`` = [{duration [s],
               move [3] m}, ...] (piecewise linear), ``repeat`` = false
   ``[device.hand]``     simulated hand: ``mass`` [kg] = 0.1, ``stiffness`` [N/m] = 300,
               ``damping`` [N·s/m] = 6, ``enabled`` = true (false: the probe follows the script exactly)
-  ``[device.recorded]`` ``file`` (HDF5, relative to this file), ``repeat`` = false
+  ``[device.recorded]`` ``file`` (HDF5, relative to this file), ``repeat`` = false,
+              ``gaps`` = "refuse" | "interpolate" | "keep" (rows with non-finite positions:
+              refuse the file, bridge interior gaps up to ``max_gap`` [s] = 0.05 linearly, or
+              replay them as invalid reads, which fault the session)
   ``[device.mapping]``  real devices: ``origin`` [3] m, ``scale`` = 1
 ``[echo]``    (optional) ``atlas`` (an image stack written by ``experiments/make_echo_images.py``;
               relative paths are looked up next to this file, then in the project root, or
@@ -51,20 +58,21 @@ import numpy as np
 
 from .. import scene as sc
 from ..scene import SceneError, _boolean, _choice, _list, _real, _string, _Table, _vector
-from .devices import DEVICE_TYPES, DeviceLimits, Hand, Script
+from .devices import DEVICE_TYPES, RECORDED_GAPS, DeviceLimits, Hand, Script
 from .local import MODEL_KINDS
 from .loop import PHYSICS_BACKENDS, LoopOptions
 
-__all__ = ["HapticScene", "load_haptic_scene", "list_builtin", "builtin_path", "run_haptic", "make_device", "make_physics", "physics_recipe", "physics_from_scene", "write_outputs"]
+__all__ = ["HapticScene", "SessionInterrupted", "load_haptic_scene", "list_builtin", "builtin_path", "run_haptic", "make_device", "make_physics", "physics_recipe", "physics_from_scene", "write_outputs"]
 
 TOP_KEYS = ("haptic", "loop", "device", "echo")
 HAPTIC_KEYS = ("name", "description", "physics", "tool", "model", "duration")
-LOOP_KEYS = ("haptic_rate", "physics_rate", "k_initial", "k_min", "stiffness_every", "spin", "priority", "sphere_radius", "physics_backend", "cpu_affinity")
-DEVICE_KEYS = ("type", "max_force", "max_stiffness", "max_force_step", "script", "hand", "recorded", "mapping")
+LOOP_KEYS = ("haptic_rate", "physics_rate", "k_initial", "k_min", "stiffness_every", "spin", "priority", "sphere_radius", "physics_backend", "cpu_affinity",
+             "watchdog_ticks", "physics_timeout")
+DEVICE_KEYS = ("type", "max_force", "max_stiffness", "max_force_step", "max_speed", "stale_after", "script", "hand", "recorded", "mapping")
 SCRIPT_KEYS = ("start", "moves", "repeat")
 MOVE_KEYS = ("duration", "move")
 HAND_KEYS = ("mass", "stiffness", "damping", "enabled")
-RECORDED_KEYS = ("file", "repeat")
+RECORDED_KEYS = ("file", "repeat", "gaps", "max_gap")
 MAPPING_KEYS = ("origin", "scale")
 ECHO_KEYS = ("atlas", "probe_area", "frames")
 _POS = "(0, inf)"
@@ -96,6 +104,7 @@ class HapticScene:
     source: str | None = None  # what load_haptic_scene was given (the physics process reloads it)
     overrides: tuple = ()
     physics_overrides: tuple = ()
+    recorded_gaps: dict = dataclasses.field(default_factory=lambda: {"gaps": "refuse", "max_gap": 0.05})
 
 
 def _integer1(v: Any, path: str) -> int:
@@ -144,6 +153,8 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
             sphere_radius=lt.get("sphere_radius", _real(_POS), None),
             physics_backend=lt.get("physics_backend", _choice(PHYSICS_BACKENDS), "process"),
             cpu_affinity=lt.get("cpu_affinity", _boolean, True),
+            watchdog_ticks=lt.get("watchdog_ticks", _integer1, 10),
+            physics_timeout=lt.get("physics_timeout", _real("(0, 60]"), 0.5),
         )
     except ValueError as err:
         if isinstance(err, SceneError):
@@ -151,7 +162,8 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
         raise SceneError(f"loop: {err}") from None
     dt = _Table(top.raw("device", {}), "device", DEVICE_KEYS)
     dtype = dt.get("type", _choice(DEVICE_TYPES), "simulated")
-    limits = DeviceLimits(dt.get("max_force", _real(_POS), 7.0), dt.get("max_stiffness", _real(_POS), 1000.0), dt.get("max_force_step", _real(_POS), 0.5))
+    limits = DeviceLimits(dt.get("max_force", _real(_POS), 7.0), dt.get("max_stiffness", _real(_POS), 1000.0), dt.get("max_force_step", _real(_POS), 0.5),
+                          dt.get("max_speed", _real(_POS), 5.0), dt.get("stale_after", _real(_POS), 0.02))
     script = _parse_script(dt.raw("script"), "device.script") if dt.has("script") else None
     hand: Hand | None = Hand()
     if dt.has("hand"):
@@ -159,12 +171,13 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
         hand = Hand(ht.get("mass", _real(_POS), 0.1), ht.get("stiffness", _real("[0, inf)"), 300.0), ht.get("damping", _real("[0, inf)"), 6.0))
         if not ht.get("enabled", _boolean, True):
             hand = None
-    recorded, rrep = None, False
+    recorded, rrep, rgaps = None, False, {"gaps": "refuse", "max_gap": 0.05}
     if dt.has("recorded"):
         rt = _Table(dt.raw("recorded"), "device.recorded", RECORDED_KEYS)
         recorded = Path(rt.get("file", _string))
         recorded = recorded if recorded.is_absolute() else base_dir / recorded
         rrep = rt.get("repeat", _boolean, False)
+        rgaps = {"gaps": rt.get("gaps", _choice(RECORDED_GAPS), "refuse"), "max_gap": rt.get("max_gap", _real(_POS), 0.05)}
     mapping = {}
     if dt.has("mapping"):
         mt = _Table(dt.raw("mapping"), "device.mapping", MAPPING_KEYS)
@@ -173,7 +186,8 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
     if top.has("echo"):
         et = _Table(top.raw("echo"), "echo", ECHO_KEYS)
         echo = {"atlas": et.get("atlas", _string), "probe_area": et.get("probe_area", _real(_POS)), "frames": et.get("frames", _integer1, 4)}
-    return HapticScene(name, h.get("description", _string, ""), physics, ppath, tool, model, duration, loop, dtype, limits, script, hand, recorded, rrep, mapping, echo, base_dir, text)
+    return HapticScene(name, h.get("description", _string, ""), physics, ppath, tool, model, duration, loop, dtype, limits, script, hand, recorded, rrep, mapping, echo, base_dir, text,
+                       recorded_gaps=rgaps)
 
 
 def list_builtin() -> list[str]:
@@ -258,7 +272,7 @@ def make_device(hs: HapticScene, kind: str | None = None, recorded: str | Path |
         path = Path(recorded) if recorded is not None else hs.recorded
         if path is None:
             raise SceneError("device 'recorded' needs a trajectory file: [device.recorded] file = ... or --trajectory FILE")
-        return devices.RecordedDevice(path, hs.limits, repeat=hs.recorded_repeat)
+        return devices.RecordedDevice(path, hs.limits, repeat=hs.recorded_repeat, **hs.recorded_gaps)
     if kind == "openhaptics":
         return devices.OpenHapticsDevice(limits=hs.limits, **hs.mapping)
     return devices.ForceDimensionDevice(limits=hs.limits, **hs.mapping)
@@ -299,54 +313,87 @@ def _plot(run, path: Path) -> Path | None:
 
 
 def write_outputs(run, out: Path, *, name: str, text: str = "", params: dict | None = None) -> dict[str, str]:
-    """Write stats.json, haptic.h5, physics.h5 and plot.png (module docstring) atomically."""
+    """Write stats.json, haptic.h5, physics.h5 and plot.png (module docstring) as one unit
+    (:class:`tissuejax.results.RunFolder`: all staged, then published with ``haptic.h5``
+    last; the files of an earlier session that this one does not write, e.g. its
+    physics.h5, are removed; temporaries of killed sessions are cleaned up).  Both HDF5
+    files carry the session's ``run_id`` and ``haptic.h5`` names ``physics.h5`` as its
+    companion, so :func:`~tissuejax.results.read_results` refuses a mixed pair.  Raises
+    :class:`~tissuejax.results.OutputError` for a folder that cannot be written and
+    ``OSError`` for a failing write (nothing is published then)."""
     from .. import results
-    from ..io import atomic_path
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    files = {}
-    stats = run.statistics()
-    stats["scene"] = name
-    with atomic_path(out / "stats.json") as tmp:
-        tmp.write_text(json.dumps(stats, indent=2, default=float))
-    files["stats"] = str(out / "stats.json")
-    results.write_results(
-        out / "haptic.h5", times=run.t, tool_forces=run.force[:, None, :], tool_positions=run.x[:, None, :], tool_names=["device"],
-        outputs={"device_position": run.x, "penetration": np.minimum(run.d, 0.0), "distance": run.d, "stiffness": run.k, "model_age": run.age,
-                 "latency": run.latency, "work": run.work, "snapshot": run.seq},
-        params=params or {}, scene_text=text, message=f"haptic loop, {run.t.size} ticks",
-    )
-    files["haptic"] = str(out / "haptic.h5")
-    ph = run.physics
-    if len(ph["t_wall"]):
-        results.write_results(
-            out / "physics.h5", times=ph["t_wall"], tool_forces=np.asarray(ph["force"])[:, None, :], tool_positions=np.asarray(ph["x_tool"])[:, None, :], tool_names=["tool"],
-            solver_stats={"iterations": ph["iterations"], "converged": ph["converged"], "step_time": ph["step_time"]},
-            outputs={"t_sim": ph["t_sim"], "force_local": np.asarray(ph["force_local"]), "stiffness": ph["stiffness"]},
-            params=params or {}, scene_text=text, message="physics steps of the haptic loop",
-        )
-        files["physics"] = str(out / "physics.h5")
-    p = _plot(run, out / "plot.png")
-    if p is not None:
-        files["plot"] = str(p)
-    return files
+    folder = results.RunFolder(out, ("stats.json", "physics.h5", "plot.png", "haptic.h5"), entry="haptic.h5")
+    out = folder.path
+    with folder:  # aborts (removes the staged files) when a writer raises
+        stats = run.statistics()
+        stats["scene"] = name
+        with folder.stage("stats.json") as tmp:
+            tmp.write_text(json.dumps(stats, indent=2, default=float))
+        ph = run.physics
+        if len(ph["t_wall"]):
+            with folder.stage("physics.h5") as tmp:
+                results.write_results(
+                    tmp, times=ph["t_wall"], tool_forces=np.asarray(ph["force"])[:, None, :], tool_positions=np.asarray(ph["x_tool"])[:, None, :], tool_names=["tool"],
+                    solver_stats={"iterations": ph["iterations"], "converged": ph["converged"], "step_time": ph["step_time"]},
+                    outputs={"t_sim": ph["t_sim"], "force_local": np.asarray(ph["force_local"]), "stiffness": ph["stiffness"]},
+                    params=params or {}, scene_text=text, message="physics steps of the haptic loop", run_id=folder.run_id,
+                )
+        with folder.stage("haptic.h5") as tmp:
+            results.write_results(
+                tmp, times=run.t, tool_forces=run.force[:, None, :], tool_positions=run.x[:, None, :], tool_names=["device"],
+                outputs={"device_position": run.x, "penetration": np.minimum(run.d, 0.0), "distance": run.d, "stiffness": run.k, "model_age": run.age,
+                         "latency": run.latency, "work": run.work, "snapshot": run.seq},
+                params=params or {}, scene_text=text, message=f"haptic loop, {run.t.size} ticks", run_id=folder.run_id,
+                run_files={"physics": "physics.h5"} if "physics.h5" in folder.staged else None,
+            )
+        with folder.stage("plot.png", required=False) as tmp:
+            _plot(run, tmp)
+        published = folder.commit()
+    kinds = {"stats": "stats.json", "haptic": "haptic.h5", "physics": "physics.h5", "plot": "plot.png"}
+    return {k: str(out / n) for k, n in kinds.items() if n in published}
 
 
-def run_haptic(hs: HapticScene, out_dir: str | Path, *, device: str | None = None, duration: float | None = None, trajectory: str | Path | None = None) -> dict[str, Any]:
-    """Build, run and write a haptic scene; returns a summary (statistics + files)."""
-    from .loop import HapticLoop
+class SessionInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) stopped a haptic session; the device was zeroed first and the
+    recording up to then was written: ``files`` (kind → path)."""
 
-    dev = make_device(hs, device, trajectory)
+    def __init__(self, files: dict[str, str]):
+        super().__init__("haptic session interrupted")
+        self.files = files
+
+
+def run_haptic(hs: HapticScene, out_dir: str | Path, *, device: Any = None, duration: float | None = None, trajectory: str | Path | None = None) -> dict[str, Any]:
+    """Build, run and write a haptic scene; returns a summary (statistics + files).
+    ``device``: a device type name (default: the scene's), or a device object (the
+    :class:`~tissuejax.haptics.devices.Device` protocol) to use as it is.
+
+    A fault (:class:`~tissuejax.haptics.loop.HapticLoopError`) or an interrupt still writes
+    what was recorded up to then (``stats.json`` with ``safety.fault``: its kind, reason and
+    time; ``haptic.h5``; ``physics.h5`` when the physics log survived; the plot), then the
+    error is re-raised with ``files`` set on it (an interrupt as :class:`SessionInterrupted`).
+    Echo frames are written only for a completed session."""
+    from .loop import HapticLoop, HapticLoopError
+
+    dev = device if device is not None and not isinstance(device, str) else make_device(hs, device, trajectory)
     physics = physics_recipe(hs) if hs.loop.physics_backend == "process" else make_physics(hs)
     T = float(duration if duration is not None else hs.duration)
-    run = HapticLoop(physics, dev, hs.loop).run(T)
     params = {"loop": {k: v for k, v in dataclasses.asdict(hs.loop).items() if v is not None}, "limits": dataclasses.asdict(hs.limits)}
     text = hs.text + "\n# ---- physics scene ----\n" + hs.physics.text
+    loop = HapticLoop(physics, dev, hs.loop)
+    try:
+        run = loop.run(T)
+    except HapticLoopError as err:
+        err.files = write_outputs(err.run, Path(out_dir), name=hs.name, text=text, params=params) if err.run is not None else {}
+        raise
+    except KeyboardInterrupt:
+        files = write_outputs(loop.last_run, Path(out_dir), name=hs.name, text=text, params=params) if loop.last_run is not None else {}
+        raise SessionInterrupted(files) from None
     files = write_outputs(run, Path(out_dir), name=hs.name, text=text, params=params)
     if hs.echo is not None:
         from . import echo
 
         files.update(echo.write_exam_frames(hs, run, Path(out_dir) / "echo"))
     stats = run.statistics()
-    return {"scene": hs.name, "duration_s": T, "device": device or hs.device_type, "statistics": stats, "files": files}
+    kind = device if isinstance(device, str) else (type(device).__name__ if device is not None else hs.device_type)
+    return {"scene": hs.name, "duration_s": T, "device": kind, "statistics": stats, "files": files}

@@ -15,7 +15,9 @@ and ``stop()`` (which must leave the device with zero force).  ``t`` is the loop
   Without a hand the position is the script itself.
 * :class:`RecordedDevice` — replays an HDF5 trajectory (``/times`` (T,) [s], ``/positions``
   (T,3) [m]; or a ``tissuejax haptic`` series file, whose ``/outputs/device_position`` it
-  reads), linearly interpolated, optionally looped.
+  reads), linearly interpolated, optionally looped; rows with non-finite positions are
+  refused unless asked otherwise (``gaps``: interpolate a short interior gap, or replay it
+  as invalid reads).
 * :class:`OpenHapticsDevice` (PHANTOM-class, through ``pyOpenHaptics``) and
   :class:`ForceDimensionDevice` (through ``forcedimension_core``) — optional, imported only
   when selected; a missing driver is a clear :class:`DeviceError`.  Both map device
@@ -29,6 +31,7 @@ import bisect
 import dataclasses
 import math
 import threading
+import time
 from pathlib import Path
 from typing import Protocol, Sequence
 
@@ -46,6 +49,7 @@ __all__ = [
     "ForceDimensionDevice",
     "write_trajectory",
     "DEVICE_TYPES",
+    "RECORDED_GAPS",
 ]
 
 DEVICE_TYPES = ("simulated", "recorded", "openhaptics", "forcedimension")
@@ -59,20 +63,33 @@ class DeviceError(RuntimeError):
 class DeviceLimits:
     """max_force [N] (peak force the device renders), max_stiffness [N/m] (largest stable
     rendered stiffness, PHANTOM-class ≈ 1–3 N/mm), max_force_step [N] (largest force change
-    between two ticks)."""
+    between two ticks).
+
+    Fail-safe limits (:mod:`tissuejax.haptics.loop` faults the session, with zero force in
+    the same tick, when a read breaks them): max_speed [m/s] — a position that moved faster
+    than this since the last read is a jump (a glitch or a lost encoder count; a hand moves
+    at ≲ 2–3 m/s); stale_after [s] — a device that reports the age of its position sample
+    (``position_age``) is stale when the sample is older than this."""
 
     max_force: float = 7.0
     max_stiffness: float = 1000.0
     max_force_step: float = 0.5
+    max_speed: float = 5.0
+    stale_after: float = 0.02
 
     def __post_init__(self):
-        for k in ("max_force", "max_stiffness", "max_force_step"):
+        for k in ("max_force", "max_stiffness", "max_force_step", "max_speed", "stale_after"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"DeviceLimits.{k} must be a positive finite number, got {v!r}")
 
 
 class Device(Protocol):
+    """The device protocol (module docstring).  A device may also define
+    ``position_age(t) -> float`` [s], the age of the position sample ``read_position`` returns
+    (how long ago the hardware produced it); the loop then faults on a stale device
+    (:attr:`DeviceLimits.stale_after`)."""
+
     limits: DeviceLimits
 
     def start(self) -> None: ...
@@ -201,6 +218,7 @@ class SimulatedDevice:
         self.t = 0.0
         self._f = (0.0, 0.0, 0.0)
         self.work = 0.0  # ∫ F·ẋ dt [J]: energy the rendered force put into the hand
+        self.rejected_forces = 0
 
     def start(self) -> None:
         self.reset()
@@ -238,10 +256,16 @@ class SimulatedDevice:
             return np.array(self._x)
 
     def write_force(self, force: np.ndarray, t: float) -> None:
-        f = np.asarray(force, float).tolist()
-        ok = len(f) == 3 and all(isinstance(c, float) and math.isfinite(c) for c in f)
+        """Apply ``force`` (3,) [N] to the hand; a non-finite or wrongly shaped force is
+        refused (the hand gets zero force) and counted in ``rejected_forces``."""
+        f = np.asarray(force, float).ravel().tolist()
+        ok = len(f) == 3 and all(math.isfinite(c) for c in f)
         with self._lock:
-            self._f = tuple(f) if ok else (0.0, 0.0, 0.0)
+            if ok:
+                self._f = (f[0], f[1], f[2])
+            else:
+                self._f = (0.0, 0.0, 0.0)
+                self.rejected_forces += 1
 
     def stop(self) -> None:
         with self._lock:
@@ -272,14 +296,46 @@ def write_trajectory(path: str | Path, times: np.ndarray, positions: np.ndarray)
     return path
 
 
+RECORDED_GAPS = ("refuse", "interpolate", "keep")
+
+
+def _nan_runs(ok: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges [i, j) of the runs of False in ``ok``."""
+    runs, i, n = [], 0, ok.size
+    while i < n:
+        if ok[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and not ok[j]:
+            j += 1
+        runs.append((i, j))
+        i = j
+    return runs
+
+
 class RecordedDevice:
     """Replays a recorded trajectory (module docstring); forces written are kept in
-    ``forces`` (a list of (t, F)) when ``keep_forces``."""
+    ``forces`` (a list of (t, F)) when ``keep_forces``.
 
-    def __init__(self, path: str | Path, limits: DeviceLimits = DeviceLimits(), repeat: bool = False, keep_forces: bool = False):
+    Rows with a non-finite position (a dropped sample) are handled by ``gaps``:
+    ``"refuse"`` (default) — a :class:`DeviceError` naming the rows and their times;
+    ``"interpolate"`` — linear interpolation between the finite samples on either side,
+    only across gaps up to ``max_gap`` [s] long (from the last finite sample before to the
+    first after; a longer gap, or one at the start or end, is refused); ``"keep"`` — replay
+    them: ``read_position`` returns NaN inside a gap, which the haptic loop treats as an
+    invalid read (zero force, the session stops).  A gap is never filled with another
+    sample's position.  ``gaps`` reports the gaps found as (t_from, t_to) [s] pairs."""
+
+    def __init__(self, path: str | Path, limits: DeviceLimits = DeviceLimits(), repeat: bool = False, keep_forces: bool = False,
+                 gaps: str = "refuse", max_gap: float = 0.05):
         import h5py
 
         path = Path(path)
+        if gaps not in RECORDED_GAPS:
+            raise ValueError(f"RecordedDevice gaps must be one of {RECORDED_GAPS}, got {gaps!r}")
+        if not (isinstance(max_gap, (int, float)) and math.isfinite(max_gap) and max_gap > 0):
+            raise ValueError(f"RecordedDevice max_gap must be a positive number of seconds, got {max_gap!r}")
         if not path.is_file():
             raise DeviceError(f"recorded trajectory not found: {path}")
         try:
@@ -294,12 +350,35 @@ class RecordedDevice:
             raise DeviceError(f"{path} is not a readable HDF5 file: {err}") from None
         t = np.asarray(t, float)
         p = np.asarray(p, float)
-        ok = np.all(np.isfinite(p), axis=1)
         if t.ndim != 1 or p.shape != (t.size, 3) or t.size < 2:
             raise DeviceError(f"{path}: trajectory needs times (T,) and positions (T, 3) with T >= 2, got {t.shape}, {p.shape}")
+        if not np.all(np.isfinite(t)):
+            raise DeviceError(f"{path}: trajectory times must be finite ({int(np.sum(~np.isfinite(t)))} are not)")
         if np.any(np.diff(t) <= 0):
             raise DeviceError(f"{path}: trajectory times must be strictly increasing")
-        self.script = Script(t - t[0], np.where(ok[:, None], p, p[np.argmax(ok)]), repeat)
+        ok = np.all(np.isfinite(p), axis=1)
+        t = t - t[0]
+        runs = _nan_runs(ok)
+        if not ok.any():
+            raise DeviceError(f"{path}: every position in the trajectory is non-finite (NaN or inf); nothing to replay")
+        self.gaps = [(float(t[i - 1]) if i > 0 else float(t[i]), float(t[j]) if j < t.size else float(t[j - 1])) for i, j in runs]
+        if runs and gaps != "keep":
+            def describe(i, j):
+                return f"rows {i}-{j - 1} (t = {t[i]:.4g}-{t[j - 1]:.4g} s)" if j - i > 1 else f"row {i} (t = {t[i]:.4g} s)"
+
+            listed = ", ".join(describe(i, j) for i, j in runs[:5]) + (f" and {len(runs) - 5} more" if len(runs) > 5 else "")
+            bad = [(i, j) for i, j in runs if i == 0 or j == t.size or t[j] - t[i - 1] > max_gap] if gaps == "interpolate" else runs
+            if bad:
+                why = (f"; gaps = \"interpolate\" fills only interior gaps up to max_gap = {max_gap:g} s, and "
+                       f"{', '.join(describe(i, j) for i, j in bad[:5])} is not one" if gaps == "interpolate" else
+                       "; set gaps = \"interpolate\" (with max_gap) to bridge short interior gaps linearly, or gaps = \"keep\" to replay "
+                       "them as invalid reads (the loop then stops at the gap with zero force)")
+                raise DeviceError(f"{path}: the trajectory has non-finite positions at {listed}{why}")
+        # the script interpolates between finite rows only: linear across an interior gap
+        self.script = Script(t[ok], p[ok], repeat)
+        self._bad = [(float(t[i - 1]) if i > 0 else -math.inf, float(t[j]) if j < t.size else math.inf) for i, j in runs] if gaps == "keep" else []
+        self._period = float(t[-1])
+        self.gap_mode = gaps
         self.limits = limits
         self.keep_forces = keep_forces
         self.forces: list[tuple[float, np.ndarray]] = []
@@ -307,12 +386,17 @@ class RecordedDevice:
 
     @property
     def duration(self) -> float:
-        return float(self.script.times[-1])
+        return float(self._period)
 
     def start(self) -> None:
         self.forces.clear()
 
     def read_position(self, t: float) -> np.ndarray:
+        if self._bad:
+            tt = float(t) % self._period if self.script.repeat and self._period > 0 else float(t)
+            for a, b in self._bad:
+                if a < tt < b:
+                    return np.full(3, np.nan)
         return self.script.position(t)
 
     def write_force(self, force: np.ndarray, t: float) -> None:
@@ -362,11 +446,14 @@ class OpenHapticsDevice(_Mapped):
         self._lock = lock
         owner = self
 
+        self._t_sample = time.perf_counter()
+
         @hd_callback
         def servo():
             tr = hd.get_transform()
             with lock:
                 owner._pos = np.array([tr[3][0], tr[3][1], tr[3][2]], float) * 1e-3
+                owner._t_sample = time.perf_counter()
                 f = owner._force.tolist()
             hd.set_force(f)
 
@@ -378,6 +465,12 @@ class OpenHapticsDevice(_Mapped):
     def read_position(self, t: float) -> np.ndarray:
         with self._lock:
             return self.to_scene(self._pos)
+
+    def position_age(self, t: float) -> float:
+        """Seconds since the driver's servo callback last delivered a position (a stopped
+        servo loop makes the device stale: the haptic loop then faults with zero force)."""
+        with self._lock:
+            return time.perf_counter() - self._t_sample
 
     def write_force(self, force: np.ndarray, t: float) -> None:
         with self._lock:
@@ -414,7 +507,7 @@ class ForceDimensionDevice(_Mapped):
 
     def read_position(self, t: float) -> np.ndarray:
         if self._dhd.getPosition(out=self._buf) == -1:
-            return np.full(3, np.nan)  # the loop holds the last good position
+            return np.full(3, np.nan)  # an invalid read: the loop faults (zero force, the session stops)
         return self.to_scene(self._buf)
 
     def write_force(self, force: np.ndarray, t: float) -> None:

@@ -556,7 +556,9 @@ class Renderer:
     ``tick(x_h, snap)`` → (F (3,) [N] within the limits, d [m], k [N/m]).  ``snap`` is the
     latest published snapshot; a new one (other ``seq``) retargets the stiffness ramp and
     starts the force blend (module docstring).  Non-finite x_h is replaced by the last finite
-    one (counted in ``nan_reads``); the output force is always finite.  The arithmetic runs
+    one (counted in ``nan_reads``; :class:`~tissuejax.haptics.loop.HapticLoop` checks every read
+before the renderer and faults on an invalid one instead); the output force is always finite
+(a non-finite one becomes zero, counted in ``zeroed`` and ``clamped``).  The arithmetic runs
     on plain Python floats (the snapshot's geometry is converted once per snapshot): the
     same operations as :func:`model_force` / :func:`god_object`, several times cheaper than
     NumPy calls on 3-vectors."""
@@ -578,6 +580,7 @@ class Renderer:
         self.x_last: np.ndarray | None = None
         self.nan_reads = 0
         self.clamped = 0
+        self.zeroed = 0
 
     def _k_target(self, snap: _Snapshot) -> float:
         return min(max(float(snap.k), self.k_min), self.max_stiffness)
@@ -626,6 +629,7 @@ class Renderer:
         if not (math.isfinite(f0) and math.isfinite(f1) and math.isfinite(f2)):
             f0 = f1 = f2 = 0.0
             self.clamped += 1
+            self.zeroed += 1
         mag = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if mag > self.max_force:
             c = self.max_force / mag

@@ -38,11 +38,36 @@ Haptic thread (plain Python + NumPy, no JAX)
 
 With the thread backend, the interpreter's thread switch interval is lowered to 0.1 ms while
 the loop runs (restored after) so the physics thread's Python parts cannot hold the GIL for
-the default 5 ms.  An exception in either side (the haptic thread, the physics thread or the
-physics process, including a failed build or compile, or a physics process that dies without
-one) stops both; :meth:`HapticLoop.run` then writes a zero force, stops the device and raises
-:class:`HapticLoopError` naming the failing side (``thread``: "haptic", "physics" or
-"physics process") and the cause (for the process: the child's traceback text).
+the default 5 ms.
+
+Faults (the fail-safe)
+    Policy: **the first fault zeroes the force and ends the session** (the loop does not
+    resume after an invalid value: after a glitch the device's state is unknown, and a
+    resumed force could kick the user's hand).  Every force write holds one device lock; a
+    fault writes zero force under it *before* anything is torn down, and later ticks write
+    nothing.  What faults a session (:data:`FAULT_KINDS`, recorded as a :class:`Fault`):
+
+    * in the haptic tick itself, zero force in the same tick: ``read_position`` raising
+      (``device_error``), a non-finite or wrongly shaped position (``invalid_position``), a
+      position that moved faster than :attr:`~.devices.DeviceLimits.max_speed` since the last
+      valid read (``position_jump``), a device whose ``position_age`` exceeds
+      :attr:`~.devices.DeviceLimits.stale_after` (``stale_device``), the renderer or
+      ``write_force`` raising (``haptic_error``, ``write_error``), no new local model for
+      :attr:`LoopOptions.physics_timeout` (``physics_stall``: a hung solve or process);
+    * the watchdog (the main thread, polling every min(limit/2, 2 ms), which also reads the
+      physics process's state): no tick started for
+      :attr:`LoopOptions.watchdog_ticks` haptic periods (``haptic_stall``, e.g. a device
+      call that blocks); it writes zero force itself (waiting ≤ 2 ms for the device lock);
+    * the physics side: an exception in the physics thread or process, or a physics process
+      that dies (``physics_error``, ``physics_died``; the process's death is seen through its
+      sentinel within milliseconds, and the main thread writes the zero force).
+
+    :meth:`HapticLoop.run` then stops both sides, stops the device and raises
+    :class:`HapticLoopError` naming the failing side (``thread``: "haptic", "physics" or
+    "physics process") and the cause (for the process: the child's traceback text), with
+    ``run`` the :class:`HapticRun` recorded up to the fault (its ``fault`` and
+    :meth:`HapticRun.safety` go into ``stats.json``).  Ctrl-C writes zero force first too and
+    keeps the recording in :attr:`HapticLoop.last_run`.
 """
 
 from __future__ import annotations
@@ -60,86 +85,14 @@ from typing import Any, Callable
 import numpy as np
 
 from .devices import Device
-from .local import MODEL_KINDS, Renderer, build_snapshot, model_force
-from .physics import PhysicsAdapter
+from .local import Renderer
+from .options import FAULT_KINDS, PHYSICS_BACKENDS, Fault, HapticLoopError, LoopOptions
+from .process import PhysicsProcess, PhysicsRecipe
+from .stepper import LOG_KEYS, PhysicsStepper
 
-__all__ = ["LoopOptions", "HapticLoop", "HapticLoopError", "HapticRun", "PhysicsStepper", "PHYSICS_BACKENDS", "cpu_plan", "wait_until"]
+_ZERO3 = np.zeros(3)
 
-PHYSICS_BACKENDS = ("process", "thread")
-LOG_KEYS = ("t_wall", "t_sim", "x_tool", "force", "force_local", "stiffness", "iterations", "converged", "step_time")
-
-
-class HapticLoopError(RuntimeError):
-    """A side of the haptic loop failed; ``thread`` names it ("haptic", "physics" or "physics
-    process"), ``__cause__`` is the error when it happened in this process (for the physics
-    process the message carries the child's traceback text)."""
-
-    def __init__(self, message: str, thread: str = ""):
-        super().__init__(message)
-        self.thread = thread
-
-
-@dataclasses.dataclass(frozen=True)
-class LoopOptions:
-    """haptic_rate [Hz] (1000), physics_rate [Hz] (20–150), model (one of
-    :data:`~tissuejax.haptics.local.MODEL_KINDS`), k_initial [N/m] (local stiffness before
-    the first contact), k_min [N/m] (floor of the local stiffness), stiffness_every (compute
-    the effective stiffness every n-th physics step; 1 = every step), spin [s] (busy-wait
-    window of the scheduler before each tick; None: 0.3 ms with the thread backend, where the
-    spin yields the GIL to the physics thread, 0.6 of the period with the process backend,
-    where it spins without system calls: on a virtual machine a core that idles or enters
-    the kernel comes back with cold caches and the tick's work doubles), sphere_radius [m] (initial radius of a sphere model; None: the
-    adapter's estimate), priority of the haptic thread: ``"auto"`` (real-time SCHED_FIFO if
-    the OS permits, else a raised nice value, else unchanged), ``"fifo"`` (required),
-    ``"normal"`` (unchanged).
-
-    physics_backend: ``"process"`` (physics in a child process, shared-memory snapshots; the
-    physics must be given as a :class:`~tissuejax.haptics.process.PhysicsRecipe`) or
-    ``"thread"`` (physics thread in this process; an adapter object or a recipe).
-    cpu_affinity (process backend, ≥ 2 CPUs): pin the haptic thread to one core (the last
-    allowed) and the physics process (and this process's main thread) to the others.
-    xla_single_thread (process backend): when the physics process has one core, start it with
-    ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1`` (and
-    one BLAS/OpenMP thread).  startup_timeout [s]: longest build + compile of the physics
-    process.  max_planes: capacity of the shared snapshot for the topological model."""
-
-    haptic_rate: float = 1000.0
-    physics_rate: float = 60.0
-    model: str = "plane"
-    k_initial: float = 300.0
-    k_min: float = 20.0
-    stiffness_every: int = 1
-    spin: float | None = None
-    sphere_radius: float | None = None
-    priority: str = "auto"
-    physics_backend: str = "process"
-    cpu_affinity: bool = True
-    xla_single_thread: bool = True
-    startup_timeout: float = 600.0
-    max_planes: int = 64
-
-    def __post_init__(self):
-        if not (100.0 <= self.haptic_rate <= 10000.0):
-            raise ValueError(f"haptic_rate must be in [100, 10000] Hz, got {self.haptic_rate}")
-        if not (1.0 <= self.physics_rate <= 1000.0):
-            raise ValueError(f"physics_rate must be in [1, 1000] Hz (the seed's range is 20-150 Hz), got {self.physics_rate}")
-        if self.model not in MODEL_KINDS:
-            raise ValueError(f"model must be one of {MODEL_KINDS}, got {self.model!r}")
-        if not (self.k_initial > 0 and self.k_min >= 0):
-            raise ValueError(f"need k_initial > 0 and k_min >= 0 (N/m), got {self.k_initial}, {self.k_min}")
-        if self.stiffness_every < 1:
-            raise ValueError(f"stiffness_every must be >= 1, got {self.stiffness_every}")
-        if self.priority not in ("auto", "fifo", "normal"):
-            raise ValueError(f"priority must be 'auto', 'fifo' or 'normal', got {self.priority!r}")
-        if self.spin is not None and not (0.0 <= self.spin < 1.0 / self.haptic_rate + 1e-12):
-            raise ValueError(f"spin must be in [0, 1/haptic_rate] s, got {self.spin}")
-        if self.physics_backend not in PHYSICS_BACKENDS:
-            raise ValueError(f"physics_backend must be one of {PHYSICS_BACKENDS}, got {self.physics_backend!r}")
-        if not (self.startup_timeout > 0):
-            raise ValueError(f"startup_timeout must be > 0 s, got {self.startup_timeout}")
-        if not (1 <= self.max_planes <= 4096):
-            raise ValueError(f"max_planes must be in [1, 4096], got {self.max_planes}")
-
+__all__ = ["LoopOptions", "HapticLoop", "HapticLoopError", "HapticRun", "Fault", "FAULT_KINDS", "PhysicsStepper", "PHYSICS_BACKENDS", "cpu_plan", "wait_until"]
 
 def raise_priority(mode: str) -> str:
     """Raise the calling thread's scheduling priority (Linux): ``"fifo"`` → SCHED_FIFO
@@ -228,7 +181,10 @@ class HapticRun:
     [s]).  ``elapsed`` [s] wall time of the haptic loop.  ``backend`` the physics backend;
     ``physics_info`` what the physics side reported (process: pid, cores, XLA_FLAGS, build
     and compile times); ``snapshot_retries`` ticks that kept the previous snapshot because the
-    seqlock read collided with a write three times; ``haptic_cpus`` the haptic thread's cores."""
+    seqlock read collided with a write three times; ``haptic_cpus`` the haptic thread's cores.
+    ``fault``: the session's fault (:meth:`Fault.as_dict`) or None; ``zeroed``: ticks whose
+    force was set to zero by the fail-safe (the fault's tick, non-finite renderer outputs);
+    ``interrupted``: the run was stopped by Ctrl-C / SIGTERM."""
 
     options: LoopOptions
     t: np.ndarray
@@ -251,6 +207,9 @@ class HapticRun:
     physics_info: dict = dataclasses.field(default_factory=dict)
     snapshot_retries: int = 0
     haptic_cpus: list | None = None
+    fault: dict | None = None
+    zeroed: int = 0
+    interrupted: bool = False
 
     def statistics(self) -> dict:
         """The run's figures (JSON-ready): achieved rates, tick latency percentiles, missed
@@ -260,7 +219,10 @@ class HapticRun:
         lat = self.latency * 1e3
         missed = int(np.sum(self.latency > T)) + int(self.skipped)
         slots = n + int(self.skipped)
-        fstep = np.linalg.norm(np.diff(self.force, axis=0), axis=1) if n > 1 else np.zeros(1)
+        # the fault's zero-force write bypasses the force-step limit on purpose (safety first): it
+        # is reported apart (safety.fault_force_drop_N), not as the largest rendered step
+        nf = n - 1 if self.fault is not None and n > 1 else n
+        fstep = np.linalg.norm(np.diff(self.force[:nf], axis=0), axis=1) if nf > 1 else np.zeros(1)
         fmag = np.linalg.norm(self.force, axis=1)
         ph = self.physics
         n_ph = int(len(ph["t_wall"]))
@@ -298,10 +260,23 @@ class HapticRun:
                 **{k: v for k, v in self.physics_info.items() if k in ("pid", "cpus", "xla_flags", "build_s", "compile_s", "exitcode")},
             },
             "local_model": self.local_model_error(),
+            "safety": self.safety(),
         }
         if self.limits is not None:
             out["device_limits"] = dataclasses.asdict(self.limits)
         return out
+
+    def safety(self) -> dict:
+        """The fail-safe's figures: ``fault`` (or None), ``invalid_reads`` (device reads that
+        were non-finite, jumped or stale, and reads that raised), ``limited_ticks`` (forces
+        clamped to the device limits), ``zeroed_ticks``, ``non_finite_forces_written`` (always
+        0: checked on the recorded forces), ``interrupted``."""
+        f = self.fault
+        invalid = int(self.nan_reads) + (1 if f is not None and f["kind"] in ("device_error", "invalid_position", "position_jump", "stale_device") else 0)
+        drop = float(np.linalg.norm(self.force[-2])) if f is not None and self.force.shape[0] > 1 else 0.0
+        return {"fault": f, "invalid_reads": invalid, "limited_ticks": int(self.clamps), "zeroed_ticks": int(self.zeroed), "fault_force_drop_N": drop,
+                "non_finite_forces_written": int(np.sum(~np.all(np.isfinite(self.force), axis=1))) if self.force.size else 0,
+                "interrupted": bool(self.interrupted)}
 
     def local_model_error(self) -> dict:
         """RMS of F_local − F_full over the physics updates (prediction of the previous snapshot
@@ -319,79 +294,14 @@ class HapticRun:
         return {"rms_error_N": rms, "rms_error_percent_of_peak": 100.0 * rms / peak, "peak_force_N": peak, "contact_steps": int(mask.sum())}
 
 
-class PhysicsStepper:
-    """The physics side of the loop, shared by both backends (module docstring): built from
-    an adapter whose ``prepare()`` report is ``report``; ``snap`` is the latest snapshot
-    (seq 0: the prepare report, local stiffness k0 [N/m]); :meth:`step` advances the adapter
-    with the tool at x (3,) [m] and returns the new snapshot; ``log`` the per-step lists
-    (:data:`LOG_KEYS`; ``t_wall`` relative to the loop start t0)."""
-
-    def __init__(self, adapter: PhysicsAdapter, options: LoopOptions, k0: float, report):
-        self.adapter = adapter
-        self.options = options
-        self.k_last = float(k0)
-        self.normal = np.asarray(report.normal, float)
-        self.rate_est = options.physics_rate
-        self.steps = 0
-        self._t_prev: float | None = None
-        self.log: dict[str, list] = {k: [] for k in LOG_KEYS}
-        self.snap = self._build(report, 0, time.perf_counter(), options.physics_rate, self.k_last, None)
-
-    def _build(self, report, seq: int, t_sample: float, rate: float, k: float, prev):
-        o = self.options
-        radius = o.sphere_radius if o.sphere_radius is not None else self.adapter.sphere_radius
-        return build_snapshot(o.model, report, seq=seq, t_wall=t_sample, rate=rate, k=k, prev=prev, topology=self.adapter.topology, sphere_radius=radius)
-
-    def _choose_k(self, report) -> float:
-        k = report.stiffness
-        if report.in_contact and k is not None and math.isfinite(k) and k > self.options.k_min:
-            return float(k)
-        return self.k_last
-
-    def step(self, x: np.ndarray, t0: float):
-        o = self.options
-        log = self.log
-        snap = self.snap
-        t_sample = time.perf_counter()
-        want = self.steps % o.stiffness_every == 0
-        rep = self.adapter.step(x, self.normal, want)
-        t_done = time.perf_counter()
-        f_local, _, _ = model_force(snap, x, snap.k)
-        if rep.in_contact:
-            self.normal = rep.force / np.linalg.norm(rep.force)
-        self.k_last = self._choose_k(rep)
-        if self._t_prev is not None:
-            self.rate_est = 0.8 * self.rate_est + 0.2 / max(t_done - self._t_prev, 1e-6)
-        self._t_prev = t_done
-        snap = self._build(rep, snap.seq + 1, t_sample, min(self.rate_est, o.physics_rate), self.k_last, snap)
-        self.snap = snap
-        log["t_wall"].append(t_done - t0)
-        log["t_sim"].append(rep.t)
-        log["x_tool"].append(np.asarray(rep.x_tool, float))
-        log["force"].append(np.asarray(rep.force, float))
-        log["force_local"].append(np.asarray(f_local, float))
-        log["stiffness"].append(float("nan") if rep.stiffness is None else rep.stiffness)
-        log["iterations"].append(rep.iterations)
-        log["converged"].append(rep.converged)
-        log["step_time"].append(t_done - t_sample)
-        self.steps += 1
-        return snap
-
-    def arrays(self) -> dict:
-        """The log as NumPy arrays (``x_tool``, ``force``, ``force_local`` as (n,3))."""
-        out = {}
-        for k, v in self.log.items():
-            a = np.asarray(v)
-            if k in ("x_tool", "force", "force_local"):
-                a = a.reshape(-1, 3)
-            out[k] = a
-        return out
-
-
 class HapticLoop:
     """The two-rate loop (module docstring): ``HapticLoop(physics, device, options).run(duration)``;
     ``physics`` is an adapter object (thread backend) or a
-    :class:`~tissuejax.haptics.process.PhysicsRecipe` (either backend)."""
+    :class:`~tissuejax.haptics.process.PhysicsRecipe` (either backend).
+
+    Fail-safe (module docstring, "Faults"): the first fault is kept in ``fault``; after a
+    failed or interrupted :meth:`run`, ``last_run`` holds what was recorded up to then (also
+    attached to the :class:`HapticLoopError` as ``run``)."""
 
     def __init__(self, physics, device: Device, options: LoopOptions = LoopOptions()):
         self.physics = physics
@@ -401,10 +311,66 @@ class HapticLoop:
         self.physics_pid: int | None = None  # process backend: the physics process's pid
         self.physics_shm: str | None = None  # process backend: the shared-memory block's name
         self.started = threading.Event()  # set when the haptic loop's clock has started
+        self.fault: Fault | None = None
+        self.last_run: HapticRun | None = None
         self._x_h: np.ndarray | None = None
         self._stop = threading.Event()
-        self._errors: list[tuple[str, BaseException | None, str]] = []
+        self._dev_lock = threading.RLock()  # every force write (haptic tick, fault, watchdog) holds it
+        self._beat = math.inf  # perf_counter time the haptic thread started its latest tick
         self._t0 = 0.0
+
+    # -- faults --------------------------------------------------------------------------
+    def _write_zero(self) -> tuple[float | None, str]:
+        """Write zero force now (caller holds the device lock or cannot get it); returns (the
+        loop-clock time of the write or None when it failed, what failed)."""
+        dev = self.device
+        try:
+            t = time.perf_counter() - self._t0
+            dev.write_force(np.zeros(3), t)
+            return t, ""
+        except BaseException as exc:  # noqa: BLE001 - the device may be gone; stop() is the fallback
+            why = f"the zero-force write raised {type(exc).__name__}: {exc}"
+            try:
+                dev.stop()
+                why += "; device.stop() was called instead"
+            except BaseException as exc2:  # noqa: BLE001
+                why += f"; device.stop() raised {type(exc2).__name__}: {exc2} as well: cut the device's power"
+            return None, why
+
+    def _declare_fault(self, kind: str, side: str, message: str, t: float | None = None, exc: BaseException | None = None, tb: str = "", tick: int = -1,
+                       wait: float = -1.0) -> Fault:
+        """Record the first fault, write zero force at once and stop the loop; later calls
+        return the first fault.  ``t`` [s, loop clock]: when the fault was seen (None: now,
+        under the device lock, so every write after it is the fail-safe's).  ``wait`` [s]:
+        longest wait for the device lock (−1: no limit); past it the zero force is written
+        without the lock (the holder is stuck in a device call)."""
+        got = self._dev_lock.acquire(timeout=wait) if wait >= 0 else self._dev_lock.acquire()
+        try:
+            if t is None:
+                t = time.perf_counter() - self._t0
+            if self.fault is None:
+                t_zero, why = self._write_zero()
+                self.fault = Fault(kind, side, float(t), message, t_zero, why, int(tick), exc, tb)
+            self._stop.set()
+            return self.fault
+        finally:
+            if got:
+                self._dev_lock.release()
+
+    def _watchdog(self, limit: float) -> None:
+        """Main thread: fault when the haptic thread has not started a tick for ``limit`` s."""
+        beat = self._beat
+        now = time.perf_counter()
+        if self.fault is None and now - beat > limit:
+            T = 1.0 / self.options.haptic_rate
+            self._declare_fault("haptic_stall", "haptic", f"the haptic thread stalled: no tick started for {1e3 * (now - beat):.1f} ms "
+                                f"(watchdog limit {1e3 * limit:.0f} ms = {self.options.watchdog_ticks} periods of {1e3 * T:.2f} ms)",
+                                wait=0.002)
+
+    def _monitor_period(self) -> tuple[float, float]:
+        """(watchdog limit [s], main-thread poll period [s])."""
+        limit = self.options.watchdog_ticks / self.options.haptic_rate
+        return limit, min(0.5 * limit, 0.002)
 
     # -- physics thread (thread backend) -------------------------------------------------
     def _physics_main(self, stepper: PhysicsStepper) -> None:
@@ -428,6 +394,7 @@ class HapticLoop:
         o = self.options
         T = 1.0 / o.haptic_rate
         dev = self.device
+        lim = dev.limits
         t0 = self._t0
         process = o.physics_backend == "process"
         spin = o.spin if o.spin is not None else (0.6 * T if process else 3e-4)
@@ -436,52 +403,111 @@ class HapticLoop:
             rec["cpus"] = sorted(cpus)
         rec["priority"] = raise_priority(o.priority)
         r_t, r_lat, r_work, r_x, r_f, r_d, r_k, r_age, r_seq = (rec[k] for k in ("t", "latency", "work", "x", "force", "d", "k", "age", "seq"))
+        age_fn = getattr(dev, "position_age", None)
+        v_max, stale_after, phys_timeout = float(lim.max_speed), float(lim.stale_after), float(o.physics_timeout)
+        lock = self._dev_lock
+        isfinite = math.isfinite
         perf = time.perf_counter
         stop = self._stop
         i = 0
         n = 0
         skipped = 0
-        while i < n_slots and not stop.is_set():
-            t_sched = t0 + i * T
-            wait_until(t_sched, spin, not process)
-            t_start = perf()
-            x = dev.read_position(t_start - t0)
-            snap = latest()
-            f, d, k = renderer.tick(x, snap)
-            dev.write_force(f, perf() - t0)
-            t_done = perf()
-            xl = renderer.x_last
-            if xl is not None:
-                publish(xl, t_start)
-                r_x[n] = xl
-            else:
-                r_x[n] = np.nan
-            r_t[n] = t_sched - t0
-            r_lat[n] = t_done - t_sched
-            r_work[n] = t_done - t_start
-            r_f[n] = f
-            r_d[n] = d
-            r_k[n] = k
-            r_age[n] = t_start - snap.t_wall
-            r_seq[n] = snap.seq
-            n += 1
-            nxt = i + 1
-            behind = int((t_done - t0) / T)
-            if behind > nxt:
-                skipped += behind - nxt
-                nxt = behind
-            i = nxt
-        rec["n"] = n
-        rec["skipped"] = skipped
+        xp: list | None = None  # the last valid position (3 floats) and its read time
+        tp = 0.0
+        try:
+            while i < n_slots and not stop.is_set():
+                t_sched = t0 + i * T
+                wait_until(t_sched, spin, not process)
+                t_start = perf()
+                self._beat = t_start
+                bad = None  # (kind, message, exception, traceback)
+                x = None
+                xa = None
+                try:
+                    x = dev.read_position(t_start - t0)
+                except Exception as exc:  # noqa: BLE001 - a device fault: zero force in this tick
+                    bad = ("device_error", f"the device's read_position raised {type(exc).__name__}: {exc}", exc, traceback.format_exc())
+                if bad is None:
+                    xa = np.asarray(x, dtype=np.float64)
+                    xl = xa.tolist() if xa.shape == (3,) else None
+                    if xl is None or not (isfinite(xl[0]) and isfinite(xl[1]) and isfinite(xl[2])):
+                        bad = ("invalid_position", f"the device returned an invalid position {np.array2string(xa.ravel()[:6], precision=4)} (shape {xa.shape}; a finite (3,) vector [m] is needed)", None, "")
+                    elif xp is not None:
+                        d0, d1, d2 = xl[0] - xp[0], xl[1] - xp[1], xl[2] - xp[2]
+                        dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                        if dist > v_max * max(t_start - tp, T):
+                            bad = ("position_jump", f"the device position jumped {1e3 * dist:.2f} mm in {1e3 * (t_start - tp):.2f} ms "
+                                   f"(faster than max_speed = {v_max:g} m/s)", None, "")
+                    if bad is None and age_fn is not None:
+                        a = age_fn(t_start - t0)
+                        if not (a <= stale_after):
+                            bad = ("stale_device", f"the device's position sample is {1e3 * a:.1f} ms old (stale_after = {1e3 * stale_after:.0f} ms)", None, "")
+                snap = latest()
+                if bad is None and t_start - snap.t_wall > phys_timeout:
+                    bad = ("physics_stall", f"the physics published no local model for {1e3 * (t_start - snap.t_wall):.0f} ms "
+                           f"(physics_timeout = {1e3 * phys_timeout:.0f} ms; snapshot {snap.seq})", None, "")
+                if bad is None:
+                    try:
+                        f, d, k = renderer.tick(xa, snap)
+                    except Exception as exc:  # noqa: BLE001
+                        bad = ("haptic_error", f"the renderer raised {type(exc).__name__}: {exc}", exc, traceback.format_exc())
+                if bad is None:
+                    wexc = None
+                    with lock:
+                        if self.fault is not None:  # declared by another side: zero was written
+                            break
+                        try:
+                            dev.write_force(f, perf() - t0)
+                        except Exception as exc:  # noqa: BLE001
+                            wexc = exc
+                    if wexc is not None:
+                        bad = ("write_error", f"the device's write_force raised {type(wexc).__name__}: {wexc}", wexc, traceback.format_exc())
+                if bad is not None:
+                    kind, msg, exc, tb = bad
+                    self._declare_fault(kind, "haptic", msg, t_start - t0, exc, tb, n)  # zero force, in this tick
+                    f, d, k = _ZERO3, math.nan, 0.0
+                t_done = perf()
+                if bad is None:
+                    xp, tp = xl, t_start
+                    publish(xa, t_start)
+                    r_x[n] = xa
+                else:
+                    r_x[n] = xa if xa is not None and xa.shape == (3,) else np.nan
+                r_t[n] = t_sched - t0
+                r_lat[n] = t_done - t_sched
+                r_work[n] = t_done - t_start
+                r_f[n] = f
+                r_d[n] = d
+                r_k[n] = k
+                r_age[n] = t_start - snap.t_wall
+                r_seq[n] = snap.seq
+                n += 1
+                rec["n"] = n
+                if bad is not None:
+                    break
+                nxt = i + 1
+                behind = int((t_done - t0) / T)
+                if behind > nxt:
+                    skipped += behind - nxt
+                    nxt = behind
+                i = nxt
+        finally:
+            self._beat = math.inf  # the watchdog stands down: this thread is leaving
+            with lock:  # the session's end (or another side's stop): zero force before anything is torn down
+                if self.fault is None:
+                    self._write_zero()
+            rec["n"] = n
+            rec["skipped"] = skipped
 
     # -- running -------------------------------------------------------------------------
     def _guard(self, name: str, fn, *args) -> None:
         try:
             fn(*args)
         except BaseException as exc:  # noqa: BLE001 - reported to the caller of run()
-            self._errors.append((name, exc, traceback.format_exc()))
+            kind = "physics_error" if name == "physics" else "haptic_error"
+            self._declare_fault(kind, name, f"the {name} thread raised {type(exc).__name__}: {exc}", None, exc, traceback.format_exc())
         finally:
-            if self._errors or name == "haptic":
+            if name == "haptic":
                 self._stop.set()
 
     def _k0(self) -> float:
@@ -497,44 +523,63 @@ class HapticLoop:
         return Renderer(o.haptic_rate, lim.max_force, lim.max_stiffness, lim.max_force_step, o.k_min)
 
     def _zero_and_stop_device(self) -> None:
-        try:
-            self.device.write_force(np.zeros(3), time.perf_counter() - self._t0)
-        finally:
-            self.device.stop()
+        with self._dev_lock:
+            try:
+                self.device.write_force(np.zeros(3), time.perf_counter() - self._t0)
+            except Exception:  # noqa: BLE001 - stop() below still runs; a fault already names the device error
+                if self.fault is None:
+                    raise
+            finally:
+                self.device.stop()
 
-    def _raise_errors(self) -> None:
-        if not self._errors:
+    def _raise_fault(self, run: HapticRun | None) -> None:
+        f = self.fault
+        if f is None:
             return
-        name, exc, text = self._errors[0]
-        if exc is None:  # the physics process: ``text`` is the whole message
-            raise HapticLoopError(text, thread=name)
-        raise HapticLoopError(f"the {name} thread failed ({type(exc).__name__}: {exc}); both threads stopped and the device force was set to zero.\n{text}", thread=name) from exc
+        if f.exception is not None and f.kind in ("physics_error", "haptic_error", "device_error", "write_error"):
+            who = {"device_error": "haptic", "write_error": "haptic"}.get(f.kind, f.side)
+            msg = (f"the {who} thread failed ({type(f.exception).__name__}: {f.exception}); both threads stopped and the device force "
+                   f"was set to zero{f.zero_words()}.\n{f.traceback}")
+            raise HapticLoopError(msg, thread=f.side, run=run, fault=f) from f.exception
+        if f.side == "physics process":  # ``message`` is the whole text (the child's traceback included)
+            raise HapticLoopError(f.message, thread=f.side, run=run, fault=f)
+        raise HapticLoopError(f"the haptic loop stopped at t = {f.t:.4f} s: {f.message}; both sides stopped and the device force was set to zero{f.zero_words()}",
+                              thread=f.side, run=run, fault=f)
 
     def _result(self, rec: dict, renderer: Renderer, phys: dict, **extra) -> HapticRun:
         n = rec["n"]
         elapsed = (rec["t"][n - 1] + rec["latency"][n - 1]) if n else 0.0
         return HapticRun(
-            options=self.options, t=rec["t"][:n], latency=rec["latency"][:n], work=rec["work"][:n], x=rec["x"][:n], force=rec["force"][:n], d=rec["d"][:n],
-            k=rec["k"][:n], age=rec["age"][:n], seq=rec["seq"][:n], skipped=rec["skipped"], physics=phys, elapsed=float(elapsed),
+            options=self.options, t=rec["t"][:n].copy(), latency=rec["latency"][:n].copy(), work=rec["work"][:n].copy(), x=rec["x"][:n].copy(), force=rec["force"][:n].copy(),
+            d=rec["d"][:n].copy(), k=rec["k"][:n].copy(), age=rec["age"][:n].copy(), seq=rec["seq"][:n].copy(), skipped=rec["skipped"], physics=phys, elapsed=float(elapsed),
             nan_reads=renderer.nan_reads, clamps=renderer.clamped, limits=self.device.limits, priority=rec.get("priority", "normal"),
-            haptic_cpus=rec.get("cpus"), **extra,
+            haptic_cpus=rec.get("cpus"), fault=None if self.fault is None else self.fault.as_dict(), zeroed=renderer.zeroed + (1 if self.fault is not None else 0), **extra,
         )
 
     def run(self, duration: float) -> HapticRun:
         """Prepare (compile) the physics, run the loop for ``duration`` seconds of wall time,
-        leave the device at zero force and return the :class:`HapticRun`."""
+        leave the device at zero force and return the :class:`HapticRun`.  A fault raises
+        :class:`HapticLoopError` (with ``run``: the recording up to the fault); Ctrl-C (or
+        SIGTERM mapped to it) zeroes the force, keeps the recording in ``last_run`` and
+        re-raises."""
         if not (duration > 0 and math.isfinite(duration)):
             raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
         self._stop.clear()
-        self._errors.clear()
+        self.fault = None
+        self.last_run = None
+        self._beat = math.inf
         self.started.clear()
         if self.options.physics_backend == "thread":
             return self._run_thread(duration)
         return self._run_process(duration)
 
-    def _run_thread(self, duration: float) -> HapticRun:
-        from .process import PhysicsRecipe
+    def _interrupted(self) -> None:
+        """Ctrl-C in the main thread: zero force first, then stop both sides."""
+        with self._dev_lock:
+            self._write_zero()
+            self._stop.set()
 
+    def _run_thread(self, duration: float) -> HapticRun:
         o = self.options
         adapter = self.physics.build() if isinstance(self.physics, PhysicsRecipe) else self.physics
         report = adapter.prepare()
@@ -542,6 +587,7 @@ class HapticLoop:
         renderer = self._renderer()
         n_slots = int(round(duration * o.haptic_rate))
         rec = self._records(n_slots)
+        limit, poll = self._monitor_period()
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(1e-4)
         self.device.start()
@@ -555,29 +601,34 @@ class HapticLoop:
         ]
         self._t0 = time.perf_counter()
         self.snapshot = dataclasses.replace(stepper.snap, t_wall=self._t0)
+        interrupted = False
         try:
+            self._beat = math.inf  # the watchdog arms at the first tick (the device force is zero until then)
             for th in threads:
                 th.start()
             self.started.set()
             while threads[1].is_alive():
-                threads[1].join(0.05)
+                threads[1].join(poll)
+                self._watchdog(limit)
             self._stop.set()
             threads[0].join()
         except KeyboardInterrupt:
-            self._stop.set()
+            interrupted = True
+            self._interrupted()
             for th in threads:
-                th.join()
-            raise
+                th.join(2.0)
         finally:
             self._stop.set()
             sys.setswitchinterval(old_switch)
             self._zero_and_stop_device()
-        self._raise_errors()
-        return self._result(rec, renderer, stepper.arrays(), backend="thread")
+        run = self._result(rec, renderer, stepper.arrays(), backend="thread", interrupted=interrupted)
+        self.last_run = run
+        if interrupted:
+            raise KeyboardInterrupt
+        self._raise_fault(run)
+        return run
 
     def _run_process(self, duration: float) -> HapticRun:
-        from .process import PhysicsProcess, PhysicsRecipe
-
         o = self.options
         if not isinstance(self.physics, PhysicsRecipe):
             raise ValueError(f"physics_backend = 'process' needs a PhysicsRecipe (how the physics process builds its adapter, e.g. "
@@ -587,13 +638,16 @@ class HapticLoop:
         renderer = self._renderer()
         n_slots = int(round(duration * o.haptic_rate))
         rec = self._records(n_slots)
+        limit, poll = self._monitor_period()
         proc = PhysicsProcess(self.physics, o, self._k0(), physics_cpus)
         haptic = None
+        reader = None
         done_r = done_w = None
         main_prio = None
         started = False
         frozen = False
         main_aff = None
+        interrupted = False
         phys: dict = {k: np.zeros((0, 3)) if k in ("x_tool", "force", "force_local") else np.zeros(0) for k in LOG_KEYS}
         try:
             proc.start()
@@ -618,6 +672,7 @@ class HapticLoop:
             haptic = threading.Thread(target=self._guard, args=("haptic", haptic_side, rec, n_slots, renderer, reader.latest, proc.publish_position, haptic_cpus),
                                       name="tissuejax-haptic", daemon=True)
             proc.go(self._t0)
+            self._beat = math.inf  # the watchdog arms at the first tick (the device force is zero until then)
             haptic.start()
             self.started.set()
             if physics_cpus:
@@ -625,23 +680,31 @@ class HapticLoop:
                 os.sched_setaffinity(0, physics_cpus)  # the monitoring main thread stays off the haptic core
             main_prio = _raise_main_priority()
             while haptic.is_alive():
-                # sleeps until the child reports an error or exits, or the haptic thread ends: the
-                # main thread takes the GIL almost never (were it preempted on the physics core
-                # while holding it, the haptic thread would wait for it)
-                msg = proc.check(1.0, [done_r])
-                if msg is not None:
-                    self._errors.append(("physics process", None, msg))
-                    self._stop.set()
+                # sleeps until the child reports an error or exits, the haptic thread ends, or the
+                # watchdog's poll period passes: the main thread takes the GIL rarely (were it
+                # preempted on the physics core while holding it, the haptic thread would wait)
+                msg = proc.check(poll, [done_r])
+                if msg is None and proc.exiting():  # killed: zero force now, the exit code comes later
+                    self._declare_fault("physics_died", "physics process", f"the physics process (pid {proc.pid}) is exiting", wait=0.002)
+                    msg = proc.check(2.0)  # its error message or its death (with the exit code)
+                    if msg is not None:
+                        self.fault = dataclasses.replace(self.fault, message=msg, kind=proc.trouble or "physics_died")
                     break
-            haptic.join()
+                if msg is not None:
+                    self._declare_fault(proc.trouble or "physics_error", "physics process", msg, wait=0.002)
+                    break
+                self._watchdog(limit)
+                if self._stop.is_set():
+                    break
+            haptic.join(1.0)  # a stalled device call may keep it: the recording up to now is used
             try:
-                phys = proc.finish()
+                phys = proc.finish(timeout=5.0 if self.fault is not None else 30.0)
             except HapticLoopError as err:
-                if not self._errors:
-                    self._errors.append(("physics process", None, str(err)))
+                if self.fault is None:
+                    self._declare_fault(proc.trouble or "physics_error", "physics process", str(err))
         except KeyboardInterrupt:
-            self._stop.set()
-            raise
+            interrupted = True
+            self._interrupted()
         finally:
             self._stop.set()
             if haptic is not None and haptic.ident is not None:
@@ -658,5 +721,10 @@ class HapticLoop:
                 gc.unfreeze()
             if started:
                 self._zero_and_stop_device()
-        self._raise_errors()
-        return self._result(rec, renderer, phys, backend="process", physics_info=proc.info, snapshot_retries=reader.retries)
+        run = self._result(rec, renderer, phys, backend="process", physics_info=proc.info, snapshot_retries=0 if reader is None else reader.retries,
+                           interrupted=interrupted)
+        self.last_run = run
+        if interrupted:
+            raise KeyboardInterrupt
+        self._raise_fault(run)
+        return run

@@ -12,7 +12,7 @@ physics rate, and the two processes share one small block of shared memory (:mod
   payload and rebuild the immutable snapshot object (:func:`.shm.unpack_snapshot`, ≈ 12 µs, at
   the physics rate), so a tick never blocks and never sees a half-written model;
 * the child reads the latest position, steps, builds the snapshot
-  (:class:`~.loop.PhysicsStepper`, the same code as the thread backend) and publishes it.
+  (:class:`~.stepper.PhysicsStepper`, the same code as the thread backend) and publishes it.
 
 CPU placement (:func:`~.loop.cpu_plan`): with ≥ 2 cores the child is pinned to all cores but
 one (set in the child before any JAX computation, so XLA's thread pools inherit it) and the
@@ -30,7 +30,7 @@ Lifecycle and errors (:class:`PhysicsProcess`)
     exits; the parent's main thread waits on the child's pipe *and* its process sentinel
     (``multiprocessing.connection.wait``), so an error or a death without an exception
     (killed: exit code −9) is seen within milliseconds; the loop stops, the device gets zero
-    force and :class:`~.loop.HapticLoopError` (``thread = "physics process"``) names it, with
+    force and :class:`~.options.HapticLoopError` (``thread = "physics process"``) names it, with
     the child's traceback text.  The shared memory is always unlinked (``finally``); the child
     also exits when its parent disappears (``os.getppid`` changes) and ignores SIGINT (the
     parent stops it).
@@ -53,7 +53,8 @@ from typing import Any
 import numpy as np
 
 from . import shm as _shm
-from .loop import HapticLoopError, LoopOptions, PhysicsStepper
+from .options import HapticLoopError, LoopOptions
+from .stepper import PhysicsStepper
 
 __all__ = ["PhysicsRecipe", "PhysicsProcess", "SnapshotReader", "XLA_SINGLE_THREAD"]
 
@@ -152,6 +153,7 @@ class PhysicsProcess:
     """Parent-side handle of the physics process (module docstring): ``start()``,
     ``wait_ready(timeout)`` → seq-0 snapshot, ``go(t0)``, ``publish_position(x, t)`` (haptic
     thread), ``snapshot_reader(first)``, ``check(timeout)`` → None or an error message,
+    ``exiting()`` (the fast death test),
     ``finish()`` → the physics log, ``close()`` (always; idempotent).  ``info``: what the
     child reported (pid, cores, XLA_FLAGS, build/compile times, exit code)."""
 
@@ -168,6 +170,8 @@ class PhysicsProcess:
         self._conn = None
         self._pos = np.zeros(4)
         self._closed = False
+        self.trouble: str | None = None  # the fault kind of the last message check()/finish() saw
+        self._stat_fd: int | bool | None = None  # /proc/<pid>/stat, kept open (exiting())
 
     @property
     def pid(self) -> int | None:
@@ -256,6 +260,29 @@ class PhysicsProcess:
                 raise HapticLoopError(self._died_text(during), thread="physics process")
             raise HapticLoopError(f"{_WHO} sent an unexpected message {msg[0]!r} while starting", thread="physics process")
 
+    def exiting(self) -> bool:
+        """True once the child is exiting or gone (Linux: the PF_EXITING flag or a Z/X state
+        in ``/proc/<pid>/stat``, set within microseconds of a SIGKILL, while the pipe and the
+        process sentinel report the death only after the kernel has torn the address space
+        down, ~10–25 ms for a JAX process).  Elsewhere (no /proc): False, the sentinel decides."""
+        fd = self._stat_fd
+        if fd is None:
+            if self._stat_fd is False or self.pid is None:
+                return False
+            try:
+                fd = self._stat_fd = os.open(f"/proc/{self.pid}/stat", os.O_RDONLY)
+            except OSError:
+                self._stat_fd = False
+                return False
+        try:
+            raw = os.pread(fd, 1024, 0)
+        except OSError:  # the process is gone
+            return True
+        if not raw:
+            return True
+        fields = raw[raw.rfind(b")") + 2:].split()  # state ppid pgrp session tty tpgid flags ...
+        return len(fields) > 6 and (fields[0] in (b"Z", b"X", b"x") or int(fields[6]) & 0x4 != 0)  # PF_EXITING
+
     def snapshot_reader(self, first) -> SnapshotReader:
         return SnapshotReader(self._ch.snapshot, self.planes, first)
 
@@ -279,9 +306,12 @@ class PhysicsProcess:
             return None
         during = "the haptic loop stopped and the device force was set to zero"
         if msg[0] == "error":
+            self.trouble = "physics_error"
             return self._error_text(msg, during)
         if msg[0] == "died":
+            self.trouble = "physics_died"
             return self._died_text(during)
+        self.trouble = "physics_error"
         return f"{_WHO} sent an unexpected message {msg[0]!r} while running; {during}"
 
     def finish(self, timeout: float = 30.0) -> dict:
@@ -301,8 +331,10 @@ class PhysicsProcess:
                 self.info.update(msg[2])
                 return msg[1]
             if msg[0] == "error":
+                self.trouble = "physics_error"
                 raise HapticLoopError(self._error_text(msg, during), thread="physics process")
             if msg[0] == "died":
+                self.trouble = "physics_died"
                 raise HapticLoopError(self._died_text(during), thread="physics process")
 
     def close(self) -> None:
@@ -329,6 +361,9 @@ class PhysicsProcess:
                     self._proc.join(2.0)
                 self.info.setdefault("exitcode", self._proc.exitcode)
         finally:
+            if isinstance(self._stat_fd, int) and not isinstance(self._stat_fd, bool):
+                os.close(self._stat_fd)
+            self._stat_fd = False
             if self._conn is not None:
                 self._conn.close()
             if self._ch is not None:

@@ -42,7 +42,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -299,7 +298,7 @@ def build(scene: sc.Scene) -> LEMBuilt:
         body = lem_build(surf, ls.spacing, families=ls.families, mode=ls.mode, support=ls.support, E=spec.material.E,
                          tension=ls.tension, density=spec.material.rho)
     except (geo.LEMError, FileNotFoundError) as err:
-        raise sc.SceneError(f"{spec.path}: {err}") from None
+        raise sc._scene_error(spec.path, err) from None
     params = make_params(body)
     factor = factorize(body, params)
     tool = traj = name = direction = start = None
@@ -332,16 +331,24 @@ def _frames(scene: sc.Scene) -> list[tuple[float, float]]:
     return [(float(t), 1.0) for t in times]
 
 
-def _write_xdmf(path: Path, surf, times, positions, rest) -> tuple[str, str]:
-    """The deformed surface series (triangles, point data u) as XDMF + HDF5, atomically."""
+def _write_xdmf(path: Path, surf, times, positions, rest, *, run_id: str | None = None, opener=tio.atomic_path) -> tuple[str, str]:
+    """The deformed surface series (triangles, point data u) as XDMF + HDF5, atomically (or
+    staged, with ``opener`` = :meth:`tissuejax.results.RunFolder.stage_path`); ``run_id`` goes
+    to the HDF5 root attribute ``run_id`` and to ``<Information Name="run_id">`` in the XDMF.
+    The HDF5 file is written through a Python file object, so a failing write raises OSError."""
+    from xml.etree import ElementTree as ET
+
     from meshio.xdmf import TimeSeriesWriter
 
     h5_path = path.with_suffix(".h5")
-    with tio.atomic_path(h5_path) as tmp_h5, tio.atomic_path(path) as tmp_x:
+    with opener(h5_path) as tmp_h5, opener(path) as tmp_x, open(tmp_h5, "w+b") as fh:
         w = TimeSeriesWriter(tmp_x, data_format="HDF")
         w.h5_filename = h5_path.name
-        w.h5_file = h5py.File(tmp_h5, "w")
+        w.h5_file = h5py.File(fh, "w")
         try:
+            if run_id is not None:
+                w.h5_file.attrs["run_id"] = run_id
+                ET.SubElement(w.domain, "Information", Name="run_id", Value=run_id)
             w.write_points_cells(np.asarray(rest, np.float64), [("triangle", np.asarray(surf.triangles, np.int64))])
             for t, x in zip(times, positions):
                 w.write_data(float(t), point_data={"u": np.asarray(x) - rest})
@@ -350,14 +357,16 @@ def _write_xdmf(path: Path, surf, times, positions, rest) -> tuple[str, str]:
     return str(path), str(h5_path)
 
 
-def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: bool = True) -> dict[str, Any]:
+def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: bool = True, *, phase_hook=None) -> dict[str, Any]:
     """Run a long-element scene and write its outputs (module docstring); returns the summary
-    dict of :func:`tissuejax.scene.run_scene`."""
+    dict of :func:`tissuejax.scene.run_scene`.  The folder is checked before the build and
+    published as a unit, file-system failures end in :class:`~tissuejax.results.OutputError`
+    after saving what is still possible, and ``phase_hook`` is called at each write phase,
+    all as in :func:`tissuejax.scene.run_scene`."""
     t0 = time.perf_counter()
+    folder = results.RunFolder(out_dir, sc.RUN_FILES, entry=sc.FILES["results"], phase_hook=phase_hook)  # before the build
     built = scene if isinstance(scene, LEMBuilt) else build(scene)
     scene = built.scene
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     ls = scene.bodies[0].lem
     body, params, factor = built.body, built.params, built.factor
     g_full = np.asarray(scene.gravity.g if scene.gravity else (0.0, 0.0, 0.0), float)
@@ -365,7 +374,8 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
     X = np.asarray(body.surface_nodes)
     rec: dict[str, list] = {k: [] for k in ("t", "s", "x", "F", "P", "pressure", "iters", "contacts", "conv", "pen")}
     probes = {p.name: [] for p in built.probes}
-    status, message, state_file = "completed", "", None
+    status, message, good = "completed", "", None
+    errors: list = []
     points = _frames(scene)
     opts = dict(baseline=ls.baseline, max_contacts=ls.max_contacts, max_iter=ls.max_iter, min_alignment=ls.min_alignment)
     try:
@@ -393,17 +403,20 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
                 rec["pen"].append(float(sol.max_penetration))
                 for pr in built.probes:
                     probes[pr.name].append(pr.evaluate(x, X, None))
+                folder.phase(f"frame:{len(rec['t'])}")
                 bar.update(1, contacts=int(sol.n_contacts))
         message = f"completed {len(rec['t'])} frames"
     except SolverError as err:
         status, message = "diverged", str(err)
         st = err.state
-        state_file = str(results.save_state(out / sc.FILES["state"], t=st["t"], x=np.asarray(st["x"]), step=st["step"], reason=message))
+        good = {"t": st["t"], "x": np.asarray(st["x"]), "step": st["step"]}
     except KeyboardInterrupt:
         status, message = "interrupted", f"interrupted by the user after {len(rec['t'])} frames"
         if rec["x"]:
-            state_file = str(results.save_state(out / sc.FILES["state"], t=rec["t"][-1], x=rec["x"][-1], step=len(rec["t"]), reason=message))
-    files: dict[str, str] = {}
+            good = {"t": rec["t"][-1], "x": rec["x"][-1], "step": len(rec["t"])}
+    except BaseException:
+        folder.abort()
+        raise
     nf = len(rec["t"])
     nt = 1 if built.tool is not None else 0
     F = np.asarray(rec["F"]).reshape(nf, nt, 3)
@@ -415,37 +428,47 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
     depth = force = None
     if nt and built.direction is not None and nf:
         depth = (P[:, 0] - built.start) @ built.direction
-        force = -(F[:, 0] @ built.direction)
+        force = -(F[:, 0] @ built.direction) + 0.0  # + 0.0: no -0 N where the tool does not touch
         outputs[f"{built.tool_name}_depth"], outputs[f"{built.tool_name}_force"] = depth, force
     o = scene.output
-    if nf and o.xdmf:
-        files["xdmf"], files["xdmf_data"] = _write_xdmf(out / sc.FILES["xdmf"], body.surface, rec["t"], rec["x"], X)
+
+    def frames() -> bool:
+        if not (nf and o.xdmf):
+            return False
+        _write_xdmf(folder.path / sc.FILES["xdmf"], body.surface, rec["t"], rec["x"], X, run_id=folder.run_id, opener=folder.stage_path)
+        return True
+
+    def plot(tmp: Path) -> None:
+        if depth is not None:
+            results.plot_series(tmp, 1e3 * depth, {f"{built.tool_name} force [N]": force}, "indentation depth [mm]",
+                                "tool force along the indentation [N]", scene.name)
+        else:
+            xs = np.asarray(rec["s"] if scene.kind == "static" else rec["t"])
+            results.plot_series(tmp, xs, {"pressure ΔP [Pa]": outputs["pressure"]},
+                                "load factor s [-]" if scene.kind == "static" else "time [s]", "fluid pressure [Pa]", scene.name)
+
+    kw = None
     if o.hdf5:
         stats = {"active_set_iterations": np.asarray(rec["iters"]), "contacts": np.asarray(rec["contacts"]),
                  "converged": np.asarray(rec["conv"]), "max_penetration": np.asarray(rec["pen"])}
-        files["results"] = str(results.write_results(
-            out / sc.FILES["results"], times=np.asarray(rec["t"]), positions=np.asarray(rec["x"]).reshape(nf, X.shape[0], 3) if o.positions else None,
-            tool_forces=F, tool_positions=P, tool_names=[built.tool_name] if nt else [], solver_stats=stats, outputs=outputs,
-            params={scene.bodies[0].name: {k: np.asarray(v) for k, v in params.items()}}, scene_text=scene.text, status=status, message=message,
-        ))
-    if o.plot and nf:
-        try:
-            if depth is not None:
-                p = results.plot_series(out / sc.FILES["plot"], 1e3 * depth, {f"{built.tool_name} force [N]": force}, "indentation depth [mm]",
-                                        "tool force along the indentation [N]", scene.name)
-            else:
-                xs = np.asarray(rec["s"] if scene.kind == "static" else rec["t"])
-                p = results.plot_series(out / sc.FILES["plot"], xs, {"pressure ΔP [Pa]": outputs["pressure"]},
-                                        "load factor s [-]" if scene.kind == "static" else "time [s]", "fluid pressure [Pa]", scene.name)
-            files["plot"] = str(p)
-        except ImportError:
-            warnings.warn("matplotlib is not installed, so no plot was written; pip install 'tissuejax[plot]' adds plots", RuntimeWarning, stacklevel=2)
-    if state_file:
-        files["state"] = state_file
-    return {
+        kw = dict(times=np.asarray(rec["t"]), tool_forces=F, tool_positions=P, tool_names=[built.tool_name] if nt else [], solver_stats=stats,
+                  outputs=outputs, params={scene.bodies[0].name: {k: np.asarray(v) for k, v in params.items()}}, scene_text=scene.text)
+    positions = np.asarray(rec["x"]).reshape(nf, X.shape[0], 3) if o.hdf5 and o.positions else None
+    try:
+        files, state_file, status, message = sc.publish_run(folder, status, message, errors=errors, frames=frames, plot=plot if o.plot and nf else None,
+                                                            good=good, results_kw=kw, positions=positions)
+    except BaseException:
+        folder.abort()
+        raise
+    peak = float(np.max(force)) + 0.0 if force is not None and force.size else None  # + 0.0: never "-0 N"
+    summary = {
         "scene": scene.name, "status": status, "message": message, "frames": nf, "t_end": rec["t"][-1] if nf else None,
         "wall_s": round(time.perf_counter() - t0, 3), "files": files, "state_file": state_file,
-        "peak_tool_force_N": float(np.max(force)) if force is not None and force.size else None,
+        "peak_tool_force_N": peak,
         "probes": {k: np.asarray(v[-1]).tolist() for k, v in probes.items() if v}, "newton_iterations": 0,
         "elements": body.n, "active_set_iterations": int(sum(rec["iters"])),
+        "notes": sc._untouched_tools([built.tool_name], F, X) if nt else [],
     }
+    if errors:
+        raise sc._io_failure(folder, errors, summary)
+    return summary
