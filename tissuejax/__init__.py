@@ -18,8 +18,9 @@ if X64:
 
 __version__ = "0.1.0"
 
-from . import io, mesh  # noqa: E402
+from . import errors, io, mesh  # noqa: E402
+from .errors import TissuejaxError  # noqa: E402
 from .mesh import Mesh, MeshError, SurfaceMesh  # noqa: E402
 from .models import external, fem, springs  # noqa: E402
 
-__all__ = ["io", "mesh", "Mesh", "MeshError", "SurfaceMesh", "fem", "springs", "external", "X64", "__version__"]
+__all__ = ["errors", "TissuejaxError", "io", "mesh", "Mesh", "MeshError", "SurfaceMesh", "fem", "springs", "external", "X64", "__version__"]

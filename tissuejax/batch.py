@@ -178,6 +178,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import SweepError
 from . import results, tools
 from . import scene as sc
 from .io import atomic_path
@@ -223,12 +224,6 @@ def _max_chunk() -> int:
     return MAX_CHUNK_CPU if jax.default_backend() == "cpu" else MAX_CHUNK
 #: default memory budget cap [bytes]
 MAX_BUDGET = 2 * 1024**3
-
-
-class SweepError(SceneError):
-    """A sweep file that cannot be used (unknown key, wrong type or value, a parameter key the
-    scene rejects) or a results file that does not belong to the sweep; the message names the
-    key path and the fix."""
 
 
 # ========================================================================================

@@ -30,6 +30,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .errors import MeshError
+
 __all__ = [
     "MeshError",
     "Mesh",
@@ -48,10 +50,6 @@ __all__ = [
     "thigh",
     "KUHN_TETS",
 ]
-
-
-class MeshError(ValueError):
-    """A mesh that cannot be used; the message names the element and the fix."""
 
 
 # ----------------------------------------------------------------------------------------

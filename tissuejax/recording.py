@@ -53,6 +53,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from .errors import RecordingError
+
 __all__ = [
     "RecordingError",
     "Probe",
@@ -84,10 +86,6 @@ UNITS: dict[str, dict[str, float]] = {
     "force": {"N": 1.0, "mN": 1e-3, "kN": 1e3, "lbf": 4.4482216152605},
 }
 _QUANTITY = {"time": "time", "displacement": "length", "force": "force"}
-
-
-class RecordingError(ValueError):
-    """A recording (HDF5 or CSV) is malformed; the message names the field and the fix."""
 
 
 def to_si(values, unit: str, quantity: str, field: str) -> np.ndarray:

@@ -111,6 +111,7 @@ import h5py
 import numpy as np
 from meshio.xdmf import TimeSeriesWriter
 
+from .errors import ResultsError, OutputError
 from .io import atomic_path, describe_os_error, is_temp_of, mesh_to_meshio, temp_path
 from .mesh import Mesh
 
@@ -145,35 +146,6 @@ STATUSES: tuple[str, ...] = ("completed", "diverged", "interrupted", "failed")
 _COMPRESS_MIN_BYTES = 16 * 1024
 _XI_INCLUDE = "{http://www.w3.org/2003/XInclude}include"
 _XDMF_SUFFIXES = (".xdmf", ".xmf")
-
-
-class ResultsError(ValueError):
-    """A results / state file that cannot be written or read; the message says why."""
-
-
-class OutputError(OSError):
-    """An output that cannot be written: a folder that is a file or not writable, a full
-    disk, a file-size limit, ...  ``errno`` and ``filename`` as for ``OSError``; ``str()`` is
-    the one-line message (path, cause, fix; for a run that failed midway also what was still
-    saved).  ``saved``: kind -> path of the files that were written all the same;
-    ``summary``: the run's summary dict (``status`` "failed"), when a run got that far."""
-
-    def __init__(self, message: str, *, code: int | None = None, filename: PathLike | None = None,
-                 saved: Mapping[str, str] | None = None, summary: Mapping[str, Any] | None = None) -> None:
-        super().__init__(code, message, None if filename is None else str(filename))
-        self.message = message
-        self.saved = dict(saved or {})
-        self.summary = summary
-
-    def __str__(self) -> str:
-        return self.message
-
-    def __reduce__(self):  # picklable across processes, keyword arguments included
-        return (_output_error, (self.message, self.errno, self.filename, self.saved, self.summary))
-
-
-def _output_error(message, code, filename, saved, summary) -> OutputError:
-    return OutputError(message, code=code, filename=filename, saved=saved, summary=summary)
 
 
 @contextlib.contextmanager

@@ -146,6 +146,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import SceneError
 from . import io as tio
 from . import mesh as tmesh
 from . import results, terms, tools
@@ -189,11 +190,6 @@ __all__ = [
     "list_builtin",
     "SolverError",
 ]
-
-
-class SceneError(ValueError):
-    """A scene that cannot be used (unknown key, wrong type or value, missing node set, a
-    time step above the stability bound, ...); the message names the key path and the fix."""
 
 
 # ========================================================================================

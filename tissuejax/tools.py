@@ -83,6 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from .errors import ToolError
 from .mesh import Mesh, SurfaceMesh
 from .models.fem import _eigh3
 
@@ -107,10 +108,6 @@ __all__ = [
     "contact_conn",
     "surface_node_areas",
 ]
-
-
-class ToolError(ValueError):
-    """A tool, trajectory or contact setting that cannot be used; the message names the fix."""
 
 
 # ----------------------------------------------------------------------------------------

@@ -37,6 +37,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from ..errors import DeviceError
+
 __all__ = [
     "DeviceError",
     "DeviceLimits",
@@ -53,10 +55,6 @@ __all__ = [
 ]
 
 DEVICE_TYPES = ("simulated", "recorded", "openhaptics", "forcedimension")
-
-
-class DeviceError(RuntimeError):
-    """A device cannot be opened or used (missing driver, bad trajectory file, ...)."""
 
 
 @dataclasses.dataclass(frozen=True)

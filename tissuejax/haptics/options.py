@@ -8,25 +8,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from ..errors import HapticLoopError
 from .local import MODEL_KINDS
 
 __all__ = ["LoopOptions", "HapticLoopError", "Fault", "FAULT_KINDS", "PHYSICS_BACKENDS"]
 
 PHYSICS_BACKENDS = ("process", "thread")
-
-
-class HapticLoopError(RuntimeError):
-    """A side of the haptic loop failed; ``thread`` names it ("haptic", "physics" or "physics
-    process"), ``__cause__`` is the error when it happened in this process (for the physics
-    process the message carries the child's traceback text).  ``fault``: the
-    :class:`Fault`; ``run``: the :class:`~.loop.HapticRun` recorded up to the fault (None when the
-    loop never started, e.g. a failed build)."""
-
-    def __init__(self, message: str, thread: str = "", run: Any = None, fault: "Fault | None" = None):
-        super().__init__(message)
-        self.thread = thread
-        self.run = run
-        self.fault = fault
 
 
 #: what can fault a session (:class:`Fault`)

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import ModelError
 from .. import terms, tools
 from ..models import fem, springs
 from ..recording import Recording, RecordingError
@@ -37,10 +38,6 @@ from ..solvers.newton import NewtonOptions
 from . import geometry as G
 
 __all__ = ["Param", "Model", "MassSpringThigh", "FEMModel", "MODELS", "register_model", "make_model", "ModelError"]
-
-
-class ModelError(ValueError):
-    """The model cannot describe this recording (wrong protocol, specimen or option)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import LEMError
 from ..mesh import Mesh, MeshError, SurfaceMesh
 from .. import mesh as tmesh
 
@@ -49,10 +50,6 @@ __all__ = [
     "box_surface",
     "LIVER_SEMI_AXES",
 ]
-
-
-class LEMError(MeshError):
-    """A surface or setting a long-element body cannot be built from; the message names the fix."""
 
 
 # ----------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import TimeStepError
 from . import newton, sparse
 from . import system as sysm
 from .newton import NewtonInfo, NewtonOptions
@@ -42,10 +43,6 @@ __all__ = [
     "State", "initial_state", "ImplicitOptions", "implicit_step", "explicit_step", "stable_time_step",
     "check_time_step", "rollout", "TimeStepError",
 ]
-
-
-class TimeStepError(ValueError):
-    """An explicit time step above the stability bound."""
 
 
 class State(NamedTuple):

@@ -21,25 +21,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import SolverError
 from . import linear, newton, sparse
 from . import system as sysm
 from .newton import NewtonInfo, NewtonOptions
 
 __all__ = ["SolverError", "equilibrium", "equilibrium_path", "solve_static", "StaticResult", "prepare"]
-
-
-class SolverError(RuntimeError):
-    """A solve failed (diverged, NaN, no convergence after step/load halving).
-
-    Attributes: ``state`` — the last good positions (N,3) (and velocities for dynamics, as a
-    dict); ``info`` — the failing solve's diagnostics; ``path`` — where the state was saved, if it
-    was."""
-
-    def __init__(self, message: str, state: Any = None, info: Any = None, path: Any = None):
-        super().__init__(message)
-        self.state = state
-        self.info = info
-        self.path = path
 
 
 def _ramp_targets(system, x_rest, x_fixed, s):
