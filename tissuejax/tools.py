@@ -85,7 +85,7 @@ from jax.typing import ArrayLike
 
 from .errors import ToolError
 from .mesh import Mesh, SurfaceMesh
-from .models.fem import _eigh3
+from .math import eigh3
 
 __all__ = [
     "ToolError",
@@ -816,12 +816,12 @@ def _hessian_core(tool, x, idx, w, k, eps, per_node, project):
     H = a[:, None, None] * n[:, :, None] * n[:, None, :] + b[:, None, None] * hess
     H = 0.5 * (H + jnp.swapaxes(H, 1, 2))
     if project:
-        # branch-free 3x3 Jacobi (tissuejax.models.fem._eigh3), not LAPACK's batched syevd:
+        # branch-free 3x3 Jacobi (tissuejax.math.eigh3), not LAPACK's batched syevd:
         # that kernel splits its batch over XLA's intra-op pool and blocks a pool thread until
         # the pieces are done, so two such computations running at once (sweep chunks on two
         # threads of one process, 2 cores) each held a pool thread and waited for the other:
         # a deadlock with the CPU idle (gdb: both tf_XLAEigen threads in ParallelBatchMap)
-        lam, V = _eigh3(H)
+        lam, V = eigh3(H)
         H = jnp.einsum("cij,cj,ckj->cik", V, jnp.maximum(lam, 0.0), V)
     return H
 

@@ -52,6 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..math import lazy_cond  # re-exported: solvers import it from here
+from ..math import polar_rotation
 from . import sparse
 
 __all__ = ["CGInfo", "cg", "make_preconditioner", "SORPlan", "sor_plan", "sor", "direct", "PRECONDITIONERS",
@@ -72,66 +74,6 @@ def _dot(a, b):
     """Σ a⊙b as a flat dot product: XLA's CPU backend runs ``jnp.sum(a * b)`` of a (N, 3) pair
     as a fused reduce ~4× slower than ``dot`` (405 nodes: 4.0 against 0.9 µs)."""
     return jnp.dot(a.reshape(-1), b.reshape(-1))
-
-
-def lazy_cond(pred, fn, default, *, batched: str = "cond"):
-    r"""``fn()`` if ``pred`` else ``default`` (same PyTree), evaluated lazily even under ``vmap``.
-
-    ``lax.cond`` with a batched predicate becomes a ``select`` under ``jax.vmap``: both branches
-    run for every member.  Here the batching rule is our own (``jax.custom_batching``): under
-    ``vmap`` it is one unbatched ``lax.cond`` on *any* member's predicate, whose taken branch
-    runs the vmapped ``fn`` and keeps ``default`` for the members that did not ask.  Unbatched it
-    is ``lax.cond``.  ``batched="select"`` keeps ``lax.cond``'s vmap behaviour instead (the
-    vmapped branch for every member, then a select) for a cheap branch that nearly every member
-    takes: CG's skip of its last preconditioner application, where a conditional in every
-    batched CG iteration cost more than it saved (FEM thigh forward over 8 vmapped sites: 7.0 s
-    with the cond, 5.2 s with the select).  Only for solver internals that are never
-    differentiated through (the solvers attach implicit derivatives; the polar rotation's
-    fallback sits in the primal of a ``custom_jvp`` function).
-
-    (The earlier form, a ``while_loop`` of zero or one trip, was not lazy under ``vmap``: XLA's
-    while-loop invariant code motion hoisted the closure ``fn`` — its operands are all loop
-    invariant — out of the batched loop, so it ran unconditionally; a callback in the branch hid
-    that, being side-effecting.  Regression test:
-    ``tests/test_solvers.py::test_lazy_cond_branch_is_not_hoisted_out_of_its_loop``.)"""
-    if batched not in ("cond", "select"):
-        raise ValueError(f"lazy_cond: batched must be 'cond' or 'select', got {batched!r}")
-    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)()
-    out_tree = jax.tree.structure(out_shape)
-    default_flat, default_tree = jax.tree.flatten(default)
-    if default_tree != out_tree:
-        raise TypeError(f"lazy_cond: fn() returns {out_tree}, the default is {default_tree}")
-
-    def run(consts):
-        return jax.core.eval_jaxpr(closed.jaxpr, consts)
-
-    @jax.custom_batching.custom_vmap
-    def cond(p, d, consts):
-        return jax.lax.cond(p, lambda: run(consts), lambda: list(d))
-
-    @cond.def_vmap
-    def _rule(axis_size, in_batched, p, d, consts):
-        p_b, d_b, c_b = in_batched
-
-        def full(a, batched):
-            return a if batched else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-
-        d_full = [full(a, b) for a, b in zip(d, d_b)]
-        axes = ([0 if b else None for b in c_b],)
-        if not p_b:  # one predicate for every member: a plain cond of the vmapped branch
-            taken = lambda: jax.vmap(run, in_axes=axes, axis_size=axis_size)(consts)  # noqa: E731
-            return jax.lax.cond(p, taken, lambda: d_full), [True] * len(d)
-
-        def taken():
-            out = jax.vmap(run, in_axes=axes, axis_size=axis_size)(consts)
-            return [jnp.where(p.reshape((axis_size,) + (1,) * (o.ndim - 1)), o, a) for o, a in zip(out, d_full)]
-
-        if batched == "select":
-            return taken(), [True] * len(d)
-        return jax.lax.cond(jnp.any(p), taken, lambda: d_full), [True] * len(d)
-
-    out = cond(jnp.asarray(pred, bool), default_flat, list(closed.consts))
-    return jax.tree.unflatten(out_tree, out)
 
 
 def cg(matvec: Callable, b, x0=None, precond: Callable | None = None, *, rtol=1e-6, atol=0.0, maxiter: int = 200):
@@ -479,8 +421,6 @@ def node_rotations(pattern, x, x_ref) -> jax.Array:
     A_i = Σ_j (x_j − x_i)(x_ref,j − x_ref,i)ᵀ over the off-diagonal blocks (i, j) of the
     sparsity pattern (shape matching, Müller et al. 2005).  R_i = I when x = x_ref (A_i is then
     symmetric positive semi-definite).  A node without neighbours gets I."""
-    from ..models.fem import polar_rotation  # closed form, no SVD, no iteration
-
     row, col = pattern.row, pattern.col
     dx = x[col] - x[row]
     dr = x_ref[col] - x_ref[row]

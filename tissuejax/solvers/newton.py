@@ -44,7 +44,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..models import _guard
+from .. import trial
 from . import linear, sparse
 from . import system as sysm
 
@@ -329,19 +329,19 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         def ls_body(c):
             a, _ = c
             a = a * 0.5
-            with _guard.trial_points():  # undefined energies read +inf here (rejected), not an error
+            with trial.trial_points():  # undefined energies read +inf here (rejected), not an error
                 pa = _phi(system, params, load, quad, x + a * d)
             return a, jnp.where(jnp.isfinite(pa), pa, jnp.inf)
 
         a0 = jnp.asarray(opts.omega, dt)
         if opts.line_search:
-            with _guard.trial_points():
+            with trial.trial_points():
                 pa0 = _phi(system, params, load, quad, x + a0 * d)
             a, phi_a = jax.lax.while_loop(ls_cond, ls_body, (a0, jnp.where(jnp.isfinite(pa0), pa0, jnp.inf)))
             ls_ok = jnp.isfinite(phi_a) & (phi_a <= phi0 + opts.armijo * a * slope + tolE)
             # near convergence the energy decrease drowns in round-off (Φ sums terms much larger
             # than their difference): then accept the full step if it reduces the residual force
-            with _guard.trial_points():
+            with trial.trial_points():
                 r_full = _lazy_cond(~ls_ok & ~idle, lambda: jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d)), jnp.asarray(jnp.inf, dt))
             rescue = ~ls_ok & jnp.isfinite(r_full) & (r_full < s.res)
             a = jnp.where(rescue, a0, a)

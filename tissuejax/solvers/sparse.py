@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..math import materialize as _materialize  # keeps a value a buffer in XLA (a one-row scatter is not fused)
+
 __all__ = [
     "BlockPattern",
     "make_pattern",
@@ -143,12 +145,6 @@ def _layout(N: int, row: np.ndarray, col: np.ndarray):
             raise ValueError("internal: the product layout of the block pattern does not hold whole 3x3 blocks (or float64 is off)")
         maps.append(jnp.asarray(slot.astype(np.int32)))
     return dataclasses.replace(op, values=tuple(maps))
-
-
-def _materialize(a):
-    """Identity that keeps ``a`` a buffer in XLA (a one-row scatter is not fused; the same
-    device as ``tissuejax.models.fem._materialize``)."""
-    return a.at[0].set(a[0])
 
 
 def _check_values(pattern: BlockPattern, values) -> None:
