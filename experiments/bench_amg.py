@@ -41,7 +41,7 @@ import scipy.sparse.linalg as spla  # noqa: E402
 
 import tissuejax as tj  # noqa: E402
 from tissuejax.models import fem  # noqa: E402
-from tissuejax.solvers import amg  # noqa: E402
+from tissuejax.solvers import amg, linear  # noqa: E402
 
 E, NU, RHO, G = 50e3, 0.45, 1000.0, 9.81
 
@@ -84,15 +84,20 @@ def host_timed(f, repeats: int):
 
 
 def make_pcg(tol: float, maxiter: int):
+    """Jitted (AMG, block-Jacobi) PCG solves with :func:`tissuejax.solvers.linear.cg` from a zero
+    start to ‖r‖ ≤ tol ‖b‖; each returns (x, iterations, ‖r‖/‖b‖)."""
+
+    def pcg(matvec, b, precond):
+        x, info = linear.cg(matvec, b, precond=precond, rtol=tol, maxiter=maxiter)
+        return x, info.iterations, info.residual
+
     @jax.jit
     def pcg_amg(h, A0, b):
-        return amg._pcg_for_tests(lambda x: amg.block_matvec(A0, x), b, jnp.zeros_like(b),
-                                  lambda r: amg.vcycle(h, r), tol, maxiter)
+        return pcg(lambda x: amg.block_matvec(A0, x), b, lambda r: amg.vcycle(h, r))
 
     @jax.jit
     def pcg_bj(A0, dinv, b):
-        return amg._pcg_for_tests(lambda x: amg.block_matvec(A0, x), b, jnp.zeros_like(b),
-                                  lambda r: amg._from_soa(amg._dinv_apply(dinv, amg._to_soa(r, 3))), tol, maxiter)
+        return pcg(lambda x: amg.block_matvec(A0, x), b, lambda r: amg._from_soa(amg._dinv_apply(dinv, amg._to_soa(r, 3))))
 
     return pcg_amg, pcg_bj
 
@@ -159,7 +164,7 @@ def main() -> None:
         _, _, _, (_, k2s, _) = timed(pcg6, h, h2.levels[0].A, b, repeats=1)
         tip = np.asarray(x).reshape(-1, 3)[mesh.node_sets["tip"], 2].mean()
         print(json.dumps(dict(
-            row, solver="amg-pcg (V(2,2) Chebyshev, block-Jacobi inner; _pcg_for_tests)", tol=1e-6,
+            row, solver="amg-pcg (V(2,2) Chebyshev, block-Jacobi inner; linear.cg)", tol=1e-6,
             levels=h.sizes(), level_formats=[lv.A.fmt for lv in h.levels],
             operator_complexity=round(h.operator_complexity(), 3),
             setup_s=round(setup_med, 4), setup_min_s=round(setup_min, 4),

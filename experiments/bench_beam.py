@@ -33,6 +33,8 @@ from tissuejax.solvers import dynamic, linear, static
 from tissuejax.solvers import system as S
 from tissuejax.solvers.newton import NewtonOptions
 
+tj.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
+
 REF = {"S1": {"base": -0.0413, "r2": -0.0514}, "S2": {"base": -0.0405, "r2": -0.0520}}
 
 

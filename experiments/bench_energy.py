@@ -33,6 +33,8 @@ import numpy as np
 import tissuejax as tj
 from tissuejax.models import fem, springs
 
+tj.enable_x64()  # float64 (tissuejax changes no JAX setting when imported); --dtype float32 casts explicitly
+
 
 def _time(f, *args, repeats: int):
     """(compile s, wall median s, wall 10th percentile s, process-CPU median s).  The CPU time

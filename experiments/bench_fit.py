@@ -35,10 +35,12 @@ sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
-import tissuejax  # noqa: E402,F401
+import tissuejax  # noqa: E402
 from tissuejax import recording as R  # noqa: E402
 from tissuejax import identify as I  # noqa: E402
 from tissuejax.identify.fit import levenberg_marquardt  # noqa: E402
+
+tissuejax.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
 
 
 #: two final costs within this relative difference are the same (round-off of the sum of

@@ -32,8 +32,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
+import tissuejax  # noqa: E402
 from tissuejax.haptics import config  # noqa: E402
 from tissuejax.haptics.loop import HapticLoop  # noqa: E402
+
+tissuejax.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
 
 
 _BURN = """

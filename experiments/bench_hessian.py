@@ -38,6 +38,8 @@ import tissuejax as tj
 from tissuejax.models import fem
 from tissuejax.solvers import sparse
 
+tj.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
+
 
 def _time(f, *args, repeats: int):
     """(compile_s, median wall_s, p10 wall_s, median process-CPU s) of ``f(*args)``."""

@@ -15,8 +15,11 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import tissuejax  # noqa: E402
 from tissuejax.haptics import echo  # noqa: E402
 
+
+tissuejax.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

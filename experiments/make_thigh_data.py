@@ -47,7 +47,9 @@ sys.path.insert(0, str(ROOT))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-import tissuejax  # noqa: E402,F401
+import tissuejax  # noqa: E402
+
+tissuejax.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
 from tissuejax import recording, terms, tools  # noqa: E402
 from tissuejax.identify import geometry as G  # noqa: E402
 from tissuejax.identify import synthetic as SY  # noqa: E402
@@ -102,7 +104,7 @@ def site_curve(st, mesh, body, system, cand, w, angle, cp, d, ax, depths, opts):
 
     x = xp = jnp.asarray(mesh.nodes)
     F = [0.0]
-    for i, dep in enumerate(depths[1:]):
+    for dep in depths[1:]:
         t0 = time.perf_counter()
         xn, f, ok, it = solve(x, xp, jnp.asarray(dep))
         print(f"    depth {dep * 1e3:5.2f} mm: F_e = {float(f):.4f} N, {int(it)} Newton iterations, {time.perf_counter() - t0:.1f} s", flush=True)

@@ -7,12 +7,16 @@
 * :class:`FaultyDevice`: a simulated device that injects one fault from a given time on
   (raises, returns NaN, jumps, stalls, goes stale) and timestamps every force write, so a test
   can measure when the zero force came.
+* :func:`xdmf_layout`: the grid layout of an XDMF time series (which grids the Domain holds,
+  which frame carries the mesh inline, where the others point), to compare the files of two
+  writers (FEM and LEM runs).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from xml.etree import ElementTree as ET
 
 import numpy as np
 
@@ -122,3 +126,29 @@ class FaultyDevice(devices.SimulatedDevice):
     def all_forces(self) -> np.ndarray:
         with self._wl:
             return np.array([f for _, f in self.writes]).reshape(-1, 3)
+
+
+_XI_INCLUDE = "{http://www.w3.org/2003/XInclude}include"
+
+
+def xdmf_layout(path) -> dict:
+    """The grid layout of the XDMF time series ``path``: ``domain`` the Domain's children as
+    (tag, GridType, CollectionType) — the temporal collection and one Information (the run
+    id), no static mesh grid beside them —; ``names`` the frame grid names; ``first`` / ``later``
+    (GridType, inline mesh element tags, XInclude xpointers) of the first frame and the set of
+    those of the later frames; ``topology`` the TopologyType (Tetrahedron / Triangle)."""
+    dom = ET.parse(path).getroot().find("Domain")
+    colls = [e for e in dom if e.tag == "Grid" and e.get("GridType") == "Collection"]
+    frames = colls[0].findall("Grid") if colls else []
+
+    def shape(g):
+        inline = tuple(c.tag for c in g if c.tag in ("Topology", "Geometry"))
+        return g.get("GridType"), inline, tuple(i.get("xpointer") for i in g.iter(_XI_INCLUDE))
+
+    return {
+        "domain": [(e.tag, e.get("GridType"), e.get("CollectionType")) for e in dom],
+        "names": [g.get("Name") for g in frames],
+        "first": shape(frames[0]) if frames else None,
+        "later": {shape(g) for g in frames[1:]},
+        "topology": {t.get("TopologyType") for t in dom.iter("Topology")},
+    }

@@ -3,8 +3,8 @@
 Test matrices: the small-strain (linear) P1 stiffness of the benchmark cantilever beam
 (shared/BENCHMARKS.md: 0.10 × 0.02 × 0.02 m, E = 50 kPa, ν = 0.45, clamped at x = 0), assembled
 with SciPy from ``fem.make_body(mesh, "linear")`` gradients and volumes; the element matrices are
-checked against ``jax.hessian`` of ``fem.psi("linear", ...)``.  The PCG used here is
-``amg._pcg_for_tests`` (test/benchmark-only; the project's CG lives elsewhere).
+checked against ``jax.hessian`` of ``fem.psi("linear", ...)``.  The PCG used here is the
+project's CG, :func:`tissuejax.solvers.linear.cg`, from a zero start to ‖r‖ ≤ TOL ‖b‖.
 
 Jitted solvers are module-level and take the hierarchy as an argument, so a refreshed hierarchy
 (same static structure) reuses the compiled code — one of the properties tested.
@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 from tissuejax import mesh as tmesh
 from tissuejax.models import fem
-from tissuejax.solvers import amg
+from tissuejax.solvers import amg, linear
 
 assert jnp.asarray(1.0).dtype == jnp.float64, "tests/conftest.py must enable jax_enable_x64"
 
@@ -47,6 +47,12 @@ def rhs(A, fixed, seed=1):
     return jnp.asarray(b)
 
 
+def pcg(matvec, b, precond, maxiter=MAXITER):
+    """(x, iterations, ‖r‖/‖b‖) of :func:`linear.cg` from x = 0 to ‖r‖ ≤ TOL ‖b‖ (jittable)."""
+    x, info = linear.cg(matvec, b, precond=precond, rtol=TOL, maxiter=maxiter)
+    return x, info.iterations, info.residual
+
+
 _TRACES = {"amg": 0}
 
 
@@ -54,15 +60,13 @@ _TRACES = {"amg": 0}
 def pcg_amg(h, b):
     _TRACES["amg"] += 1  # counts compilations (a Python side effect runs only while tracing)
     A0 = h.levels[0].A
-    return amg._pcg_for_tests(lambda x: amg.block_matvec(A0, x), b, jnp.zeros_like(b),
-                              lambda r: amg.vcycle(h, r), TOL, MAXITER)
+    return pcg(lambda x: amg.block_matvec(A0, x), b, lambda r: amg.vcycle(h, r))
 
 
 @jax.jit
 def pcg_jacobi(A0, dinv, b):
     """PCG with the block-Jacobi preconditioner r ↦ D⁻¹r (dinv (3, 3, N) component-major)."""
-    return amg._pcg_for_tests(lambda x: amg.block_matvec(A0, x), b, jnp.zeros_like(b),
-                              lambda r: amg._from_soa(amg._dinv_apply(dinv, amg._to_soa(r, 3))), TOL, MAXITER)
+    return pcg(lambda x: amg.block_matvec(A0, x), b, lambda r: amg._from_soa(amg._dinv_apply(dinv, amg._to_soa(r, 3))))
 
 
 vcycle_j = jax.jit(amg.vcycle)
@@ -104,7 +108,7 @@ def test_element_stiffness_is_hessian_of_linear_energy():
 
 def test_pcg_converges_with_mesh_independent_iterations(base, r2):
     its = {}
-    for name, (mesh, A, fixed, h) in {"base": base, "r2": r2}.items():
+    for name, (_, A, fixed, h) in {"base": base, "r2": r2}.items():
         b = rhs(A, fixed)
         x, k, res = pcg_amg(h, b)
         assert x.dtype == jnp.float64
@@ -253,8 +257,7 @@ def test_fixed_dofs_detected_from_matrix(base):
 @jax.jit
 def pcg_mixed(h, A0, b):
     """float64 CG (matvec A0) preconditioned by a hierarchy of any dtype."""
-    return amg._pcg_for_tests(lambda v: amg.block_matvec(A0, v), b, jnp.zeros_like(b), lambda r: amg.vcycle(h, r),
-                              TOL, 300)
+    return pcg(lambda v: amg.block_matvec(A0, v), b, lambda r: amg.vcycle(h, r), maxiter=300)
 
 
 def test_floating_body_float32_jacobi_and_single_level():

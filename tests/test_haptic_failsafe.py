@@ -200,12 +200,13 @@ def _check_session_real(dev, err, kind, bound):
     assert t_zero - dev.t_first_fault <= bound
 
 
+@pytest.mark.slow  # ~30 s (the physics process compiles the thigh scene); the matrix below runs every fault in both scenes
 def test_thigh_exam_device_error_keeps_the_recording(tmp_path):
     dev, err, out = _scene_session("thigh_exam", "raise", tmp_path)
     _check_outputs(dev, err, out, "device_error", 0.002)
 
 
-@pytest.mark.slow  # ~30 s; the default suite has thigh_exam's session, the slow matrix both scenes
+@pytest.mark.slow  # ~30 s, as above
 def test_liver_palpation_nan_position_keeps_the_recording(tmp_path):
     dev, err, out = _scene_session("liver_palpation", "nan", tmp_path)
     _check_outputs(dev, err, out, "invalid_position", 0.002)

@@ -385,3 +385,41 @@ def test_lem_adapter_drives_the_loop_pipeline():
     snap = local.build_snapshot("topological", rep, seq=1, t_wall=0.0, rate=60.0, k=rep.stiffness, topology=ad.topology)
     f0, _, _ = local.model_force(snap, x0, rep.stiffness)
     assert np.linalg.norm(f0) == pytest.approx(np.linalg.norm(rep.force), rel=1e-6)
+
+
+def test_a_long_element_scene_drives_tissuejax_haptic(tmp_path):
+    # a haptic scene whose physics is the built-in LEM liver (model = "lem"): make_physics gives
+    # the LEM adapter, the session runs, and the force held at the deepest point equals a
+    # direct lem.solve with the sphere there (the local model only interpolates between steps)
+    import jax.numpy as jnp
+
+    from tissuejax import lem
+    from tissuejax import scene as sc
+
+    start, depth = np.array([-0.02, 0.0, 0.0400]), 0.008
+    (tmp_path / "h.toml").write_text(f'''[haptic]
+name = "lem_press"
+physics = "{sc.builtin_path('lem_liver').as_posix()}"
+tool = "sphere"
+model = "sphere"
+duration = 1.5
+[loop]
+physics_backend = "thread"
+physics_rate = 30.0
+[device.script]
+start = {start.tolist()}
+moves = [{{ duration = 1.0, move = [0.0, 0.0, {-depth}] }}, {{ duration = 0.5, move = [0.0, 0.0, 0.0] }}]
+[device.hand]
+enabled = false
+''')
+    hs = config.load_haptic_scene(str(tmp_path / "h.toml"))
+    summary = config.run_haptic(hs, tmp_path / "out")
+    st = summary["statistics"]
+    assert st["safety"]["fault"] is None and st["physics"]["not_converged_steps"] == 0
+    built = sc.build(hs.physics)
+    ref = lem.solve(built.body, built.params, built.tool.with_position(jnp.asarray(start - [0.0, 0.0, depth])), factor=built.factor)
+    f_ref = float(np.linalg.norm(np.asarray(ref.tool_force)))
+    assert 0.1 < f_ref < 5.0  # a soft organ under an 8 mm press: a fraction of a newton
+    assert st["local_model"]["peak_force_N"] == pytest.approx(f_ref, rel=0.02)
+    with pytest.raises(config.SceneError, match="tool"):  # a haptic tool the LEM scene does not have
+        config.make_physics(config.load_haptic_scene(str(tmp_path / "h.toml"), ['haptic.tool="probe"']))

@@ -411,23 +411,33 @@ probes = [{ name = "sink", type = "point_displacement", point = [0.0, 0.0, 0.025
 """
 
 
-def test_lem_scene_runs(tmp_path, ell):
-    """An LEM scene (the same body sizes as the fixture, so the compiled solve is shared) runs
-    through ``tissuejax run``: results (standard schema), an XDMF surface series, a force that
-    rises with depth and falls back; the shipped lem_liver scene parses; LEM-specific key errors."""
-    from tissuejax import results
-    from tissuejax import scene as sc
+@pytest.fixture(scope="module")
+def lem_run(tmp_path_factory, ell):
+    """(scene file, output folder) of one ``tissuejax run`` of :data:`SCENE` (the same body sizes
+    as the ``ell`` fixture, so the compiled solve is shared)."""
     from tissuejax.cli import main
 
-    path = tmp_path / "lem_small.toml"
+    d = tmp_path_factory.mktemp("lem_run")
+    path = d / "lem_small.toml"
     path.write_text(SCENE)
-    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
-    r = results.read_results(tmp_path / "out" / "results.h5")
+    assert main(["run", str(path), "--out", str(d / "out"), "--no-progress"]) == 0
+    return path, d / "out"
+
+
+def test_lem_scene_runs(lem_run, ell):
+    """An LEM scene runs through ``tissuejax run``: results (standard schema), an XDMF surface
+    series, a force that rises with depth and falls back; the shipped lem_liver scene parses;
+    LEM-specific key errors."""
+    from tissuejax import results
+    from tissuejax import scene as sc
+
+    path, out = lem_run
+    r = results.read_results(out / "results.h5")
     F, depth = r["outputs"]["sphere_force"], r["outputs"]["sphere_depth"]
     np.testing.assert_allclose(depth, [0, 0.002, 0.004, 0.006, 0.004, 0.002, 0], atol=1e-12)
     assert np.all(np.diff(F[:4]) > 0) and F[3] > 0.05 and np.allclose(F[:4], F[::-1][:4])
     assert r["positions"].shape == (7, ell[0].surface_nodes.shape[0], 3)
-    assert r["outputs"]["sink"][3] < 0 and (tmp_path / "out" / "frames.xdmf").is_file() and (tmp_path / "out" / "frames.h5").is_file()
+    assert r["outputs"]["sink"][3] < 0 and (out / "frames.xdmf").is_file() and (out / "frames.h5").is_file()
     full = sc.builtin("lem_liver")
     assert full.bodies[0].model == "lem" and full.bodies[0].lem.spacing == 0.0035 and full.tools[0].shape == "sphere"
     bad = {
@@ -439,3 +449,45 @@ def test_lem_scene_runs(tmp_path, ell):
     for override, msg in bad.items():
         with pytest.raises(sc.SceneError, match=re.escape(msg)):
             sc.load_scene(path, [override])
+
+
+def test_lem_frames_have_the_fem_layout(lem_run, ell, tmp_path):
+    """The LEM run's frames.xdmf is written like a FEM run's (one results.XdmfSeriesWriter, staged
+    in the run folder): the same grid layout — no static mesh grid beside the time collection,
+    frame 0 holds the mesh, the later frames include it —, triangles instead of tetrahedra, the
+    run id of results.h5; read back with meshio, its times are the results times and its u the
+    results positions minus the rest surface."""
+    import h5py
+    import meshio
+
+    from helpers import xdmf_layout
+    from tissuejax import mesh as tm
+    from tissuejax import results
+
+    _, out = lem_run
+    r = results.read_results(out / "results.h5")
+    folder = results.RunFolder(tmp_path, ("frames.h5", "frames.xdmf"))  # a FEM run's writer, as scene.py calls it
+    with results.XdmfSeriesWriter(folder.path / "frames.xdmf", tm.beam((2, 1, 1)), run_id=folder.run_id, opener=folder.stage_path) as w:
+        for k in range(3):
+            w.write(float(k), w.mesh.nodes + 1e-3 * k)
+    folder.commit()
+    lem_lay, fem_lay = xdmf_layout(out / "frames.xdmf"), xdmf_layout(tmp_path / "frames.xdmf")
+    assert lem_lay["domain"] == fem_lay["domain"] == [("Grid", "Collection", "Temporal"), ("Information", None, None)]
+    assert lem_lay["first"] == fem_lay["first"] and lem_lay["later"] == fem_lay["later"]
+    assert lem_lay["names"] == [f"step{k}" for k in range(len(r["times"]))]
+    assert lem_lay["topology"] == {"Triangle"} and fem_lay["topology"] == {"Tetrahedron"}
+    with h5py.File(out / "frames.h5") as h:
+        assert h.attrs["run_id"] == r["attrs"]["run_id"]
+
+    body = ell[0]
+    rest = np.asarray(body.surface_nodes)
+    with meshio.xdmf.TimeSeriesReader(out / "frames.xdmf") as rd:
+        points, cells = rd.read_points_cells()
+        frames = [rd.read_data(k) for k in range(rd.num_steps)]
+    np.testing.assert_array_equal(points, rest)
+    assert len(cells) == 1 and cells[0].type == "triangle"
+    np.testing.assert_array_equal(cells[0].data, np.asarray(body.triangles))
+    assert [f[0] for f in frames] == list(r["times"])
+    for k, (_, pd, cd) in enumerate(frames):
+        assert set(pd) == {"u"} and cd == {}
+        np.testing.assert_array_equal(pd["u"], r["positions"][k] - rest)

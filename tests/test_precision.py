@@ -1,30 +1,56 @@
-"""The precision choice is explicit: importing tissuejax enables float64 unless TISSUEJAX_X64=0,
-and a float32 body stays float32."""
+"""The precision choice is explicit: importing tissuejax changes no JAX setting,
+``tissuejax.enable_x64()`` (or JAX_ENABLE_X64=1) switches float64 on, the ``tissuejax`` command
+does so unless TISSUEJAX_X64=0, float64-only code says so when it is off, and a float32 body
+stays float32."""
 
 import os
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 
-_CODE = "import tissuejax, jax, jax.numpy as jnp; print(jax.config.jax_enable_x64, jnp.asarray(1.0).dtype)"
-
-
-def _run(env_value):
-    env = dict(os.environ)
-    env.pop("TISSUEJAX_X64", None)
-    if env_value is not None:
-        env["TISSUEJAX_X64"] = env_value
-    out = subprocess.run([sys.executable, "-c", _CODE], env=env, capture_output=True, text=True, check=True)
-    return out.stdout.split()
+_REPORT = "import jax, jax.numpy as jnp; print(jax.config.jax_enable_x64, jnp.asarray(1.0).dtype)"
 
 
-def test_import_enables_float64_by_default():
-    assert _run(None) == ["True", "float64"]
+def _python(code: str, **env_values: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("TISSUEJAX_X64", "JAX_ENABLE_X64")}
+    env.update(env_values)
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
 
 
-def test_env_var_keeps_float32():
-    assert _run("0") == ["False", "float32"]
+def test_import_changes_no_jax_setting():
+    out = _python("import tissuejax; " + _REPORT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "float32"]
+
+
+def test_enable_x64_and_the_environment_switch_float64_on():
+    assert _python("import tissuejax; tissuejax.enable_x64(); " + _REPORT).stdout.split() == ["True", "float64"]
+    assert _python("import tissuejax; " + _REPORT, JAX_ENABLE_X64="1").stdout.split() == ["True", "float64"]
+
+
+def test_float64_code_says_so_when_float64_is_off():
+    code = ("import tissuejax as tj\n"
+            "try:\n    tj.build(tj.builtin('beam_sag', ['body.0.mesh.res=base']))\nexcept tj.SceneError as e:\n    print('SCENE', e)\n"
+            "from tissuejax.studies import stability\n"
+            "try:\n    stability.run_stability('quick', '/nonexistent')\nexcept tj.PrecisionError as e:\n    print('STUDY', e)\n"
+            "from tissuejax import identify\n"
+            "try:\n    identify.fit(None)\nexcept tj.PrecisionError as e:\n    print('FIT', e)\n")
+    out = _python(code)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith("SCENE") and "tissuejax.enable_x64()" in lines[0] and 'dtype = "float32"' in lines[0]
+    assert lines[1].startswith("STUDY") and "needs float64" in lines[1] and "tissuejax.enable_x64()" in lines[1]
+    assert lines[2].startswith("FIT") and "parameter identification needs float64" in lines[2]
+
+
+@pytest.mark.parametrize("value,expected", [(None, "True"), ("0", "False")])
+def test_the_command_computes_in_float64_unless_told_not_to(value, expected):
+    code = "from tissuejax import cli; import jax; cli.main(['scenes']); print(jax.config.jax_enable_x64)"
+    out = _python(code, **({"TISSUEJAX_X64": value} if value is not None else {}))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == expected
 
 
 def test_float32_body_computes_in_float32():

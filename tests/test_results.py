@@ -12,6 +12,7 @@ import meshio
 import numpy as np
 import pytest
 
+from helpers import xdmf_layout
 from tissuejax import mesh as tm
 from tissuejax.results import (
     FORMAT_VERSION,
@@ -147,6 +148,49 @@ def test_xdmf_explicit_close_and_errors(mesh, tmp_path):
     with pytest.raises(ValueError, match="reserved"):
         XdmfSeriesWriter(tmp_path / "c.xdmf", mesh, cell_data={"region": mesh.regions})
     assert _leftovers(tmp_path) == []
+
+
+def test_xdmf_layout_and_triangle_surfaces(mesh, tmp_path):
+    """Tetrahedra and triangle surfaces share the layout without meshio's static mesh grid (which
+    ParaView's XDMF reader shows as a second, never-moving block): the Domain holds the run id
+    and the temporal collection only, frame 0 holds Topology and Geometry inline, the later
+    frames XInclude them.  A SurfaceMesh series reads back as triangles with u = x − X and
+    per-triangle cell data; positions of another size and a non-mesh are refused."""
+    times, pos = _frames(mesh, 3)
+    surf = mesh.surface_mesh()
+    keep = np.unique(mesh.surface)  # surface_mesh re-indexes the boundary nodes in this order
+    spos = pos[:, keep]
+    area = np.linalg.norm(np.cross(*(surf.nodes[surf.triangles[:, k]] - surf.nodes[surf.triangles[:, 0]] for k in (1, 2))), axis=1) / 2
+    write_xdmf_series(tmp_path / "vol.xdmf", mesh, times, pos)
+    with XdmfSeriesWriter(tmp_path / "surf.xdmf", surf, cell_data={"area": area}, run_id="abc") as w:
+        for t, x in zip(times, spos):
+            w.write(t, x, speed=np.full(len(keep), t))
+    vol, sur = xdmf_layout(tmp_path / "vol.xdmf"), xdmf_layout(tmp_path / "surf.xdmf")
+    for lay in (vol, sur):
+        assert lay["domain"] == [("Grid", "Collection", "Temporal"), ("Information", None, None)]
+        assert lay["names"] == ["step0", "step1", "step2"]
+        assert lay["first"] == ("Uniform", ("Geometry", "Topology"), ())
+        (later,) = lay["later"]
+        assert later[:2] == ("Uniform", ()) and "/Grid[1]/" in later[2][0]
+    assert vol["later"] == sur["later"] and vol["topology"] == {"Tetrahedron"} and sur["topology"] == {"Triangle"}
+    points, cells, frames = _read_series(tmp_path / "surf.xdmf")
+    np.testing.assert_array_equal(points, surf.nodes)
+    assert len(cells) == 1 and cells[0].type == "triangle"
+    np.testing.assert_array_equal(cells[0].data, surf.triangles)
+    for k, (t, pd, cd) in enumerate(frames):
+        assert t == times[k] and set(cd) == {"area"}
+        np.testing.assert_array_equal(pd["u"], spos[k] - surf.nodes)
+        np.testing.assert_array_equal(pd["speed"], times[k])
+        np.testing.assert_array_equal(cd["area"][0], area)
+    with h5py.File(tmp_path / "surf.h5") as h:
+        assert h.attrs["run_id"] == "abc"
+    with pytest.raises(ValueError, match=r"positions have shape .*expected \(F, N, 3\)"):
+        write_xdmf_series(tmp_path / "bad.xdmf", surf, times, pos)
+    with pytest.raises(ValueError, match="one entry per triangle"):
+        XdmfSeriesWriter(tmp_path / "bad.xdmf", surf, cell_data={"area": area[:-1]})
+    with pytest.raises(TypeError, match="SurfaceMesh"):
+        XdmfSeriesWriter(tmp_path / "bad.xdmf", (surf.nodes, surf.triangles))
+    assert not list(tmp_path.glob("bad*")) and _leftovers(tmp_path) == []
 
 
 # ----------------------------------------------------------------------------------------

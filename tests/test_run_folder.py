@@ -21,7 +21,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -333,8 +332,11 @@ def test_sigkill_at_every_commit_phase_leaves_a_consistent_folder(tmp_path):
 _RUN_DRIVER = """
 import os, signal, sys
 from pathlib import Path
+import tissuejax
 from tissuejax import scene as sc
 import test_run_folder as T
+
+tissuejax.enable_x64()  # as the tissuejax command does (importing tissuejax changes no JAX setting)
 
 out, log, kill = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 scene = sc.load_scene(T.BEAM, ["solver.load_steps=3"])

@@ -6,7 +6,6 @@ XDMF / HDF5 / PNG outputs; a diverging run stops with its last good state saved.
 from __future__ import annotations
 
 import importlib.util
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -249,17 +248,17 @@ value = [0.002, 0.0, 0.0]
 
 
 def test_two_bodies_share_one_system(tmp_path):
-    text = f"""
+    text = """
 [[body]]
 name = "left"
-mesh = {{ generator = "box", nx = 2, ny = 1, nz = 1, size = [0.02, 0.01, 0.01] }}
-material = {{ E = 20e3, nu = 0.3, rho = 1000.0 }}
+mesh = { generator = "box", nx = 2, ny = 1, nz = 1, size = [0.02, 0.01, 0.01] }
+material = { E = 20e3, nu = 0.3, rho = 1000.0 }
 
 [[body]]
 name = "right"
-mesh = {{ file = "block.vtu" }}
+mesh = { file = "block.vtu" }
 law = "stvk"
-material = {{ E = 40e3, nu = 0.3, rho = 1000.0 }}
+material = { E = 40e3, nu = 0.3, rho = 1000.0 }
 
 [[constraint]]
 type = "fixed"
@@ -268,7 +267,7 @@ body = "left"
 
 [[constraint]]
 type = "fixed"
-nodes = {{ min = [0.05, -1, -1] }}
+nodes = { min = [0.05, -1, -1] }
 
 [gravity]
 
@@ -277,7 +276,7 @@ linear = "direct"
 
 [output]
 xdmf = false
-probes = [{{ name = "sag", type = "max_displacement", nodes = "all", body = "right", component = "z" }}]
+probes = [{ name = "sag", type = "max_displacement", nodes = "all", body = "right", component = "z" }]
 """
     tio.write_mesh(tmp_path / "block.vtu", tm.box(2, 1, 1, size=(0.02, 0.01, 0.01), origin=(0.04, 0.0, 0.0)))
     (tmp_path / "two.toml").write_text(text)

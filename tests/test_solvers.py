@@ -17,7 +17,7 @@ import scipy.linalg
 import tissuejax as tj
 from tissuejax import terms
 from tissuejax.models import fem
-from tissuejax.solvers import dynamic, linear, newton, ode, sparse, static
+from tissuejax.solvers import dynamic, linear, ode, sparse, static
 from tissuejax.solvers import system as S
 from tissuejax.solvers.newton import NewtonOptions
 
@@ -401,12 +401,15 @@ def test_diverging_static_solve_raises_and_saves_last_good_state(tmp_path):
     opts = NewtonOptions(linear="cg", max_iter=2, line_search=True)
     path = tmp_path / "last_good.h5"
     with pytest.raises(static.SolverError, match="static solve failed at load factor") as e:
-        static.solve_static(system, p, x0, options=opts, load_steps=1, max_halvings=2, save_on_failure=path)
-    assert e.value.state is not None and np.all(np.isfinite(e.value.state))
+        static.solve_static(system, p, x0, options=opts, load_steps=1, max_halvings=2)
+    good = e.value.state  # the solver writes no file: the caller saves the state it carries
+    assert np.all(np.isfinite(good["x"])) and 0.0 <= good["t"] < 1.0 and good["step"] == 0
     from tissuejax import results
 
+    assert results.save_failure(path, e.value) == path and e.value.path == path
     st = results.load_state(path)
-    np.testing.assert_allclose(st["x"], e.value.state)
+    np.testing.assert_allclose(st["x"], good["x"])
+    assert st["t"] == good["t"] and "static solve failed at load factor" in st["reason"]
 
 
 def test_bad_inputs_are_clear_errors():

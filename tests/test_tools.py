@@ -404,7 +404,7 @@ def test_indent_ramp():
 def test_translate_with_position_and_tool_at():
     tools = _tools()
     d = np.array([0.001, -0.002, 0.003])
-    for name, tool in tools.items():
+    for tool in tools.values():
         moved = tool.translate(d)
         np.testing.assert_allclose(moved.position, np.asarray(tool.position) + d, atol=1e-15)
         x = RNG.standard_normal((200, 3)) * 0.005

@@ -1,26 +1,60 @@
 """tissuejax — differentiable soft-tissue simulation in JAX.
 
-Precision: importing tissuejax turns on JAX's float64 mode (``jax_enable_x64``) because
-verification and parameter identification need it.  Set the environment variable
-``TISSUEJAX_X64=0`` before the import to keep JAX's float32 default (real-time paths);
-bodies can also be built in float32 explicitly with ``make_body(..., dtype=jnp.float32)``.
+Precision: importing tissuejax changes no JAX setting.  Verification, parameter
+identification, the studies and the scene builder's default (float64) bodies need float64:
+call :func:`tissuejax.enable_x64` first (or set ``JAX_ENABLE_X64=1`` in the environment);
+the ``tissuejax`` command does so itself unless ``TISSUEJAX_X64=0``.  Code that needs float64
+raises :class:`~tissuejax.errors.PrecisionError` (or, for a scene, ``SceneError``) naming the
+fix when it is off.  Real-time paths can build their bodies in float32 explicitly
+(``make_body(..., dtype=jnp.float32)``).
 """
 
 from __future__ import annotations
 
-import os as _os
+import importlib as _importlib
 
-import jax as _jax
+from . import errors, io, mesh, tools
+from .errors import (
+    DeviceError, HapticLoopError, LEMError, MeshError, ModelError, OutputError, PrecisionError, RecordingError,
+    ResultsError, SceneError, SolverError, SweepError, TimeStepError, TissuejaxError, ToolError,
+)
+from .mesh import Mesh, SurfaceMesh
+from .models import external, fem, springs
+from .precision import enable_x64, x64_enabled
+from .scene import Scene, build, builtin, load_scene, run_scene
+from .solvers import dynamic, newton, static
+from .solvers.newton import NewtonOptions
+from .solvers.static import equilibrium, solve_static
+from .solvers.system import System, make_system
+from .version import __version__
 
-X64 = _os.environ.get("TISSUEJAX_X64", "1") not in ("0", "false", "False", "no")
-if X64:
-    _jax.config.update("jax_enable_x64", True)
+#: subpackages imported on first use (``tissuejax.haptics`` etc.), so that ``import tissuejax``
+#: stays light: a user of the FEM energies never loads the haptic loop or the Dask sweep code
+LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "results", "recording")
 
-__version__ = "0.1.0"
 
-from . import errors, io, mesh  # noqa: E402
-from .errors import TissuejaxError  # noqa: E402
-from .mesh import Mesh, MeshError, SurfaceMesh  # noqa: E402
-from .models import external, fem, springs  # noqa: E402
+def __getattr__(name: str):
+    if name in LAZY_SUBPACKAGES:
+        return _importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module 'tissuejax' has no attribute {name!r}")
 
-__all__ = ["errors", "TissuejaxError", "io", "mesh", "Mesh", "MeshError", "SurfaceMesh", "fem", "springs", "external", "X64", "__version__"]
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(LAZY_SUBPACKAGES))
+
+
+__all__ = [
+    "__version__", "enable_x64", "x64_enabled",
+    # meshes and file formats
+    "mesh", "io", "Mesh", "SurfaceMesh",
+    # models and tools
+    "fem", "springs", "external", "tools",
+    # systems and solvers
+    "System", "make_system", "newton", "NewtonOptions", "static", "equilibrium", "solve_static", "dynamic",
+    # scenes
+    "Scene", "load_scene", "builtin", "build", "run_scene",
+    # errors
+    "errors", "TissuejaxError", "MeshError", "LEMError", "SceneError", "SweepError", "ToolError", "SolverError",
+    "TimeStepError", "PrecisionError", "ResultsError", "OutputError", "RecordingError", "ModelError", "DeviceError",
+    "HapticLoopError",
+]

@@ -181,6 +181,8 @@ import numpy as np
 from .errors import SweepError
 from . import results, tools
 from . import scene as sc
+from .scene import keys
+from .precision import enable_x64, x64_enabled
 from .io import atomic_path
 from .scene import SceneError, SolverError
 from .solvers import static
@@ -326,7 +328,7 @@ def _scene(text: str, base: str, name: str, overrides: Sequence[str]) -> sc.Scen
 
 def _number(v: Any, path: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise SweepError(f"{path} must be a number, got {sc._show(v)}")
+        raise SweepError(f"{path} must be a number, got {keys.show(v)}")
     if not math.isfinite(float(v)):
         raise SweepError(f"{path} must be finite, got {v}")
     return float(v)
@@ -334,15 +336,15 @@ def _number(v: Any, path: str) -> float:
 
 def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
     path = f"parameter[{i}]"
-    t = sc._Table(v, path, PARAMETER_KEYS)
-    key = t.get("key", sc._string)
+    t = keys.Table(v, path, PARAMETER_KEYS)
+    key = t.get("key", keys.string)
     if not key or any(not p for p in key.split(".")) or "=" in key:
         raise SweepError(f"{path}.key must be a dotted scene key such as body.0.material.E, got {key!r}")
-    name = t.get("name", sc._name, key)
+    name = t.get("name", keys.identifier, key)
     if key in seen or name in seen:
         raise SweepError(f"{path}: the key or name {key if key in seen else name!r} is swept twice; sweep each scene key once")
     seen.update({key, name})
-    integer = t.get("integer", sc._boolean, False)
+    integer = t.get("integer", keys.boolean, False)
     forms = {"values": t.has("values"), "range": any(t.has(k) for k in ("start", "stop", "num", "spacing")), "distribution": any(t.has(k) for k in ("distribution", "low", "high"))}
     used = [k for k, on in forms.items() if on]
     allowed = ("values", "range") if mode == "grid" else ("values", "distribution")
@@ -355,7 +357,7 @@ def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
         raise SweepError(f"{path} ({key}): give exactly one of " + " or ".join({"values": "values = [...]", "range": "start, stop, num (and spacing)", "distribution": "distribution, low, high"}[a] for a in allowed) + (f"; got {' and '.join(used)}" if used else ""))
     rnd = lambda x: int(round(x)) if integer else x  # noqa: E731
     if used[0] == "values":
-        vals = t.get("values", lambda x, p: sc._list(x, p, what="values"))
+        vals = t.get("values", lambda x, p: keys.sequence(x, p, what="values"))
         if not vals:
             raise SweepError(f"{path}.values must not be empty")
         if any(isinstance(x, (dict, list)) for x in vals) and integer:
@@ -364,8 +366,8 @@ def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
         return Parameter(key, name, vals, None, None, None, integer, path)
     if used[0] == "range":
         start, stop = t.get("start", _number), t.get("stop", _number)
-        num = t.get("num", sc._integer(1))
-        spacing = t.get("spacing", sc._choice(SPACINGS), "linear")
+        num = t.get("num", keys.integer(1))
+        spacing = t.get("spacing", keys.choice(SPACINGS), "linear")
         if spacing == "log":
             if start <= 0 or stop <= 0:
                 raise SweepError(f"{path}: spacing = \"log\" needs start > 0 and stop > 0, got {start:g}, {stop:g}")
@@ -376,7 +378,7 @@ def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
         if integer and len(set(vals)) < len(vals):
             raise SweepError(f"{path}: integer = true rounds {num} points between {start:g} and {stop:g} to repeated values {list(vals)}; use fewer points or values = [...]")
         return Parameter(key, name, vals, None, None, None, integer, path)
-    dist = t.get("distribution", sc._choice(DISTRIBUTIONS))
+    dist = t.get("distribution", keys.choice(DISTRIBUTIONS))
     low, high = t.get("low", _number), t.get("high", _number)
     if not low < high:
         raise SweepError(f"{path}: need low < high, got low = {low:g}, high = {high:g}")
@@ -448,7 +450,7 @@ def load_sweep(source: str | os.PathLike, *, chunk: int | None = None) -> Sweep:
         text, base, stem = path.read_text(encoding="utf-8"), path.resolve().parent, src
     elif "\n" not in src and "=" not in src:
         names = builtin_sweeps()
-        close = sc._closest(src, names)
+        close = keys.closest(src, names)
         raise SweepError(f"sweep file not found: {src!r}{f' (did you mean the built-in sweep {close!r}?)' if close else ''}; built-in sweeps: {', '.join(names) or 'none'}")
     else:
         text, base, stem = src, Path.cwd(), "sweep"
@@ -462,18 +464,18 @@ def load_sweep(source: str | os.PathLike, *, chunk: int | None = None) -> Sweep:
 def parse_sweep(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "sweep", chunk: int | None = None) -> Sweep:
     """Validate a parsed sweep document (see the module docstring) into a :class:`Sweep`."""
     try:
-        top = sc._Table(dict(raw), "", TOP_KEYS)
-        st = sc._Table(top.get("sweep", lambda v, p: v), "sweep", SWEEP_KEYS)
-        name = st.get("name", sc._name, default_name)
-        desc = st.get("description", sc._string, "")
-        mode = st.get("mode", sc._choice(MODES), "grid")
-        common = tuple(st.get("set", lambda v, p: [sc._string(x, f"{p}[{k}]") for k, x in enumerate(sc._list(v, p, what="strings"))], []))
+        top = keys.Table(dict(raw), "", TOP_KEYS)
+        st = keys.Table(top.get("sweep", lambda v, p: v), "sweep", SWEEP_KEYS)
+        name = st.get("name", keys.identifier, default_name)
+        desc = st.get("description", keys.string, "")
+        mode = st.get("mode", keys.choice(MODES), "grid")
+        common = tuple(st.get("set", lambda v, p: [keys.string(x, f"{p}[{k}]") for k, x in enumerate(keys.sequence(v, p, what="strings"))], []))
         for k, o in enumerate(common):
             if "=" not in o:
                 raise SweepError(f"sweep.set[{k}] = {o!r}: expected \"key=value\", e.g. \"body.0.mesh.n_xy=[8, 8]\"")
         if mode == "random":
-            samples = st.get("samples", sc._integer(1))
-            seed = st.get("seed", sc._integer(0), 0)
+            samples = st.get("samples", keys.integer(1))
+            seed = st.get("seed", keys.integer(0), 0)
         else:
             for k in ("samples", "seed"):
                 if st.has(k):
@@ -481,13 +483,13 @@ def parse_sweep(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.Pa
             samples, seed = None, 0
         ch = st.raw("chunk", "auto")
         if ch != "auto":
-            ch = sc._integer(1)(ch, "sweep.chunk")
+            ch = keys.integer(1)(ch, "sweep.chunk")
         ch = chunk if chunk is not None else (None if ch == "auto" else ch)
         if ch is not None and ch < 1:
             raise SweepError(f"chunk must be >= 1, got {ch}")
-        src, scene_text, scene_base, scene_name = _resolve_scene(st.get("scene", sc._string), Path(base_dir), "sweep.scene")
+        src, scene_text, scene_base, scene_name = _resolve_scene(st.get("scene", keys.string), Path(base_dir), "sweep.scene")
         seen: set = set()
-        params = tuple(_parse_parameter(p, i, mode, seen) for i, p in enumerate(top.get("parameter", sc._tables)))
+        params = tuple(_parse_parameter(p, i, mode, seen) for i, p in enumerate(top.get("parameter", keys.tables)))
     except SweepError:
         raise
     except SceneError as err:
@@ -572,20 +574,6 @@ def _vmappable(scene: sc.Scene) -> bool:
 
 # ========================================================================================
 # The vmapped static path
-def _predict(pa: dict, pb: dict, x: jax.Array, names: tuple[str, ...], nodes: Sequence[jax.Array]) -> jax.Array:
-    """The scene runner's contact predictor (:func:`tissuejax.scene._contact_predictor`) in
-    array form: contact nodes a retracting tool moves away from move with the tool."""
-    for name, idx in zip(names, nodes):
-        ta, tb = pa[name]["tool"], pb[name]["tool"]
-        shift = (tb.position - ta.position).astype(x.dtype)
-        xc = x[idx]
-        g = ta.signed_distance(xc)
-        n = ta.normals(xc)
-        follow = (g < 0) & (n @ shift < 0)
-        x = x.at[idx].add(jnp.where(follow[:, None], shift[None, :], 0.0))
-    return x
-
-
 @functools.lru_cache(maxsize=32)
 def _step_fn(options, treedef, varying: tuple[int, ...], n_leaves: int, tool_names: tuple[str, ...], batched: bool) -> Callable:
     """One load/time point for one scenario (or, ``batched``, a chunk under ``jax.vmap``):
@@ -603,7 +591,7 @@ def _step_fn(options, treedef, varying: tuple[int, ...], n_leaves: int, tool_nam
         dt = x.dtype
         pa = drive.params_at(params, a[0], a[1])
         pb = drive.params_at(params, b[0], b[1])
-        x0 = _predict(pa, pb, x, tool_names, tnodes)
+        x0 = sc.contact_predictor(pa, pb, x, tool_names, tnodes)
         x1, info = static.equilibrium(system, pb, x0, drive.targets_at(b[0], b[1]), options=options, amg=amg, plan=plan)
         res = info.residuals
         last = jnp.take(res, info.iterations)
@@ -739,7 +727,7 @@ def _row_from_frames(built: sc.Built, fr: dict, rest_forces: tuple | None) -> di
     probes: dict[str, list] = {p.name: [] for p in built.probes}
     for k, x in enumerate(fr["x"]):
         xn = np.asarray(x, np.float64)
-        ctx = sc._FrameContext(built, built.params_at(fr["t"][k], fr["s"][k]), jnp.asarray(x)) if need_ctx else None
+        ctx = sc.FrameContext(built, built.params_at(fr["t"][k], fr["s"][k]), jnp.asarray(x)) if need_ctx else None
         for p in built.probes:
             probes[p.name].append(p.evaluate(xn, X, ctx))
     return _row(built, fr["t"], fr["s"], F, P, probes, fr["iterations"])
@@ -850,11 +838,11 @@ def _run_static_group(builts: Sequence[sc.Built], varying: tuple[int, ...], chun
 # The per-scenario path: the scene runner itself
 def _run_single(built: sc.Built) -> dict:
     """Run one built scenario through the scene runner (halving, all solver types)."""
-    rec = sc._Recorder(built, None)
+    rec = sc.Recorder(built, None)
     status, message = "completed", ""
     try:
         with results.Progress(None, enabled=False) as bar:
-            sc._RUNNERS[built.scene.solver.type](built, rec, bar)
+            sc.RUNNERS[built.scene.solver.type](built, rec, bar)
     except SolverError as err:
         status, message = "failed", str(err)
     row = _row(built, rec.times, rec.loads, rec.tool_forces, rec.tool_positions, rec.probes, rec.stats.get("iterations", [0] * rec.n_frames))
@@ -871,6 +859,7 @@ def _chunk_payload(sweep: Sweep, indices: Sequence[int], mode: str, chunk: int, 
         "common": list(sweep.common), "indices": [int(i) for i in indices],
         "overrides": [list(sweep.overrides(i)) for i in indices], "mode": mode, "chunk": int(chunk),
         "varying": None if varying is None else [int(v) for v in varying], "number": int(number),
+        "x64": x64_enabled(),  # a Dask worker process computes in the precision of the caller
     }
 
 
@@ -882,6 +871,8 @@ def _run_chunk(payload: Mapping[str, Any]) -> dict:
     """Run one chunk (locally or as a Dask task): build its scenarios, run them vmapped
     ("vmap"), through the same jitted step one by one ("loop") or through the scene runner
     ("single").  Returns {"rows": {index: row}, "info": {...}} with plain NumPy values."""
+    if payload.get("x64") and not x64_enabled():  # a fresh worker process: tissuejax changes no JAX setting on import
+        enable_x64()
     t0 = time.perf_counter()
     idx = list(payload["indices"])
     rows: dict[int, dict] = {}
@@ -957,7 +948,7 @@ def _create_file(path: Path, sweep: Sweep) -> None:
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "sweep": sweep.name, "scene": sweep.scene_source,
-                            "fingerprint": sweep.fingerprint(), "n_scenarios": n, "mode": sweep.mode, **results._provenance_attrs()})
+                            "fingerprint": sweep.fingerprint(), "n_scenarios": n, "mode": sweep.mode, **results.provenance_attrs()})
             s = h5py.string_dtype()
             f.create_dataset("sweep_text", data=sweep.text, dtype=s)
             f.create_dataset("scene_text", data=sweep.scene_text, dtype=s)
@@ -1058,7 +1049,7 @@ def read_batch(path: str | os.PathLike) -> dict[str, Any]:
     with h5py.File(path, "r") as f:
         if f.attrs.get("format") != FORMAT:
             raise SweepError(f"{path} is not a tissuejax batch results file")
-        out = results._read_tree(f)
+        out = results.read_tree(f)
         out["attrs"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
     return out
 
@@ -1102,7 +1093,7 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
     else:
         vmappable = True
         sig0 = _signature(base)
-        for k, p in enumerate(sweep.parameters):
+        for k in range(len(sweep.parameters)):
             other = next((sweep.values[i] for i in everyone if _toml(sweep.values[i][k]) != _toml(base_v[k])), None)
             if other is None:
                 continue
@@ -1117,7 +1108,7 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
     plan_info["groups"] = len(groups)
     payloads: list[dict] = []
     number = 0
-    for gkey, group in groups.items():
+    for group in groups.values():
         members = [i for i in group if i in todo]
         if not members:
             continue
@@ -1129,7 +1120,7 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
             if ref is not None and _vmappable(ref.scene):
                 l0 = _leaves(ref)[0]
                 vset: set[int] = set()
-                for k, p in enumerate(sweep.parameters):
+                for k in range(len(sweep.parameters)):
                     if k in structural:
                         continue
                     other = next((sweep.values[i] for i in group if _toml(sweep.values[i][k]) != _toml(ref_v[k])), None)

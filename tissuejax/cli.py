@@ -85,7 +85,7 @@ def _energies(args: argparse.Namespace) -> int:
     # seed eq. (2) rigidity from E: k_ij ≈ E (l0)^2  (SPEC §2.2 engineering default)
     sp = springs.make_params(sb, k=E * np.asarray(sb.rest) ** 2, c=0.0)
     rows.append({"model": "springs/relative", "energy_J": float(springs.energy(x, sb, sp)), "max_force_N": float(jnp.max(jnp.linalg.norm(jax.grad(springs.energy)(x, sb, sp), axis=1))), "first_call_s": None})
-    print(f"total mass {float(mass.sum()):.6g} kg; gravity work of the bend {eg:.6g} J (x64={tj.X64})")
+    print(f"total mass {float(mass.sum()):.6g} kg; gravity work of the bend {eg:.6g} J (x64={tj.x64_enabled()})")
     print(f"{'model':26s} {'energy [J]':>14s} {'max |f| [N]':>14s}")
     for r in rows:
         print(f"{r['model']:26s} {r['energy_J']:14.6e} {r['max_force_N']:14.6e}")
@@ -143,6 +143,72 @@ def _run(args: argparse.Namespace) -> int:
     summary = sc.run_scene(scene, out, progress=not args.no_progress)
     _print_summary(summary, args.json)
     return _exit_code(summary)
+
+
+def _file_kind(source: str) -> tuple[str, str]:
+    """("scene" | "haptic" | "sweep", the path or built-in name) of a configuration file: a
+    ``.toml`` path is told by its top-level tables ([haptic], [sweep], else a scene); a name
+    is looked up among the built-in scenes, haptic scenes and sweeps, in that order."""
+    import tomllib
+
+    from tissuejax import batch
+    from tissuejax import scene as sc
+    from tissuejax.haptics import config as hcfg
+
+    p = Path(source)
+    if source.endswith(".toml") or p.is_file():
+        if not p.is_file():
+            raise FileNotFoundError(2, f"file not found: {p}", str(p))
+        try:
+            raw = tomllib.loads(p.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as err:
+            raise sc.SceneError(f"{p}: invalid TOML: {err}") from None
+        return ("haptic" if "haptic" in raw else "sweep" if "sweep" in raw else "scene"), str(p)
+    for kind, names in (("scene", sc.list_builtin()), ("haptic", hcfg.list_builtin()), ("sweep", batch.builtin_sweeps())):
+        if source in names:
+            return kind, source
+    every = sc.list_builtin() + hcfg.list_builtin() + batch.builtin_sweeps()
+    close = sc.keys.closest(source, every)
+    raise sc.SceneError(f"{source!r} is neither a .toml file nor a built-in scene, haptic scene or sweep"
+                        f"{f' (did you mean {close!r}?)' if close else ''}; built-in: {', '.join(every)}")
+
+
+def _check(args: argparse.Namespace) -> int:
+    """``tissuejax check FILE``: validate a scene, haptic scene or sweep without running it
+    (``--build``: also build it, which checks what needs the meshes: node sets, regions,
+    the explicit time-step bound).  Exit 0 and one line when valid, 2 with the error."""
+    from tissuejax import batch
+    from tissuejax import scene as sc
+    from tissuejax.haptics import config as hcfg
+
+    kind, source = _file_kind(args.file)
+    sets = list(args.set or [])
+    if kind == "scene":
+        scene = _resolve(source, sets)
+        what = {"kind": "scene", "name": scene.name, "scene_kind": scene.kind, "bodies": len(scene.bodies), "tools": len(scene.tools),
+                "solver": scene.solver.type}
+        if args.build:
+            sc.build(scene)
+    elif kind == "haptic":
+        hs = hcfg.load_haptic_scene(source, sets)
+        what = {"kind": "haptic scene", "name": hs.name, "physics": hs.physics.name, "model": hs.model, "device": hs.device_type}
+        if args.build:
+            hcfg.make_physics(hs)
+    else:
+        if sets:
+            raise ValueError("--set applies to scenes and haptic scenes; a sweep's scene overrides go in its [sweep] set = [...]")
+        sw = batch.load_sweep(source)
+        what = {"kind": "sweep", "name": sw.name, "scene": sw.scene_name, "scenarios": sw.n_scenarios, "parameters": list(sw.names)}
+        if args.build:
+            for i in range(sw.n_scenarios):
+                sc.build(sw.scene(i))
+    what["built"] = bool(args.build)
+    if args.json:
+        print(json.dumps(what))
+    else:
+        rest = ", ".join(f"{k} {v}" for k, v in what.items() if k not in ("kind", "name", "built"))
+        print(f"ok: {what['kind']} {what['name']!r} ({rest}){'; built' if args.build else ''}")
+    return EXIT_OK
 
 
 def _scenes(args: argparse.Namespace) -> int:
@@ -279,6 +345,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_run)
 
+    p = sub.add_parser("check", help="validate a scene, haptic scene or sweep file without running it (exit 2 with the error)")
+    p.add_argument("file", help="a .toml file (scene, haptic scene or sweep, told by its tables) or a built-in name")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a value first, as for run / haptic (repeatable)")
+    p.add_argument("--build", action="store_true", help="also build it (meshes, node sets, regions, time-step bound); a sweep builds every scenario")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_check)
+
     p = sub.add_parser("scenes", help="list the built-in scenes")
     p.set_defaults(func=_scenes)
 
@@ -349,6 +422,10 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 def main(argv: list[str] | None = None) -> int:
     """The ``tissuejax`` command; returns the exit code (module docstring)."""
     args = _parser().parse_args(argv)
+    from tissuejax.precision import cli_wants_x64, enable_x64
+
+    if cli_wants_x64():  # the command computes in float64 unless TISSUEJAX_X64=0 (tissuejax.precision)
+        enable_x64()
     from tissuejax.io import describe_os_error, os_error_text
     from tissuejax.mesh import MeshError
     from tissuejax.results import OutputError

@@ -19,7 +19,7 @@ from typing import Any, Mapping
 __all__ = [
     "TissuejaxError",
     "MeshError", "LEMError", "SceneError", "SweepError", "ToolError",
-    "SolverError", "TimeStepError",
+    "SolverError", "TimeStepError", "PrecisionError",
     "ResultsError", "OutputError", "RecordingError", "ModelError",
     "DeviceError", "HapticLoopError",
 ]
@@ -78,6 +78,11 @@ class SolverError(TissuejaxError, RuntimeError):
 
 class TimeStepError(TissuejaxError, ValueError):
     """An explicit time step above the stability bound."""
+
+
+class PrecisionError(TissuejaxError, RuntimeError):
+    """A computation that needs float64 was asked for while JAX runs in float32; the message
+    names the fix (:func:`tissuejax.enable_x64`)."""
 
 
 # -- files ---------------------------------------------------------------------------------

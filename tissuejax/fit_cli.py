@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                        progress=progress, init=init, model_options=opts)
     summary = report.write_report(res, out, plot=not args.no_plot)
     if args.json:
-        print(json.dumps(report._clean(summary)))
+        print(json.dumps(report.json_ready(summary)))
     else:
         print(report.format_summary(summary))
         print("files written:")

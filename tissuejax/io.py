@@ -43,6 +43,7 @@ __all__ = [
     "is_temp_of",
     "describe_os_error",
     "os_error_text",
+    "os_errno",
     "read_mesh",
     "write_mesh",
     "read_surface",
@@ -144,7 +145,8 @@ _OS_ERRORS: dict[int, tuple[str, str]] = {
 }
 
 
-def _os_errno(err: OSError) -> int | None:
+def os_errno(err: OSError) -> int | None:
+    """The errno of ``err``: ``err.errno``, else the ``errno = N`` of an HDF5 message, else None."""
     if err.errno is not None:
         return int(err.errno)
     m = re.search(r"errno = (\d+)", str(err))  # HDF5's messages: "... errno = 27, error message = 'File too large'"
@@ -160,7 +162,7 @@ def describe_os_error(err: OSError, action: str = "write", path: PathLike | None
     message, else left out; the errno is ``err.errno`` (else the ``errno = N`` of an HDF5 message).  Errnos
     without a known fix give the system's message (``os.strerror``); an error without an
     errno gives its own text."""
-    code = _os_errno(err)
+    code = os_errno(err)
     path = err.filename if path is None else path
     if path is None:
         m = re.search(r"filename = '([^']*)'", str(err))

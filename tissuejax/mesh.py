@@ -38,6 +38,7 @@ __all__ = [
     "SurfaceMesh",
     "validate_tets",
     "tet_signed_volumes",
+    "orient_tets",
     "boundary_faces",
     "unique_edges",
     "box",
@@ -414,7 +415,10 @@ def _structured_tets(shape: tuple[int, int, int], node_id, mirror_j=None) -> tup
     return tets.astype(np.int64), cell
 
 
-def _orient(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+def orient_tets(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """The tetrahedra ``tets`` (T, 4) reordered to positive orientation: corners 1 and 2 of every
+    tetrahedron with signed volume ((x₁ − x₀)×(x₂ − x₀))·(x₃ − x₀)/6 < 0 swapped (a copy;
+    ``nodes`` (N, 3) [m])."""
     neg = tet_signed_volumes(nodes, tets) < 0
     tets = tets.copy()
     tets[neg] = tets[neg][:, [0, 2, 1, 3]]
@@ -456,7 +460,7 @@ def box(
         return i + (nx + 1) * (j + (ny + 1) * k)
 
     tets, _ = _structured_tets((nx, ny, nz), nid)
-    tets = _orient(nodes, tets)
+    tets = orient_tets(nodes, tets)
     lo, hi = nodes.min(0), nodes.max(0)
     sets = {}
     for ax, name in enumerate("xyz"):
@@ -515,7 +519,7 @@ def quarter_cylinder(r_levels: Sequence[float], z_levels: Sequence[float], n_the
 
     tets, _ = _structured_tets((nr, n_theta, nz), nid)
     srt = np.sort(tets, axis=1)
-    tets = _orient(nodes, tets[np.all(srt[:, 1:] != srt[:, :-1], axis=1)])
+    tets = orient_tets(nodes, tets[np.all(srt[:, 1:] != srt[:, :-1], axis=1)])
     r = np.hypot(nodes[:, 0], nodes[:, 1])
     sets = {"top": np.nonzero(nodes[:, 2] == 0.0)[0], "bottom": np.nonzero(nodes[:, 2] == zl[0])[0],
             "outer": np.nonzero(np.isclose(r, lr[-1]))[0], "x0": np.nonzero(nodes[:, 0] == 0.0)[0],
@@ -558,7 +562,7 @@ def cylinder(radius: float, height: float, n_xy: int = 8, n_z: int = 8, origin: 
     u, v, w = m.nodes.T
     x, y = _disk_map(u, v)
     nodes = np.stack([radius * x, radius * y, height * w], axis=1) + np.asarray(origin, float)
-    tets = _orient(nodes, m.tets)
+    tets = orient_tets(nodes, m.tets)
     side = np.nonzero(np.isclose(np.maximum(np.abs(u), np.abs(v)), 1.0))[0]
     sets = {"bottom": np.nonzero(np.isclose(w, 0.0))[0], "top": np.nonzero(np.isclose(w, 1.0))[0], "side": side}
     return Mesh.from_tets(nodes, tets, node_sets=sets)
@@ -696,7 +700,7 @@ def thigh(
         remap = -np.ones(nodes.shape[0], dtype=np.int64)
         remap[used] = np.arange(int(used.sum()))
         nodes, tets = nodes[used], remap[tets]
-    tets = _orient(nodes, tets)
+    tets = orient_tets(nodes, tets)
     rr = np.hypot(nodes[:, 0], nodes[:, 1])
     sets = {
         "bone": np.nonzero(rr <= bone_radius * (1 + 1e-9))[0],

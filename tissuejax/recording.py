@@ -308,7 +308,7 @@ def save(rec: Recording, path: str | Path) -> Path:
     import h5py
 
     from .io import atomic_path
-    from . import __version__
+    from .version import __version__
 
     path = Path(path)
     with atomic_path(path) as tmp:

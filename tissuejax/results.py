@@ -1,11 +1,13 @@
 """Outputs of a simulation run, every one written atomically (SI units throughout).
 
 * :func:`write_xdmf_series` / :class:`XdmfSeriesWriter`: an XDMF 3 time series
-  (``NAME.xdmf`` + ``NAME.h5``) that ParaView opens (use the *XDMF3 Reader T*, the
-  temporal one, or let ParaView pick).  The geometry is the **rest** geometry ``X``;
-  every frame stores the displacement ``u = x - X`` [m] as point data (plus any other
-  point data, e.g. nodal forces [N]), and the region tags (plus optional per-cell data)
-  as cell data.  ParaView's *Warp By Vector* filter on ``u`` (scale 1) shows the motion.
+  (``NAME.xdmf`` + ``NAME.h5``) of a tetrahedral :class:`~tissuejax.mesh.Mesh` or a
+  triangle :class:`~tissuejax.mesh.SurfaceMesh` (the LEM's rendered surface) that ParaView
+  opens (use the *XDMF3 Reader T*, the temporal one, or let ParaView pick).  The geometry
+  is the **rest** geometry ``X``; every frame stores the displacement ``u = x - X`` [m] as
+  point data (plus any other point data, e.g. nodal forces [N]), and (tetra meshes) the
+  region tags, plus optional per-cell data, as cell data.  ParaView's *Warp By Vector*
+  filter on ``u`` (scale 1) shows the motion.
   meshio's ``TimeSeriesWriter`` writes one geometry shared by all frames and has no API
   for per-frame points, hence displacement rather than deformed points.
 * :func:`write_results` / :func:`read_results`: one HDF5 file with everything a run
@@ -41,13 +43,13 @@ its entry or part of the new set without its entry, which :func:`read_results` r
 ``xdmf_file``, ``state_file``) and :func:`read_results` refuses a companion with another run
 id.  A new :class:`RunFolder` removes the temporaries that killed runs left behind.
 
-XDMF file layout: the first frame's grid holds the Topology (tetra, int64) and Geometry
-(float64), the later frames include them with an XInclude pointer (the layout of FEniCS's
-``XDMFFile``).  meshio's own writer keeps the mesh in an extra, static grid outside the
+XDMF file layout: the first frame's grid holds the Topology (tetra or triangle, int64) and
+Geometry (float64), the later frames include them with an XInclude pointer (the layout of
+FEniCS's ``XDMFFile``).  meshio's own writer keeps the mesh in an extra, static grid outside the
 time collection (meshio issue #1399), which VTK's XDMF reader (ParaView's "XDMF Reader")
 loads as a second, never-moving block of a multi-block data set; this module moves that
 grid into the first frame, so the reader yields one unstructured grid per time step.
-Region tags are written once and referenced by every frame.
+Static cell data (region tags, ``cell_data``) are written once and referenced by every frame.
 
 HDF5 results file (``write_results``), ``format_version = 1``.  F = number of frames,
 N = nodes, n_tools = tools.  Datasets over 16 KiB are gzip-compressed (level 4, shuffle).
@@ -113,12 +115,13 @@ from meshio.xdmf import TimeSeriesWriter
 
 from .errors import ResultsError, OutputError
 from .io import atomic_path, describe_os_error, is_temp_of, mesh_to_meshio, temp_path
-from .mesh import Mesh
+from .mesh import Mesh, SurfaceMesh
 
 __all__ = [
     "ResultsError",
     "OutputError",
     "RunFolder",
+    "save_failure",
     "check_output_dir",
     "check_output_file",
     "RESULTS_FORMAT",
@@ -126,6 +129,8 @@ __all__ = [
     "FORMAT_VERSION",
     "STATUSES",
     "software_versions",
+    "provenance_attrs",
+    "read_tree",
     "write_xdmf_series",
     "XdmfSeriesWriter",
     "write_results",
@@ -177,14 +182,17 @@ def software_versions() -> dict[str, str]:
     when it runs from a source tree that is not installed)."""
     out = {name: _dist_version(name) for name in ("tissuejax", "jax", "numpy", "h5py", "meshio")}
     if out["tissuejax"] == "not installed":
-        from . import __version__
+        from .version import __version__
 
         out["tissuejax"] = __version__
     out["python"] = platform.python_version()
     return out
 
 
-def _provenance_attrs() -> dict[str, str]:
+def provenance_attrs() -> dict[str, str]:
+    """The provenance root attributes every HDF5 file of a run carries: ``<pkg>_version``
+    (:func:`software_versions`), ``platform``, ``machine`` and ``created_utc`` (ISO 8601 UTC,
+    seconds)."""
     attrs = {f"{k}_version": v for k, v in software_versions().items()}
     attrs["platform"] = platform.platform()
     attrs["machine"] = platform.machine()
@@ -194,11 +202,12 @@ def _provenance_attrs() -> dict[str, str]:
 
 # ----------------------------------------------------------------------------------------
 # XDMF time series
-def _xdmf_array(name: str, value: Any, n: int, what: str) -> np.ndarray:
-    """One frame's (n, ...) array in a dtype and shape XDMF/ParaView understand."""
+def _xdmf_array(name: str, value: Any, n: int, what: str, entity: str = "node") -> np.ndarray:
+    """One frame's (n, ...) array (one entry per ``entity``: node, tetrahedron or triangle) in a
+    dtype and shape XDMF/ParaView understand."""
     a = np.asarray(value)
     if a.shape[:1] != (n,):
-        raise ValueError(f"{what} {name!r} has shape {a.shape}; expected one entry per {'node' if what == 'point data' else 'tetrahedron'} ({n}, ...)")
+        raise ValueError(f"{what} {name!r} has shape {a.shape}; expected one entry per {entity} ({n}, ...)")
     if a.ndim == 3 and a.shape[1:] == (3, 3):
         a = a.reshape(n, 9)  # XDMF "Tensor": 9 components per entry
     if not (a.ndim == 1 or (a.ndim == 2 and a.shape[1] in (1, 2, 3, 6, 9))):
@@ -215,6 +224,19 @@ def _xdmf_array(name: str, value: Any, n: int, what: str) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+def _xdmf_mesh(mesh: Mesh | SurfaceMesh) -> tuple[np.ndarray, str, np.ndarray, dict[str, np.ndarray]]:
+    """(rest points X (N, 3) float64 [m], XDMF cell type, cells (C, k) int64, static cell data)
+    of a tetrahedral mesh (cell data: the region tags ``region``) or a triangle surface (none)."""
+    if isinstance(mesh, Mesh):
+        m = mesh_to_meshio(mesh)  # points, tetra block, "region" tags
+        (block,) = m.cells
+        return m.points, block.type, block.data, {"region": m.cell_data["region"][0]}
+    if isinstance(mesh, SurfaceMesh):
+        return np.asarray(mesh.nodes, np.float64), "triangle", np.asarray(mesh.triangles, np.int64), {}
+    raise TypeError(f"an XDMF series needs a tissuejax Mesh (tetrahedra) or SurfaceMesh (triangles), got {type(mesh).__name__}; "
+                    "wrap points and triangles as SurfaceMesh(points, triangles)")
+
+
 def _check_xdmf_path(path: PathLike) -> Path:
     path = Path(path)
     if path.suffix.lower() not in _XDMF_SUFFIXES:
@@ -226,7 +248,9 @@ class XdmfSeriesWriter:
     """Incremental XDMF time-series writer; the files appear only on :meth:`close`.
 
     ``XdmfSeriesWriter(path, mesh, cell_data=None)`` opens ``path`` (``NAME.xdmf``) and its
-    data file ``NAME.h5`` under temporary names in the same directory; each
+    data file ``NAME.h5`` for ``mesh``, a tetrahedral :class:`~tissuejax.mesh.Mesh` or a
+    triangle :class:`~tissuejax.mesh.SurfaceMesh` (points and triangles: ``SurfaceMesh(X, tri)``),
+    under temporary names in the same directory; each
     :meth:`write` stores one frame straight to the HDF5 file (frames are not kept in
     memory).  :meth:`close` publishes both files atomically (``.h5`` first, then
     ``.xdmf``); :meth:`abort` removes the temporary files.  As a context manager it closes
@@ -238,8 +262,9 @@ class XdmfSeriesWriter:
             for t, x, f in frames:
                 w.write(t, x, force=f)   # t [s], x (N, 3) [m], f (N, 3) [N]
 
-    ``cell_data``: static per-tetrahedron arrays (T, ...) written once with the region
-    tags (cell data ``region``) and referenced by every frame.  ``run_id``: stored as the
+    ``cell_data``: static per-cell arrays (T, ...) per tetrahedron or (F, ...) per triangle,
+    written once (for a tetra mesh with the region tags, cell data ``region``) and referenced
+    by every frame.  ``run_id``: stored as the
     root attribute ``run_id`` of ``NAME.h5`` and as ``<Information Name="run_id">`` in the
     ``.xdmf`` (default: a fresh uuid4 hex, :attr:`run_id`).  ``opener``: the context manager
     that turns each final path into the temporary path written (default
@@ -248,19 +273,19 @@ class XdmfSeriesWriter:
     them on :meth:`RunFolder.commit`.
     """
 
-    def __init__(self, path: PathLike, mesh: Mesh, *, cell_data: Mapping[str, Any] | None = None, run_id: str | None = None,
-                 opener: Callable[[Path], ContextManager[Path]] = atomic_path) -> None:
+    def __init__(self, path: PathLike, mesh: Mesh | SurfaceMesh, *, cell_data: Mapping[str, Any] | None = None,
+                 run_id: str | None = None, opener: Callable[[Path], ContextManager[Path]] = atomic_path) -> None:
         self.path = _check_xdmf_path(path)
         self.run_id = run_id or uuid.uuid4().hex
         self.h5_path = self.path.with_suffix(".h5")
         self.mesh = mesh
+        points, cell_type, cells, cd = _xdmf_mesh(mesh)
         self._rest = np.asarray(mesh.nodes, dtype=np.float64)
-        m = mesh_to_meshio(mesh)  # points, tetra block, "region" tags
-        cd = {"region": m.cell_data["region"][0]}
+        entity = "tetrahedron" if cell_type == "tetra" else cell_type
         for k, v in (cell_data or {}).items():
-            if k == "region":
-                raise ValueError("cell_data key 'region' is reserved for the region tags; rename it")
-            cd[k] = _xdmf_array(k, v, mesh.n_tets, "cell data")
+            if k in cd:
+                raise ValueError(f"cell_data key {k!r} is reserved for the region tags; rename it")
+            cd[k] = _xdmf_array(k, v, cells.shape[0], "cell data", entity)
         self._cell_data = cd
         self._static_attrs: list[ET.Element] | None = None
         self._times: list[float] = []
@@ -281,7 +306,7 @@ class XdmfSeriesWriter:
             w.h5_file.attrs["run_id"] = self.run_id
             ET.SubElement(w.domain, "Information", Name="run_id", Value=self.run_id)
             self._writer = w
-            w.write_points_cells(m.points, [(b.type, b.data) for b in m.cells])
+            w.write_points_cells(points, [(cell_type, cells)])
         except BaseException:
             self._abort_files(*sys.exc_info())
             raise
@@ -308,12 +333,13 @@ class XdmfSeriesWriter:
         if self._times and t <= self._times[-1]:
             raise ValueError(f"frame times must increase strictly: {t} after {self._times[-1]}")
         x = np.asarray(x, dtype=np.float64)
+        n = self._rest.shape[0]
         if x.shape != self._rest.shape:
-            raise ValueError(f"positions have shape {x.shape}; expected ({self.mesh.n_nodes}, 3) [m]")
+            raise ValueError(f"positions have shape {x.shape}; expected ({n}, 3) [m]")
         if "u" in point_data:
             raise ValueError("point data 'u' is reserved for the displacement x - X; rename it")
         pd = {"u": x - self._rest}
-        pd.update({k: _xdmf_array(k, v, self.mesh.n_nodes, "point data") for k, v in point_data.items()})
+        pd.update({k: _xdmf_array(k, v, n, "point data") for k, v in point_data.items()})
         w = self._writer
         if self._static_attrs is None:
             w.write_data(t, point_data=pd, cell_data={k: [v] for k, v in self._cell_data.items()})
@@ -399,7 +425,7 @@ class XdmfSeriesWriter:
 
 def write_xdmf_series(
     path: PathLike,
-    mesh: Mesh,
+    mesh: Mesh | SurfaceMesh,
     times: Any,
     positions: Any,
     point_data: Mapping[str, Any] | None = None,
@@ -408,21 +434,22 @@ def write_xdmf_series(
     """Write a whole XDMF time series at once (see :class:`XdmfSeriesWriter`); returns the
     ``.xdmf`` path.
 
-    ``times`` (F,) [s]; ``positions`` (F, N, 3) [m] (stored as displacement ``u``);
-    ``point_data`` name -> (F, N, ...) per-frame nodal arrays (SI units); ``cell_data``
-    name -> (T, ...) static per-tetrahedron arrays.
+    ``mesh``: a tetrahedral :class:`~tissuejax.mesh.Mesh` or a triangle
+    :class:`~tissuejax.mesh.SurfaceMesh`; ``times`` (F,) [s]; ``positions`` (F, N, 3) [m]
+    (stored as displacement ``u``); ``point_data`` name -> (F, N, ...) per-frame nodal arrays
+    (SI units); ``cell_data`` name -> static per-cell arrays (T, ...) or (F_tri, ...).
     """
     times = np.asarray(times, dtype=np.float64)
     if times.ndim != 1:
         raise ValueError(f"times must be (F,) [s], got shape {times.shape}")
-    f = times.shape[0]
+    f, n = times.shape[0], np.shape(mesh.nodes)[0]
     positions = np.asarray(positions, dtype=np.float64)
-    if positions.shape != (f, mesh.n_nodes, 3):
-        raise ValueError(f"positions have shape {positions.shape}; expected (F, N, 3) = ({f}, {mesh.n_nodes}, 3) [m]")
+    if positions.shape != (f, n, 3):
+        raise ValueError(f"positions have shape {positions.shape}; expected (F, N, 3) = ({f}, {n}, 3) [m]")
     pdata = {k: np.asarray(v) for k, v in (point_data or {}).items()}
     for k, v in pdata.items():
-        if v.shape[:2] != (f, mesh.n_nodes):
-            raise ValueError(f"point_data {k!r} has shape {v.shape}; expected (F, N, ...) = ({f}, {mesh.n_nodes}, ...)")
+        if v.shape[:2] != (f, n):
+            raise ValueError(f"point_data {k!r} has shape {v.shape}; expected (F, N, ...) = ({f}, {n}, ...)")
     with XdmfSeriesWriter(path, mesh, cell_data=cell_data) as w:
         for i in range(f):
             w.write(times[i], positions[i], **{k: v[i] for k, v in pdata.items()})
@@ -485,8 +512,11 @@ def _write_tree(group: h5py.Group, tree: Any) -> None:
             _create(group, key, value)
 
 
-def _read_tree(group: h5py.Group) -> dict[str, Any]:
-    return {k: _read_tree(v) if isinstance(v, h5py.Group) else _read_dataset(v) for k, v in group.items()}
+def read_tree(group: h5py.Group) -> dict[str, Any]:
+    """The nested dict stored under ``group`` (one HDF5 group per level, as ``/params``):
+    datasets as NumPy arrays (0-d ones as NumPy scalars), string datasets as ``str`` (or arrays
+    of ``str``)."""
+    return {k: read_tree(v) if isinstance(v, h5py.Group) else _read_dataset(v) for k, v in group.items()}
 
 
 def _open_checked(path: PathLike, fmt: str, what: str) -> tuple[h5py.File, Path]:
@@ -651,7 +681,7 @@ def write_results(
             if run_id is not None:
                 h.attrs["run_id"] = str(run_id)
             h.attrs.update(companions)
-            h.attrs.update(_provenance_attrs())
+            h.attrs.update(provenance_attrs())
             _create(h, "times", t)
             if pos is not None:
                 _create(h, "positions", pos)
@@ -759,7 +789,7 @@ def _read_results_file(h: h5py.File, path: Path, load_positions: bool) -> dict[s
             "tool_names": names,
             "solver_stats": {k: frames(f"solver/{k}") for k in h["solver"]},
             "outputs": {k: frames(f"outputs/{k}") for k in h["outputs"]},
-            "params": _read_tree(h["params"]),
+            "params": read_tree(h["params"]),
             "scene_text": _read_dataset(h["scene"]),
             "status": str(h.attrs["status"]),
             "message": str(h.attrs["message"]),
@@ -805,12 +835,27 @@ def save_state(
             h.attrs.update({"t": float(t), "step": int(step), "reason": str(reason)})
             if run_id is not None:
                 h.attrs["run_id"] = str(run_id)
-            h.attrs.update(_provenance_attrs())
+            h.attrs.update(provenance_attrs())
             _create(h, "x", xa)
             if va is not None:
                 _create(h, "v", va)
             _write_tree(h.create_group("extra"), extra if extra is not None else {})
     return path
+
+
+def save_failure(path: PathLike, err: Any, *, run_id: str | None = None) -> Path:
+    """Save the last good state a failed solve carries (a :class:`~tissuejax.errors.SolverError`:
+    ``err.state`` a dict with ``x`` (N, 3) [m] and optional ``t`` [s], ``v``, ``step``, or the
+    positions alone) with :func:`save_state`, the error message as the reason; returns the path
+    and sets ``err.path``.  Solvers never write files themselves: their callers do this."""
+    st = getattr(err, "state", None)
+    if st is None:
+        raise ResultsError(f"{type(err).__name__} carries no state to save")
+    st = st if isinstance(st, Mapping) else {"x": st}
+    out = save_state(path, t=float(st.get("t", 0.0)), x=st["x"], v=st.get("v"), step=int(st.get("step", 0)), reason=str(err), run_id=run_id)
+    with contextlib.suppress(AttributeError):
+        err.path = out
+    return out
 
 
 def load_state(path: PathLike) -> dict[str, Any]:
@@ -841,7 +886,7 @@ def _read_state_file(h: h5py.File, path: Path) -> dict[str, Any]:
             "v": v,
             "step": int(h.attrs["step"]),
             "reason": str(h.attrs["reason"]),
-            "extra": _read_tree(h["extra"]) if isinstance(h.get("extra"), h5py.Group) else {},
+            "extra": read_tree(h["extra"]) if isinstance(h.get("extra"), h5py.Group) else {},
             "attrs": _attrs(h),
         }
 
@@ -1267,3 +1312,4 @@ class Progress:
             self.file.flush()
         except (OSError, ValueError):  # closed or broken stream: stop drawing, keep running
             self.enabled = False
+

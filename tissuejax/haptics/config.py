@@ -57,7 +57,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .. import scene as sc
-from ..scene import SceneError, _boolean, _choice, _list, _real, _string, _Table, _vector
+from ..scene import SceneError, keys
 from .devices import DEVICE_TYPES, RECORDED_GAPS, DeviceLimits, Hand, Script
 from .local import MODEL_KINDS
 from .loop import PHYSICS_BACKENDS, LoopOptions
@@ -114,79 +114,79 @@ def _integer1(v: Any, path: str) -> int:
 
 
 def _parse_script(v: Any, path: str) -> Script:
-    t = _Table(v, path, SCRIPT_KEYS)
-    start = t.get("start", _vector(3))
+    t = keys.Table(v, path, SCRIPT_KEYS)
+    start = t.get("start", keys.vector(3))
     moves = []
-    for i, m in enumerate(_list(t.raw("moves", []), t.key_path("moves"), what="tables")):
-        mt = _Table(m, f"{t.key_path('moves')}[{i}]", MOVE_KEYS)
-        moves.append((mt.get("duration", _real(_POS)), mt.get("move", _vector(3), (0.0, 0.0, 0.0))))
+    for i, m in enumerate(keys.sequence(t.raw("moves", []), t.key_path("moves"), what="tables")):
+        mt = keys.Table(m, f"{t.key_path('moves')}[{i}]", MOVE_KEYS)
+        moves.append((mt.get("duration", keys.real(_POS)), mt.get("move", keys.vector(3), (0.0, 0.0, 0.0))))
     if not moves:
         raise SceneError(f"{t.key_path('moves')} needs at least one {{duration, move}} entry")
-    return Script.from_segments(start, moves, t.get("repeat", _boolean, False))
+    return Script.from_segments(start, moves, t.get("repeat", keys.boolean, False))
 
 
 def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, physics_overrides: Sequence[str] = ()) -> HapticScene:
     """Validate a haptic scene's TOML table tree (module docstring)."""
-    top = _Table(raw, "", TOP_KEYS)
-    h = _Table(top.get("haptic", lambda v, p: v), "haptic", HAPTIC_KEYS)
-    name = h.get("name", _string, default_name)
-    ppath = Path(h.get("physics", _string))
+    top = keys.Table(raw, "", TOP_KEYS)
+    h = keys.Table(top.get("haptic", lambda v, p: v), "haptic", HAPTIC_KEYS)
+    name = h.get("name", keys.string, default_name)
+    ppath = Path(h.get("physics", keys.string))
     if not ppath.is_absolute():
         ppath = base_dir / ppath
     if not ppath.is_file():
         raise SceneError(f"haptic.physics: physics scene file not found: {ppath}")
     physics = sc.load_scene(ppath, list(physics_overrides))
-    tool = h.get("tool", _string, None)
-    model = h.get("model", _choice(MODEL_KINDS), "plane")
-    duration = h.get("duration", _real(_POS), 10.0)
-    lt = _Table(top.raw("loop", {}), "loop", LOOP_KEYS)
+    tool = h.get("tool", keys.string, None)
+    model = h.get("model", keys.choice(MODEL_KINDS), "plane")
+    duration = h.get("duration", keys.real(_POS), 10.0)
+    lt = keys.Table(top.raw("loop", {}), "loop", LOOP_KEYS)
     try:
         loop = LoopOptions(
-            haptic_rate=lt.get("haptic_rate", _real("[100, 10000]"), 1000.0),
-            physics_rate=lt.get("physics_rate", _real("[1, 1000]"), 60.0),
+            haptic_rate=lt.get("haptic_rate", keys.real("[100, 10000]"), 1000.0),
+            physics_rate=lt.get("physics_rate", keys.real("[1, 1000]"), 60.0),
             model=model,
-            k_initial=lt.get("k_initial", _real(_POS), 300.0),
-            k_min=lt.get("k_min", _real("[0, inf)"), 20.0),
+            k_initial=lt.get("k_initial", keys.real(_POS), 300.0),
+            k_min=lt.get("k_min", keys.real("[0, inf)"), 20.0),
             stiffness_every=lt.get("stiffness_every", _integer1, 1),
-            spin=lt.get("spin", _real("[0, 0.01]"), None),
-            priority=lt.get("priority", _choice(("auto", "fifo", "normal")), "auto"),
-            sphere_radius=lt.get("sphere_radius", _real(_POS), None),
-            physics_backend=lt.get("physics_backend", _choice(PHYSICS_BACKENDS), "process"),
-            cpu_affinity=lt.get("cpu_affinity", _boolean, True),
+            spin=lt.get("spin", keys.real("[0, 0.01]"), None),
+            priority=lt.get("priority", keys.choice(("auto", "fifo", "normal")), "auto"),
+            sphere_radius=lt.get("sphere_radius", keys.real(_POS), None),
+            physics_backend=lt.get("physics_backend", keys.choice(PHYSICS_BACKENDS), "process"),
+            cpu_affinity=lt.get("cpu_affinity", keys.boolean, True),
             watchdog_ticks=lt.get("watchdog_ticks", _integer1, 10),
-            physics_timeout=lt.get("physics_timeout", _real("(0, 60]"), 0.5),
+            physics_timeout=lt.get("physics_timeout", keys.real("(0, 60]"), 0.5),
         )
     except ValueError as err:
         if isinstance(err, SceneError):
             raise
         raise SceneError(f"loop: {err}") from None
-    dt = _Table(top.raw("device", {}), "device", DEVICE_KEYS)
-    dtype = dt.get("type", _choice(DEVICE_TYPES), "simulated")
-    limits = DeviceLimits(dt.get("max_force", _real(_POS), 7.0), dt.get("max_stiffness", _real(_POS), 1000.0), dt.get("max_force_step", _real(_POS), 0.5),
-                          dt.get("max_speed", _real(_POS), 5.0), dt.get("stale_after", _real(_POS), 0.02))
+    dt = keys.Table(top.raw("device", {}), "device", DEVICE_KEYS)
+    dtype = dt.get("type", keys.choice(DEVICE_TYPES), "simulated")
+    limits = DeviceLimits(dt.get("max_force", keys.real(_POS), 7.0), dt.get("max_stiffness", keys.real(_POS), 1000.0), dt.get("max_force_step", keys.real(_POS), 0.5),
+                          dt.get("max_speed", keys.real(_POS), 5.0), dt.get("stale_after", keys.real(_POS), 0.02))
     script = _parse_script(dt.raw("script"), "device.script") if dt.has("script") else None
     hand: Hand | None = Hand()
     if dt.has("hand"):
-        ht = _Table(dt.raw("hand"), "device.hand", HAND_KEYS)
-        hand = Hand(ht.get("mass", _real(_POS), 0.1), ht.get("stiffness", _real("[0, inf)"), 300.0), ht.get("damping", _real("[0, inf)"), 6.0))
-        if not ht.get("enabled", _boolean, True):
+        ht = keys.Table(dt.raw("hand"), "device.hand", HAND_KEYS)
+        hand = Hand(ht.get("mass", keys.real(_POS), 0.1), ht.get("stiffness", keys.real("[0, inf)"), 300.0), ht.get("damping", keys.real("[0, inf)"), 6.0))
+        if not ht.get("enabled", keys.boolean, True):
             hand = None
     recorded, rrep, rgaps = None, False, {"gaps": "refuse", "max_gap": 0.05}
     if dt.has("recorded"):
-        rt = _Table(dt.raw("recorded"), "device.recorded", RECORDED_KEYS)
-        recorded = Path(rt.get("file", _string))
+        rt = keys.Table(dt.raw("recorded"), "device.recorded", RECORDED_KEYS)
+        recorded = Path(rt.get("file", keys.string))
         recorded = recorded if recorded.is_absolute() else base_dir / recorded
-        rrep = rt.get("repeat", _boolean, False)
-        rgaps = {"gaps": rt.get("gaps", _choice(RECORDED_GAPS), "refuse"), "max_gap": rt.get("max_gap", _real(_POS), 0.05)}
+        rrep = rt.get("repeat", keys.boolean, False)
+        rgaps = {"gaps": rt.get("gaps", keys.choice(RECORDED_GAPS), "refuse"), "max_gap": rt.get("max_gap", keys.real(_POS), 0.05)}
     mapping = {}
     if dt.has("mapping"):
-        mt = _Table(dt.raw("mapping"), "device.mapping", MAPPING_KEYS)
-        mapping = {"origin": mt.get("origin", _vector(3), (0.0, 0.0, 0.0)), "scale": mt.get("scale", _real(_POS), 1.0)}
+        mt = keys.Table(dt.raw("mapping"), "device.mapping", MAPPING_KEYS)
+        mapping = {"origin": mt.get("origin", keys.vector(3), (0.0, 0.0, 0.0)), "scale": mt.get("scale", keys.real(_POS), 1.0)}
     echo = None
     if top.has("echo"):
-        et = _Table(top.raw("echo"), "echo", ECHO_KEYS)
-        echo = {"atlas": et.get("atlas", _string), "probe_area": et.get("probe_area", _real(_POS)), "frames": et.get("frames", _integer1, 4)}
-    return HapticScene(name, h.get("description", _string, ""), physics, ppath, tool, model, duration, loop, dtype, limits, script, hand, recorded, rrep, mapping, echo, base_dir, text,
+        et = keys.Table(top.raw("echo"), "echo", ECHO_KEYS)
+        echo = {"atlas": et.get("atlas", keys.string), "probe_area": et.get("probe_area", keys.real(_POS)), "frames": et.get("frames", _integer1, 4)}
+    return HapticScene(name, h.get("description", keys.string, ""), physics, ppath, tool, model, duration, loop, dtype, limits, script, hand, recorded, rrep, mapping, echo, base_dir, text,
                        recorded_gaps=rgaps)
 
 
@@ -203,7 +203,7 @@ def list_builtin() -> list[str]:
 def builtin_path(name: str) -> Path:
     names = list_builtin()
     if name not in names:
-        close = sc._closest(name, names)
+        close = keys.closest(name, names)
         raise SceneError(f"unknown built-in haptic scene {name!r}{f' (did you mean {close!r}?)' if close else ''}; built-in haptic scenes: {', '.join(names)}")
     return Path(str(resources.files("tissuejax") / "scenes" / "haptic" / f"{name}.toml"))
 
@@ -246,13 +246,22 @@ def physics_recipe(hs: HapticScene):
 
 
 def make_physics(hs: HapticScene):
-    """Build the physics scene and its adapter (FEM / mass-spring scenes via
-    :func:`tissuejax.scene.build`)."""
-    from .physics import SceneAdapter
+    """Build the physics scene and its adapter: FEM / mass-spring scenes
+    (:func:`tissuejax.scene.build`) step implicitly under :class:`~.physics.SceneAdapter`; a
+    long-element scene (``model = "lem"``, built by its body kind) is solved statically at
+    each physics step under :class:`~.physics.LEMAdapter`, with the scene's tool following
+    the device."""
+    from .physics import LEMAdapter, SceneAdapter
 
     built = sc.build(hs.physics)
     try:
-        return SceneAdapter(built, hs.tool, hs.loop.physics_rate, sphere_radius=hs.loop.sphere_radius)
+        if isinstance(built, sc.Built):
+            return SceneAdapter(built, hs.tool, hs.loop.physics_rate, sphere_radius=hs.loop.sphere_radius)
+        if getattr(built, "tool", None) is None:
+            raise ValueError("a long-element physics scene needs a [[tool]] for the haptic point to drive")
+        if hs.tool is not None and hs.tool != built.tool_name:
+            raise ValueError(f"haptic.tool = {hs.tool!r} but the long-element scene's tool is {built.tool_name!r}")
+        return LEMAdapter(built.body, built.params, built.tool, hs.loop.physics_rate, sphere_radius=hs.loop.sphere_radius)
     except ValueError as err:
         raise SceneError(f"{hs.physics_path.name}: {err}") from None
 

@@ -667,7 +667,7 @@ class SurfaceTopology:
             vf[b].append(f)
             vf[c].append(f)
         rings = []
-        for f, (a, b, c) in enumerate(tri.tolist()):
+        for a, b, c in tri.tolist():
             rings.append(sorted(set(vf[a]) | set(vf[b]) | set(vf[c])) )
         R = max(len(r) for r in rings)
         ring = -np.ones((tri.shape[0], R), dtype=np.int64)

@@ -6,7 +6,6 @@ the other's internals through this module).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 from ..errors import HapticLoopError
 from .local import MODEL_KINDS

@@ -1,12 +1,15 @@
 """Parameter identification from recorded indentation / compression data (SPEC §2.5).
 
 ``fit(recording, model="mass-spring" | "fem" | "lem", method="lm" | "adam-lbfgs")`` fits a
-registered forward model (:mod:`.models`) to a :class:`tissuejax.recording.Recording` with exact
-derivatives through the equilibrium solves; :mod:`.report` writes the JSON report and the PNG.
+forward model registered in :mod:`.registry` (interface and shared helpers in :mod:`.base`) to a
+:class:`tissuejax.recording.Recording` with exact derivatives through the equilibrium solves;
+:mod:`.report` writes the JSON report and the PNG.
 """
 
 from .fit import FitResult, Problem, fit, pack, predict
-from .models import MODELS, FEMModel, MassSpringThigh, Model, ModelError, Param, lem_available, make_model, register_model
+from .base import Model, ModelError, Param
+from .models import FEMModel, MassSpringThigh
+from .registry import MODELS, lem_available, make_model, register_model
 from . import geometry, synthetic, viscous
 
 __all__ = ["fit", "FitResult", "Problem", "pack", "predict", "MODELS", "Model", "ModelError", "Param", "MassSpringThigh", "FEMModel",

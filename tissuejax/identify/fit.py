@@ -39,8 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..precision import require_x64
 from ..recording import Recording
-from .models import Model, make_model, to_physical, to_unconstrained
+from .base import Model, to_physical, to_unconstrained
+from .registry import make_model
 from .viscous import qlv
 
 __all__ = ["TrialData", "pack", "column_groups", "predict", "Problem", "FitResult", "fit", "levenberg_marquardt", "adam_lbfgs"]
@@ -565,7 +567,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     the LEM's contact active sets and solver tolerances give a ripple of ~3e-6 of the cost,
     and the fit used to spend twelve calls raising μ there); an exact fit (cost 0).
 
-    ``scale_step``: parameters marked ``scale`` (:class:`~tissuejax.identify.models.Param`:
+    ``scale_step``: parameters marked ``scale`` (:class:`~tissuejax.identify.base.Param`:
     moduli, stiffnesses, damping coefficients, in which the force is homogeneous of degree one)
     are first rescaled jointly by the Gauss–Newton factor λ (:func:`_scale_step`), when
     |ln λ| > ``max_step`` — a start whose overall stiffness is off by more than LM's cap, which
@@ -944,6 +946,7 @@ def fit(rec: Recording, model: str | Model = "mass-spring", *, method: str = "lm
     ``starts`` > 1 adds random starts z₀ + N(0, spread²) in the unconstrained space and keeps
     the best; ``smooth`` is γ of the smoothness prior; ``init`` overrides start values
     (physical units).  Returns a :class:`FitResult`."""
+    require_x64("parameter identification")
     t_all = time.perf_counter()
     m = make_model(model, rec, **dict(model_options or {})) if isinstance(model, str) else model
     data = pack(rec, sigma)

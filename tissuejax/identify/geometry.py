@@ -13,6 +13,8 @@ generator uses a larger, finer sector than the fitted model).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import jax.numpy as jnp
 
@@ -20,7 +22,7 @@ from .. import tools
 from ..mesh import Mesh, SurfaceMesh, box
 from ..recording import Probe, RecordingError
 
-__all__ = ["probe_tool", "thigh_sector", "outer_surface_areas", "cylinder_surface", "cylinder_patch", "angle_weights", "site_angle"]
+__all__ = ["probe_tool", "thigh_sector", "outer_surface_areas", "cylinder_surface", "cylinder_patch", "angle_weights", "site_angle", "rotation_z"]
 
 
 def probe_tool(probe: Probe, contact_point, direction, axis, depth):
@@ -146,6 +148,13 @@ def cylinder_patch(radius: float, half_angle: float, half_length: float, n_theta
             a, b, c, d = nid(j, k), nid(j + 1, k), nid(j + 1, k + 1), nid(j, k + 1)
             tris += [(a, b, c), (a, c, d)]
     return SurfaceMesh.from_triangles(nodes, np.asarray(tris))
+
+
+def rotation_z(phi: float) -> np.ndarray:
+    """The rotation R_z(φ) (3, 3) by φ [rad] about the z axis (the thigh axis):
+    rows (cos φ, −sin φ, 0), (sin φ, cos φ, 0), (0, 0, 1)."""
+    c, s = math.cos(phi), math.sin(phi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def site_angle(point, axis_point=(0.0, 0.0, 0.0), axis_dir=(0.0, 0.0, 1.0)) -> float:

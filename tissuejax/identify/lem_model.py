@@ -74,7 +74,7 @@ from .. import tools
 from ..lem.contact import ray_interval_jit
 from ..recording import Recording
 from . import geometry as G
-from .models import Model, ModelError, Param, _depth_grids, _max_time_span, _prony_params, _rotation_z, _thigh_args, site_moduli_dependence
+from .base import Model, ModelError, Param, depth_grids, max_time_span, prony_params, site_moduli_dependence, thigh_args
 
 __all__ = ["LEMModel", "lem_tool"]
 
@@ -201,7 +201,7 @@ class LEMModel(Model):
             raise ModelError(f"prony must be an integer ≥ 0 (number of QLV Prony terms), got {prony!r}")
         self.n_prony = int(prony)
         self.viscosity = "qlv" if self.n_prony > 0 else "none"
-        self.grid = _depth_grids(rec, n_depths)
+        self.grid = depth_grids(rec, n_depths)
         dmax = float(self.grid.max())
         S_ = len(rec.sites)
         pr = rec.probe
@@ -224,7 +224,7 @@ class LEMModel(Model):
         self.site_angles = np.zeros(S_)
         poses = []
         if self.mode == "sector":
-            a = _thigh_args(rec, self.name)
+            a = thigh_args(rec, self.name)
             sec = {"half_angle_deg": 40.0, "half_length": 0.045}
             unknown = set(dict(sector or {})) - set(sec)
             if unknown:
@@ -265,7 +265,7 @@ class LEMModel(Model):
 
             for k, site in enumerate(rec.sites):
                 self.site_angles[k] = G.site_angle(site.contact_point)
-                Rm = _rotation_z(-self.site_angles[k])
+                Rm = G.rotation_z(-self.site_angles[k])
                 cp = Rm @ np.asarray(site.contact_point, float)
                 cp[2] = 0.0
                 d, ax = Rm @ np.asarray(site.direction, float), Rm @ np.asarray(site.axis, float)
@@ -309,7 +309,7 @@ class LEMModel(Model):
         self.thickness = float(max(4.0 * dmax, pr.width or 0.0, pr.radius or 0.0, 4.0 * s0))
         # ---- the body; the spacing is shrunk (×0.97) while a ray grazes the deepest tool's edge ------
         s = s0
-        for attempt in range(8):
+        for _ in range(8):
             mesh, self._sector = make_mesh(s)
             try:
                 body = lem.build(mesh, s, families=fams, mode="anchored", support=support, E=1.0, tension=0.0)
@@ -372,7 +372,7 @@ class LEMModel(Model):
                 ps.append(Param(f"E_{r}", "Pa", E0, doc=f"LEM elasticity of the elements in region {r}", scale=True))
         if self.fit_tension:
             ps.append(Param("tension", "N/m", tension0, doc="surface-tension spring constant k_T between neighbouring elements (uniform)", scale=True))
-        ps += _prony_params(self.n_prony, _max_time_span(rec))
+        ps += prony_params(self.n_prony, max_time_span(rec))
         self.params = tuple(ps)
         self.n_solves_per_call = S_ * (n_depths - 1)
         probe_as = {"sphere": "sphere", "flat_punch": "flat punch", "platen": "plane",

@@ -1,176 +1,31 @@
-r"""Forward models that predict a recording's forces from physical parameters, and the registry
-that :func:`tissuejax.identify.fit` picks them from (``MODELS``; ``register_model`` plugs in
-another, e.g. the LEM).
+r"""The mass-spring thigh and FEM forward models of parameter identification (the interface they
+implement, :class:`~tissuejax.identify.base.Model`, and the helpers they share with the LEM
+model live in :mod:`.base`; :mod:`.registry` looks them up by name).
 
-Every model turns a :class:`~tissuejax.recording.Recording` into
-
-* ``params``: a tuple of :class:`Param` (name, SI unit, start value, bounds, re-parametrisation);
-* ``grid`` (S, n_d): for each site a depth grid 0 = δ_0 < … < δ_{n_d−1} = the deepest recorded
-  displacement at that site [m];
-* ``curves(p) -> (F_e (S, n_d) [N], C (S, n_d) [N·s/m] or None)``: the static force–depth curve
-  of every site from equilibrium solves at the grid depths (pure JAX; ``jax.jvp``/``jax.grad``
-  go through the solves by implicit differentiation) and, for the mass-spring model, the
-  probe-level damping coefficient;
-* ``viscosity``: ``"none"``, ``"damping"`` (F = F_e + C δ̇) or ``"qlv"`` (Prony QLV, parameters
-  ``g1, tau1, …``).
-
-:func:`tissuejax.identify.fit.predict` interpolates F_e in δ to every sample and applies the rate
-model; the force is clipped at 0 (a probe cannot pull on the tissue: contact is lost).
+Each predicts a recording's static force–depth curves F_e (S, n_d) [N] from equilibrium solves
+at the depth grid (``solvers.static.equilibrium`` in a ``lax.scan``, implicit-function
+derivatives), and the mass-spring network also its probe-level damping C (S, n_d) [N·s/m].
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Callable, Mapping, Sequence
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ModelError
 from .. import terms, tools
 from ..models import fem, springs
-from ..recording import Recording, RecordingError
+from ..recording import Recording
 from ..solvers import static
 from ..solvers import system as S
 from ..solvers.newton import NewtonOptions
 from . import geometry as G
+from .base import Model, ModelError, Param, depth_grids, max_time_span, prony_params, site_moduli_dependence, thigh_args, to_physical, to_unconstrained
 
-__all__ = ["Param", "Model", "MassSpringThigh", "FEMModel", "MODELS", "register_model", "make_model", "ModelError"]
-
-
-@dataclasses.dataclass(frozen=True)
-class Param:
-    """One fitted parameter.  ``transform``: ``"log"`` p = p₀ e^z (positive, unbounded above);
-    ``"bounded"`` p = lo + (hi − lo) σ(z); ``"logbounded"`` ln p = ln lo + (ln hi − ln lo) σ(z).
-    ``group``: parameters of one group form a periodic chain around the sites (smoothness
-    prior γ Σ (z_{s+1} − z_s)²).  ``scale``: the model's force is (nearly) homogeneous of degree
-    one in the parameters so marked, jointly — F(λ p_S) = λ F(p_S) for elastic moduli, spring
-    stiffnesses and damping coefficients under a prescribed displacement — so LM's first trial
-    can rescale them together (:func:`tissuejax.identify.fit._scale_step`)."""
-
-    name: str
-    unit: str
-    init: float
-    lower: float = 0.0
-    upper: float = math.inf
-    transform: str = "log"
-    group: str | None = None
-    doc: str = ""
-    scale: bool = False
-
-    def __post_init__(self):
-        if self.transform not in ("log", "bounded", "logbounded"):
-            raise ModelError(f"parameter {self.name}: unknown transform {self.transform!r}")
-        if self.transform != "log" and not (self.lower < self.init < self.upper):
-            raise ModelError(f"parameter {self.name}: start value {self.init} must lie strictly inside ({self.lower}, {self.upper}) {self.unit}")
-        if self.transform in ("log", "logbounded") and self.init <= 0:
-            raise ModelError(f"parameter {self.name}: start value must be > 0, got {self.init}")
-
-
-def to_physical(params: tuple[Param, ...], z):
-    """Physical values (dict name → scalar) from the unconstrained vector z (P,)."""
-    out = {}
-    for i, p in enumerate(params):
-        zi = z[i]
-        if p.transform == "log":
-            out[p.name] = p.init * jnp.exp(zi)
-        elif p.transform == "bounded":
-            out[p.name] = p.lower + (p.upper - p.lower) * jax.nn.sigmoid(zi)
-        else:
-            lo, hi = math.log(p.lower), math.log(p.upper)
-            out[p.name] = jnp.exp(lo + (hi - lo) * jax.nn.sigmoid(zi))
-    return out
-
-
-def to_unconstrained(params: tuple[Param, ...], values: Mapping[str, float]) -> np.ndarray:
-    """Inverse of :func:`to_physical` (host NumPy); values outside the bounds are an error."""
-    z = np.zeros(len(params))
-    for i, p in enumerate(params):
-        v = float(values[p.name])
-        if p.transform == "log":
-            if v <= 0:
-                raise ModelError(f"parameter {p.name} must be > 0 {p.unit}, got {v}")
-            z[i] = math.log(v / p.init)
-        else:
-            if not (p.lower < v < p.upper):
-                raise ModelError(f"parameter {p.name} = {v} {p.unit} is outside its bounds ({p.lower}, {p.upper})")
-            if p.transform == "bounded":
-                u = (v - p.lower) / (p.upper - p.lower)
-            else:
-                u = (math.log(v) - math.log(p.lower)) / (math.log(p.upper) - math.log(p.lower))
-            z[i] = math.log(u / (1.0 - u))
-    return z
-
-
-class Model:
-    """Base class (module docstring).  Subclasses set ``name``, ``params``, ``grid``,
-    ``viscosity`` and implement ``curves``."""
-
-    name = "model"
-    viscosity = "none"
-    params: tuple[Param, ...] = ()
-    grid: np.ndarray
-    n_solves_per_call: int = 0
-
-    def curves(self, p: Mapping[str, jax.Array]):  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    #: whether :meth:`curves_state` exists (the identifier then warm-starts its equilibria)
-    warm_start = False
-
-    def curves_state(self, p: Mapping[str, jax.Array], start=None):  # pragma: no cover - optional
-        """(curves(p), state): state = (X (S, n, N, 3) the equilibria [m], f_ref (S, n) [N] their
-        force scales, ok (S, n) converged); ``start`` = (X₀, f_ref, cold) with cold a (traced)
-        bool: false warm-starts every equilibrium from X₀ (e.g. the last state plus its
-        first-order change), true (or ``start`` None) runs the depth continuation from rest.
-        The curves do not depend on the start beyond the solver tolerance."""
-        raise NotImplementedError
-
-    def site_dependence(self) -> np.ndarray | None:
-        """(S, P) bool: which parameters the curves of each site depend on, or None (every site
-        on every parameter).  Declared structure lets the Jacobian group parameters that no site
-        shares into one forward-mode direction (:func:`tissuejax.identify.fit.column_groups`)."""
-        return None
-
-    def prony(self, p):
-        """(g (n,), τ (n,)) of the QLV relaxation from the parameter dict."""
-        n = sum(1 for q in self.params if q.name.startswith("g") and q.name[1:].isdigit())
-        return jnp.stack([p[f"g{i + 1}"] for i in range(n)]), jnp.stack([p[f"tau{i + 1}"] for i in range(n)])
-
-    def settings(self) -> dict:
-        return {"model": self.name, "viscosity": self.viscosity}
-
-
-def _prony_params(n: int, t_span: float) -> list[Param]:
-    """Prony weights g_i ∈ (0, 0.9/n) and log-spaced relaxation-time windows within the data span."""
-    out = []
-    edges = np.geomspace(0.02, max(10.0 * t_span, 1.0), n + 1)
-    for i in range(n):
-        lo, hi = edges[i], edges[i + 1]
-        out.append(Param(f"g{i + 1}", "1", 0.2 / n if n else 0.2, 0.0, 0.9 / n, "bounded", doc=f"QLV Prony weight {i + 1}"))
-        out.append(Param(f"tau{i + 1}", "s", float(np.sqrt(lo * hi)), float(lo), float(hi), "logbounded", doc=f"QLV relaxation time {i + 1}"))
-    return out
-
-
-def _depth_grids(rec: Recording, n_depths: int) -> np.ndarray:
-    grids = []
-    for s in rec.sites:
-        dmax = max(float(np.max(t.displacement)) for t in s.trials)
-        if dmax <= 0:
-            raise RecordingError(f"sites/{s.name}: the displacement never goes into the specimen (max {dmax} m); check the sign (+ = into the specimen) and the units")
-        grids.append(np.linspace(0.0, dmax, n_depths))
-    return np.asarray(grids)
-
-
-def _thigh_args(rec: Recording, model: str) -> dict:
-    sp = rec.specimen
-    if sp.generator != "thigh":
-        raise ModelError(f"the {model} model of a thigh needs specimen generator 'thigh' (got {sp.generator or sp.file!r}); use --model fem for other specimens")
-    a = {"bone_radius": 0.015, "outer_radius": 0.075, "length": 0.20, "skin_thickness": 0.002}
-    a.update({k: v for k, v in dict(sp.args).items() if k in a})
-    return a
+__all__ = ["Param", "Model", "MassSpringThigh", "FEMModel", "ModelError", "to_physical", "to_unconstrained"]
 
 
 def _static_path(system, opts, params_at, x0, depths, start=None):
@@ -197,18 +52,6 @@ def _static_path(system, opts, params_at, x0, depths, start=None):
     return X, ok, fr
 
 
-def site_moduli_dependence(W_el, params: Sequence["Param"], rec: Recording) -> np.ndarray:
-    """(S, P) site dependence of a model whose element moduli at site s are W_el[s] @ E_sites
-    (W_el (S, n_elements, S) angular weights; parameters ``E_tissue[<site>]``): site s depends
-    on the site moduli whose weights reach one of its elements, and on every other parameter."""
-    reach = np.asarray(W_el).max(axis=1) > 0  # (S, S)
-    names = [f"E_tissue[{q.name}]" for q in rec.sites]
-    dep = np.ones((reach.shape[0], len(params)), bool)
-    for k, q in enumerate(params):
-        if q.name in names:
-            dep[:, k] = reach[:, names.index(q.name)]
-    return dep
-
 
 def _initial_stiffness(rec: Recording) -> float:
     """Secant stiffness F/δ [N/m] at the deepest point of the loading curves (mean over sites)."""
@@ -221,8 +64,6 @@ def _initial_stiffness(rec: Recording) -> float:
     return float(np.median(ks)) if ks else 100.0
 
 
-def _max_time_span(rec: Recording) -> float:
-    return max(float(t.time[-1] - t.time[0]) for s in rec.sites for t in s.trials)
 
 
 # ------------------------------------------------------------------------------------------
@@ -279,7 +120,7 @@ class MassSpringThigh(Model):
     def __init__(self, rec: Recording, *, n_theta: int = 20, n_z: int = 16, half_angle: float = np.deg2rad(27.0),
                  half_length: float = 0.04, n_depths: int = 12, contact_stiffness: float = 1e8, contact_eps: float = 2e-4,
                  law: str = "hyperbolic", shear_ratio: float = 100.0, linear: str = "cg"):
-        a = _thigh_args(rec, self.name)
+        a = thigh_args(rec, self.name)
         if rec.protocol != "indentation":
             raise ModelError("the mass-spring thigh model fits indentation recordings (protocol 'indentation')")
         self.rec = rec
@@ -309,10 +150,10 @@ class MassSpringThigh(Model):
         self.opts = NewtonOptions(linear=linear, precond="block_jacobi", rtol=1e-8, atol=1e-12, max_iter=30, lin_rtol=1e-8,
                                   project=False, tangent_rtol=1e-9)
         self.contact = {"stiffness": jnp.asarray(contact_stiffness), "eps": jnp.asarray(contact_eps)}
-        self.grid = _depth_grids(rec, n_depths)
+        self.grid = depth_grids(rec, n_depths)
         poses = []
         for s_, site in enumerate(rec.sites):
-            Rm = _rotation_z(-self.site_angles[s_])
+            Rm = G.rotation_z(-self.site_angles[s_])
             cp = Rm @ np.asarray(site.contact_point, float)
             cp[2] = 0.0
             poses.append((cp, Rm @ np.asarray(site.direction, float), Rm @ np.asarray(site.axis, float)))
@@ -415,11 +256,6 @@ class MassSpringThigh(Model):
 
 
 # ------------------------------------------------------------------------------------------
-def _rotation_z(phi: float) -> np.ndarray:
-    c, s = math.cos(phi), math.sin(phi)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class FEMModel(Model):
     r"""Tetrahedral FEM (any law of :mod:`tissuejax.models.fem`, default stable neo-Hookean) with
     Young's moduli per region (``tissue``/``skin`` for a thigh) — homogeneous or, with
@@ -471,14 +307,14 @@ class FEMModel(Model):
             prony = 2 if len(speeds) > 1 else 0
         self.n_prony = int(prony)
         self.viscosity = "qlv" if self.n_prony > 0 else "none"
-        self.grid = _depth_grids(rec, n_depths)
+        self.grid = depth_grids(rec, n_depths)
         self.contact = {"stiffness": jnp.asarray(contact_stiffness), "eps": jnp.asarray(contact_eps)}
         self.mode = "platen" if rec.protocol == "platen_compression" else ("sector" if rec.specimen.generator == "thigh" and mesh is None else "mesh")
         # exact tangents (project=False) keep the compiled solve small (the PSD projection of
         # the element Hessians is a large kernel); project="auto" is an option for hard contact
         self.opts = NewtonOptions(linear="direct", rtol=1e-8, atol=1e-12, max_iter=40, project=project)
         if self.mode == "sector":
-            a = _thigh_args(rec, self.name)
+            a = thigh_args(rec, self.name)
             sec = dict(bone_radius=a["bone_radius"], outer_radius=a["outer_radius"], skin_thickness=a["skin_thickness"],
                        n_r=5, n_theta=12, n_z=10)
             sec.update(dict(sector or {}))
@@ -558,7 +394,7 @@ class FEMModel(Model):
         for s, site in zip(range(S_), rec.sites):
             cp, d, ax = (np.asarray(v, float) for v in (site.contact_point, site.direction, site.axis))
             if self.mode == "sector":
-                Rm = _rotation_z(-self.site_angles[s])
+                Rm = G.rotation_z(-self.site_angles[s])
                 cp = Rm @ cp
                 cp[2] = 0.0
                 d, ax = Rm @ d, Rm @ ax
@@ -590,7 +426,7 @@ class FEMModel(Model):
         if fit_nu:
             ps.append(Param("nu", "1", nu, 0.0, 0.4999, "bounded", doc="Poisson's ratio"))
         self.nu_fixed = None if fit_nu else nu
-        ps += _prony_params(self.n_prony, _max_time_span(rec))
+        ps += prony_params(self.n_prony, max_time_span(rec))
         self.params = tuple(ps)
         # element → site-angle interpolation for E_mode = "sites"
         if self.mode == "sector":
@@ -695,38 +531,3 @@ class FEMModel(Model):
 
         Fe, state = jax.vmap(one_site)(Es, cp, dd, ax, grid, None if start is None else (start[0], start[1], jnp.broadcast_to(start[2], (grid.shape[0],))))
         return (Fe, None), state
-
-
-# ------------------------------------------------------------------------------------------
-MODELS: dict[str, Callable[..., Model]] = {"mass-spring": MassSpringThigh, "fem": FEMModel}
-
-
-def register_model(name: str, factory: Callable[..., Model]) -> None:
-    """Add a model: ``factory(recording, **options) -> Model``."""
-    MODELS[name] = factory
-
-
-def lem_available() -> tuple[bool, str]:
-    """(True, "") when :mod:`tissuejax.lem` imports and provides the contracted API."""
-    try:
-        from .. import lem  # noqa: F401
-    except Exception as err:  # pragma: no cover - depends on the LEM package
-        return False, f"tissuejax.lem is not importable ({type(err).__name__}: {err})"
-    missing = [n for n in ("build", "make_params", "solve") if not hasattr(lem, n)]
-    if missing:
-        return False, f"tissuejax.lem lacks {missing}"
-    return True, ""
-
-
-def make_model(name: str, rec: Recording, **options) -> Model:
-    """The registered model ``name`` for ``rec`` (``ModelError`` naming the choices)."""
-    if name == "lem" and "lem" not in MODELS:
-        ok, why = lem_available()
-        if not ok:
-            raise ModelError(f"the LEM model is not available: {why}")
-        from .lem_model import LEMModel  # the adapter (tissuejax.lem → Model), imported only when asked for
-
-        register_model("lem", LEMModel)
-    if name not in MODELS:
-        raise ModelError(f"unknown model {name!r}; choose one of {sorted(set(MODELS) | {'lem'})}")
-    return MODELS[name](rec, **options)

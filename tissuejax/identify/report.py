@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .fit import FitResult
-from .models import to_physical
+from .base import to_physical
 
-__all__ = ["summarize", "write_json", "plot_fit", "write_report", "truth_value"]
+__all__ = ["summarize", "write_json", "json_ready", "plot_fit", "write_report", "truth_value"]
 
 CORR_FLAG = 0.95
 REL_SE_FLAG = 0.5
@@ -160,14 +160,15 @@ def summarize(res: FitResult) -> dict[str, Any]:
     return out
 
 
-def _clean(o):
-    """JSON-ready copy: arrays → lists, non-finite floats → None."""
+def json_ready(o):
+    """A JSON-ready copy of ``o``: dict keys → str, tuples and arrays → lists, NumPy scalars →
+    Python numbers, non-finite floats → None, other objects → their ``str``."""
     if isinstance(o, dict):
-        return {str(k): _clean(v) for k, v in o.items()}
+        return {str(k): json_ready(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
+        return [json_ready(v) for v in o]
     if isinstance(o, np.ndarray):
-        return _clean(o.tolist())
+        return json_ready(o.tolist())
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         o = o.item()
     if isinstance(o, float) and not math.isfinite(o):
@@ -183,7 +184,7 @@ def write_json(summary: dict, path: str | Path) -> Path:
 
     path = Path(path)
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_clean(summary), indent=1, allow_nan=False))
+        tmp.write_text(json.dumps(json_ready(summary), indent=1, allow_nan=False))
     return path
 
 

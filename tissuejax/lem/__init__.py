@@ -14,8 +14,9 @@ Usage::
 Modules: :mod:`.geometry` (surface checks, ray casting, liver-like generators), :mod:`.build`
 (:class:`LEMBody`, :func:`build`, :func:`make_params`, :func:`rebuild`), :mod:`.solve`
 (:func:`factorize`, :func:`solve`, :func:`solve_imposed`, :func:`contact_stiffness`),
-:mod:`.contact` (ray–tool intervals), :mod:`.dynamic` (implicit-Euler LEM, SPEC §4.6),
-:mod:`.scene` (the ``model = "lem"`` scene runner).
+:mod:`.contact` (ray–tool intervals), :mod:`.scene` (the ``model = "lem"`` scenes: parser,
+builder and runner, registered as a body kind of :mod:`tissuejax.scene`).  The bodies are
+static (one saddle-point solve per tool position); dynamic LEM (SPEC §4.6) is not built yet.
 """
 
 from .build import DEFAULT_DENSITY, DEFAULT_E, MODES, LEMBody, build, make_params, rebuild, surface

@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import LEMError
-from ..mesh import Mesh, MeshError, SurfaceMesh
+from ..mesh import Mesh, SurfaceMesh
 from .. import mesh as tmesh
 
 __all__ = [
@@ -312,7 +312,7 @@ def liver_tets(n: int = 8, semi_axes=LIVER_SEMI_AXES, center=(0.0, 0.0, 0.0), ta
     if not ellipsoid:
         X = liver_map(X, semi_axes, taper, arch, bend)
     X = X + np.asarray(center, float)
-    m = Mesh.from_tets(X, tmesh._orient(X, cube.tets))
+    m = Mesh.from_tets(X, tmesh.orient_tets(X, cube.tets))
     sn = m.surface_nodes()
     z = m.nodes[:, 2]
     zlo, zhi = z.min(), z.max()

@@ -45,13 +45,12 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-import h5py
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io as tio
 from .. import results, tools
 from .. import scene as sc
+from ..scene import keys
 from ..solvers.static import SolverError
 from . import geometry as geo
 from .build import build as lem_build
@@ -68,10 +67,10 @@ SOLVER_KEYS = ("type", "load_steps", "n_steps", "times", "duration")
 PROBES = ("point_displacement", "mean_displacement", "max_displacement")
 _P = "(0, inf)"
 SURFACE_GENERATORS = {
-    "liver": {"subdivisions": sc._integer(0), "semi_axes": sc._vector(3, _P), "center": sc._vector(3), "taper": sc._real("[0, 1)"),
-              "arch": sc._real(), "bend": sc._real()},
-    "ellipsoid": {"semi_axes": sc._vector(3, _P), "center": sc._vector(3), "subdivisions": sc._integer(0)},
-    "box": {"size": sc._vector(3, _P), "origin": sc._vector(3), "n": sc._integer(1)},
+    "liver": {"subdivisions": keys.integer(0), "semi_axes": keys.vector(3, _P), "center": keys.vector(3), "taper": keys.real("[0, 1)"),
+              "arch": keys.real(), "bend": keys.real()},
+    "ellipsoid": {"semi_axes": keys.vector(3, _P), "center": keys.vector(3), "subdivisions": keys.integer(0)},
+    "box": {"size": keys.vector(3, _P), "origin": keys.vector(3), "n": keys.integer(1)},
 }
 _SURFACE_FN = {"liver": geo.liver_surface, "ellipsoid": geo.ellipsoid_surface, "box": geo.box_surface}
 
@@ -118,11 +117,11 @@ class LEMBodySpec(sc.BodySpec):
 # ----------------------------------------------------------------------------------------
 # parsing
 def _families(v: Any, path: str) -> tuple:
-    items = sc._list(v, path, what='axis names "x", "y", "z"')
+    items = keys.sequence(v, path, what='axis names "x", "y", "z"')
     out = []
     for k, a in enumerate(items):
         if a not in ("x", "y", "z") or a in out:
-            raise sc.SceneError(f"{path}[{k}] must be one of \"x\", \"y\", \"z\" (each at most once), got {sc._show(a)}")
+            raise sc.SceneError(f"{path}[{k}] must be one of \"x\", \"y\", \"z\" (each at most once), got {keys.show(a)}")
         out.append(a)
     if not out:
         raise sc.SceneError(f"{path} must list 1 to 3 axes")
@@ -131,39 +130,39 @@ def _families(v: Any, path: str) -> tuple:
 
 def _parse_surface(v: Any, path: str) -> SurfaceSpec:
     if not isinstance(v, dict):
-        raise sc.SceneError(f"{path} must be a table {{generator = ...}} or {{file = ...}}, got {sc._show(v)}")
+        raise sc.SceneError(f"{path} must be a table {{generator = ...}} or {{file = ...}}, got {keys.show(v)}")
     if "file" in v:
-        t = sc._Table(v, path, ("file",))
-        return SurfaceSpec(None, file=t.get("file", sc._string), path=path)
+        t = keys.Table(v, path, ("file",))
+        return SurfaceSpec(None, file=t.get("file", keys.string), path=path)
     if "generator" not in v:
         raise sc.SceneError(f"{path} needs generator = one of {', '.join(repr(g) for g in SURFACE_GENERATORS)}, or file = \"path\"")
-    gen = sc._choice(tuple(SURFACE_GENERATORS))(v["generator"], f"{path}.generator")
+    gen = keys.choice(tuple(SURFACE_GENERATORS))(v["generator"], f"{path}.generator")
     spec = SURFACE_GENERATORS[gen]
-    t = sc._Table(v, path, ("generator",) + tuple(spec))
+    t = keys.Table(v, path, ("generator",) + tuple(spec))
     return SurfaceSpec(gen, tuple((k, t.get(k, c)) for k, c in spec.items() if t.has(k)), path=path)
 
 
 def _parse_body(v: Any, i: int) -> LEMBodySpec:
     path = f"body[{i}]"
-    t = sc._Table(v, path, BODY_KEYS)
-    mt = sc._Table(t.raw("material", {}), t.key_path("material"), MATERIAL_KEYS)
-    E = mt.get("E", sc._real(_P))
-    rho = mt.get("rho", sc._real("[0, inf)"), 1050.0)
-    lt = sc._Table(t.get("lem", lambda x, p: x), t.key_path("lem"), LEM_KEYS)
-    mode = lt.get("mode", sc._choice(("two_ended", "anchored")), "two_ended")
-    support = lt.get("support", sc._choice(("-x", "+x", "-y", "+y", "-z", "+z")), None)
+    t = keys.Table(v, path, BODY_KEYS)
+    mt = keys.Table(t.raw("material", {}), t.key_path("material"), MATERIAL_KEYS)
+    E = mt.get("E", keys.real(_P))
+    rho = mt.get("rho", keys.real("[0, inf)"), 1050.0)
+    lt = keys.Table(t.get("lem", lambda x, p: x), t.key_path("lem"), LEM_KEYS)
+    mode = lt.get("mode", keys.choice(("two_ended", "anchored")), "two_ended")
+    support = lt.get("support", keys.choice(("-x", "+x", "-y", "+y", "-z", "+z")), None)
     if support is not None and mode != "anchored":
         raise sc.SceneError(f"{lt.key_path('support')} is only used with mode = \"anchored\"")
     lem = LEMSpec(
-        spacing=lt.get("spacing", sc._real(_P)), families=lt.get("families", _families, (0, 1, 2)), mode=mode, support=support,
-        tension=lt.get("tension", sc._real("[0, inf)"), None), baseline=lt.get("baseline", sc._boolean, False),
-        max_contacts=lt.get("max_contacts", sc._integer(1), 64), max_iter=lt.get("max_iter", sc._integer(1), 16),
-        min_alignment=lt.get("min_alignment", sc._real("[0, 1]"), 0.5),
+        spacing=lt.get("spacing", keys.real(_P)), families=lt.get("families", _families, (0, 1, 2)), mode=mode, support=support,
+        tension=lt.get("tension", keys.real("[0, inf)"), None), baseline=lt.get("baseline", keys.boolean, False),
+        max_contacts=lt.get("max_contacts", keys.integer(1), 64), max_iter=lt.get("max_iter", keys.integer(1), 16),
+        min_alignment=lt.get("min_alignment", keys.real("[0, 1]"), 0.5),
     )
-    if t.get("dtype", sc._choice(("float64",)), "float64") != "float64":  # pragma: no cover - choice enforces it
+    if t.get("dtype", keys.choice(("float64",)), "float64") != "float64":  # pragma: no cover - choice enforces it
         raise sc.SceneError(f"{path}.dtype: LEM bodies run in float64")
     return LEMBodySpec(
-        name=t.get("name", sc._name, f"body{i}"), mesh=sc.MeshSpec(None, path=f"{path}.surface"), model="lem", law="lem",
+        name=t.get("name", keys.identifier, f"body{i}"), mesh=sc.MeshSpec(None, path=f"{path}.surface"), model="lem", law="lem",
         material=sc.MaterialSpec(E=E, rho=rho, path=t.key_path("material")), path=path,
         surface=t.get("surface", _parse_surface), lem=lem,
     )
@@ -171,39 +170,39 @@ def _parse_body(v: Any, i: int) -> LEMBodySpec:
 
 def _parse_tool(v: Any, i: int) -> sc.ToolSpec:
     path = f"tool[{i}]"
-    shape = sc._discriminator(v, path, "shape", TOOL_SHAPES)
+    shape = keys.discriminator(v, path, "shape", TOOL_SHAPES)
     if isinstance(v, dict) and "contact" in v:
         raise sc.SceneError(f"{path}.contact: a long-element body imposes the contact displacements (no penalty); remove the contact table")
-    t = sc._Table(v, path, ("name", "shape", "trajectory") + sc.SHAPE_KEYS[shape])
-    traj = t.get("trajectory", sc._parse_trajectory)
+    t = keys.Table(v, path, ("name", "shape", "trajectory") + sc.SHAPE_KEYS[shape])
+    traj = t.get("trajectory", sc.parse_trajectory)
     kw: dict[str, Any] = {}
     if shape in ("sphere", "flat_punch"):
-        kw["radius"] = t.get("radius", sc._real(_P))
+        kw["radius"] = t.get("radius", keys.real(_P))
     if shape == "flat_punch":
-        kw["height"] = t.get("height", sc._real(_P), kw["radius"])
-        kw["axis"] = t.get("axis", sc._direction, None)
+        kw["height"] = t.get("height", keys.real(_P), kw["radius"])
+        kw["axis"] = t.get("axis", keys.direction, None)
     if shape == "plane":
-        kw["normal"] = t.get("normal", sc._direction, None)
+        kw["normal"] = t.get("normal", keys.direction, None)
     if shape == "box_punch":
-        kw["half_extents"] = t.get("half_extents", sc._vector(3, _P))
+        kw["half_extents"] = t.get("half_extents", keys.vector(3, _P))
         if t.has("axes"):
-            rows = sc._list(t.raw("axes"), t.key_path("axes"), 3, "rows [3]")
-            kw["axes"] = tuple(sc._vector(3)(r, f"{t.key_path('axes')}[{k}]") for k, r in enumerate(rows))
+            rows = keys.sequence(t.raw("axes"), t.key_path("axes"), 3, "rows [3]")
+            kw["axes"] = tuple(keys.vector(3)(r, f"{t.key_path('axes')}[{k}]") for k, r in enumerate(rows))
     for key in ("axis", "normal"):
         if key in kw and kw[key] is None:
             if traj.unit_direction is None:
                 raise sc.SceneError(f"{path}.{key} is required: the {traj.type!r} trajectory has no direction to default it to")
             kw[key] = tuple(float(c) for c in traj.unit_direction)
-    return sc.ToolSpec(name=t.get("name", sc._name, f"tool{i}"), shape=shape, contact=None, trajectory=traj, path=path, **kw)
+    return sc.ToolSpec(name=t.get("name", keys.identifier, f"tool{i}"), shape=shape, contact=None, trajectory=traj, path=path, **kw)
 
 
 def _parse_solver(v: Any, kind: str, tools_: tuple) -> sc.SolverSpec:
-    t = sc._Table({} if v is None else v, "solver", SOLVER_KEYS)
-    if t.get("type", sc._choice(("static",)), "static") != "static":  # pragma: no cover
+    t = keys.Table({} if v is None else v, "solver", SOLVER_KEYS)
+    if t.get("type", keys.choice(("static",)), "static") != "static":  # pragma: no cover
         raise sc.SceneError("solver.type must be \"static\" for a long-element body")
     if kind == "dynamic":
         raise sc.SceneError("scene.kind = \"dynamic\" is not available for a long-element body (the LEM solve is static, SPEC §4.1); use \"quasistatic\"")
-    load_steps = t.get("load_steps", sc._integer(1), 1)
+    load_steps = t.get("load_steps", keys.integer(1), 1)
     if kind == "static":
         for k in ("n_steps", "times", "duration"):
             if t.has(k):
@@ -211,23 +210,23 @@ def _parse_solver(v: Any, kind: str, tools_: tuple) -> sc.SolverSpec:
         return sc.SolverSpec("static", load_steps=load_steps)
     if t.has("times") and (t.has("n_steps") or t.has("duration")):
         raise sc.SceneError("solver.times lists the quasistatic times; do not combine it with n_steps or duration")
-    times = t.get("times", sc._reals("[0, inf)"), None)
+    times = t.get("times", keys.reals("[0, inf)"), None)
     if times is not None and any(b <= a for a, b in zip(times, times[1:])):
         raise sc.SceneError(f"solver.times must increase strictly, got {list(times)}")
-    duration = t.get("duration", sc._real(_P), None)
+    duration = t.get("duration", keys.real(_P), None)
     if times is None and duration is None:
         end = max((tl.trajectory.end_time for tl in tools_), default=0.0)
         duration = end if end > 0 else 1.0
-    return sc.SolverSpec("static", load_steps=load_steps, times=times, n_steps=t.get("n_steps", sc._integer(1), 20), duration=duration)
+    return sc.SolverSpec("static", load_steps=load_steps, times=times, n_steps=t.get("n_steps", keys.integer(1), 20), duration=duration)
 
 
 def parse_scene(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> sc.Scene:
     """Validate a scene whose body is a long-element body (module docstring)."""
-    top = sc._Table(dict(raw), "", sc.TOP_KEYS)
-    st = sc._Table(top.raw("scene", {}), "scene", sc.SCENE_KEYS)
-    info = sc.SceneInfo(st.get("name", sc._name, default_name), st.get("description", sc._string, ""),
-                        st.get("kind", sc._choice(sc.SCENE_KINDS), "static"))
-    raw_bodies = top.get("body", sc._tables)
+    top = keys.Table(dict(raw), "", sc.TOP_KEYS)
+    st = keys.Table(top.raw("scene", {}), "scene", sc.SCENE_KEYS)
+    info = sc.SceneInfo(st.get("name", keys.identifier, default_name), st.get("description", keys.string, ""),
+                        st.get("kind", keys.choice(sc.SCENE_KINDS), "static"))
+    raw_bodies = top.get("body", keys.tables)
     if len(raw_bodies) != 1:
         raise sc.SceneError(f"a scene with a long-element body has exactly one [[body]], got {len(raw_bodies)}")
     body = _parse_body(raw_bodies[0], 0)
@@ -235,14 +234,14 @@ def parse_scene(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.Pa
         if top.has(key):
             raise sc.SceneError(f"{what} is not available for a long-element body: supports come from lem.mode = \"anchored\" "
                                 "(support = \"-z\"), loads from gravity and the tool")
-    tools_ = tuple(_parse_tool(tl, i) for i, tl in enumerate(top.get("tool", sc._tables, [])))
+    tools_ = tuple(_parse_tool(tl, i) for i, tl in enumerate(top.get("tool", keys.tables, [])))
     if len(tools_) > 1:
         raise sc.SceneError(f"a long-element scene takes at most one [[tool]], got {len(tools_)}")
     gravity = None
     if top.has("gravity"):
-        gt = sc._Table(top.raw("gravity"), "gravity", sc.GRAVITY_KEYS)
-        gravity = sc.GravitySpec(gt.get("g", sc._vector(3), (0.0, 0.0, -9.81)), sc._parse_ramp(gt))
-    output = sc._parse_output(top.raw("output"))
+        gt = keys.Table(top.raw("gravity"), "gravity", sc.GRAVITY_KEYS)
+        gravity = sc.GravitySpec(gt.get("g", keys.vector(3), (0.0, 0.0, -9.81)), sc.parse_ramp(gt))
+    output = sc.parse_output(top.raw("output"))
     names = [body.name] + [tl.name for tl in tools_]
     if len(set(names)) != len(names):
         raise sc.SceneError(f"body and tool names must differ, got {names}")
@@ -298,13 +297,13 @@ def build(scene: sc.Scene) -> LEMBuilt:
         body = lem_build(surf, ls.spacing, families=ls.families, mode=ls.mode, support=ls.support, E=spec.material.E,
                          tension=ls.tension, density=spec.material.rho)
     except (geo.LEMError, FileNotFoundError) as err:
-        raise sc._scene_error(spec.path, err) from None
+        raise sc.scene_error(spec.path, err) from None
     params = make_params(body)
     factor = factorize(body, params)
     tool = traj = name = direction = start = None
     if scene.tools:
         ts = scene.tools[0]
-        tool, traj = sc._make_tool(ts, jnp.float64)
+        tool, traj = sc.make_tool(ts, jnp.float64)
         name, direction, start = ts.name, ts.trajectory.unit_direction, np.asarray(ts.trajectory.start, float)
     X = np.asarray(body.surface_nodes)
     probes = []
@@ -314,7 +313,7 @@ def build(scene: sc.Scene) -> LEMBuilt:
         elif pr.nodes.name in ("all", "surface"):
             ids = np.arange(X.shape[0])
         else:
-            ids = sc._box_nodes(X, pr.nodes)
+            ids = sc.box_nodes(X, pr.nodes)
             if ids.size == 0:
                 raise sc.SceneError(f"{pr.path}.nodes: the box selects no surface vertex (bounding box {X.min(0).round(6).tolist()}..{X.max(0).round(6).tolist()})")
         probes.append(sc.Probe(pr.name, pr.type, ids, pr.component))
@@ -329,32 +328,6 @@ def _frames(scene: sc.Scene) -> list[tuple[float, float]]:
         return [(0.0, 0.0)] + [(k / s.load_steps, k / s.load_steps) for k in range(1, s.load_steps + 1)]
     times = list(s.times) if s.times else list(np.linspace(0.0, s.duration, s.n_steps + 1))
     return [(float(t), 1.0) for t in times]
-
-
-def _write_xdmf(path: Path, surf, times, positions, rest, *, run_id: str | None = None, opener=tio.atomic_path) -> tuple[str, str]:
-    """The deformed surface series (triangles, point data u) as XDMF + HDF5, atomically (or
-    staged, with ``opener`` = :meth:`tissuejax.results.RunFolder.stage_path`); ``run_id`` goes
-    to the HDF5 root attribute ``run_id`` and to ``<Information Name="run_id">`` in the XDMF.
-    The HDF5 file is written through a Python file object, so a failing write raises OSError."""
-    from xml.etree import ElementTree as ET
-
-    from meshio.xdmf import TimeSeriesWriter
-
-    h5_path = path.with_suffix(".h5")
-    with opener(h5_path) as tmp_h5, opener(path) as tmp_x, open(tmp_h5, "w+b") as fh:
-        w = TimeSeriesWriter(tmp_x, data_format="HDF")
-        w.h5_filename = h5_path.name
-        w.h5_file = h5py.File(fh, "w")
-        try:
-            if run_id is not None:
-                w.h5_file.attrs["run_id"] = run_id
-                ET.SubElement(w.domain, "Information", Name="run_id", Value=run_id)
-            w.write_points_cells(np.asarray(rest, np.float64), [("triangle", np.asarray(surf.triangles, np.int64))])
-            for t, x in zip(times, positions):
-                w.write_data(float(t), point_data={"u": np.asarray(x) - rest})
-        finally:
-            w.__exit__(None, None, None)
-    return str(path), str(h5_path)
 
 
 def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: bool = True, *, phase_hook=None) -> dict[str, Any]:
@@ -384,7 +357,7 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
                 f = 1.0
                 if scene.gravity is not None:
                     r = scene.gravity.ramp
-                    f = float(sc._ramp_factor(r.kind, r.time or T_end, t, s))
+                    f = float(sc.ramp_factor(r.kind, r.time or T_end, t, s))
                 tool = None if built.tool is None else tools.tool_at(built.tool, built.trajectory, t)
                 sol = solve(body, params, tool, factor=factor, gravity=tuple(f * g_full), **opts)
                 x = np.asarray(sol.surface_positions)
@@ -435,7 +408,9 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
     def frames() -> bool:
         if not (nf and o.xdmf):
             return False
-        _write_xdmf(folder.path / sc.FILES["xdmf"], body.surface, rec["t"], rec["x"], X, run_id=folder.run_id, opener=folder.stage_path)
+        with results.XdmfSeriesWriter(folder.path / sc.FILES["xdmf"], body.surface, run_id=folder.run_id, opener=folder.stage_path) as w:
+            for t, x in zip(rec["t"], rec["x"]):
+                w.write(t, x)
         return True
 
     def plot(tmp: Path) -> None:
@@ -467,8 +442,11 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
         "peak_tool_force_N": peak,
         "probes": {k: np.asarray(v[-1]).tolist() for k, v in probes.items() if v}, "newton_iterations": 0,
         "elements": body.n, "active_set_iterations": int(sum(rec["iters"])),
-        "notes": sc._untouched_tools([built.tool_name], F, X) if nt else [],
+        "notes": sc.untouched_tools([built.tool_name], F, X) if nt else [],
     }
     if errors:
-        raise sc._io_failure(folder, errors, summary)
+        raise sc.io_failure(folder, errors, summary)
     return summary
+
+
+sc.register_body_kind(sc.BodyKind("lem", detect=is_lem, parse=parse_scene, build=build, run=run_scene, built_type=LEMBuilt))

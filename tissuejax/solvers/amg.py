@@ -1176,33 +1176,3 @@ def _linear_elastic_element_stiffness(grad_n, vol, mu, lam) -> np.ndarray:
                                           + np.einsum("taj,tbi->taibj", g, g))
          + lam[:, None, None, None, None] * np.einsum("tai,tbj->taibj", g, g))
     return (K * V[:, None, None, None, None]).reshape(-1, 12, 12)
-
-
-def _pcg_for_tests(matvec: Callable, b: jax.Array, x0: jax.Array, precond: Callable, tol: float, maxiter: int):
-    """Preconditioned CG for tests and benchmarks only (the project's CG lives elsewhere): stops
-    when ‖r‖ ≤ tol ‖b‖ or after ``maxiter`` iterations.  Jittable (``lax.while_loop``).
-    Returns (x, iterations, ‖r‖/‖b‖).
-
-    The preconditioner is applied only inside the loop body (z_k = M r_k, β_k = (r_k·z_k) /
-    (r_{k−1}·z_{k−1}), β_0 = 0), so the compiled program holds one copy of the V-cycle: half the
-    compile time of the textbook form with z_0 = M r_0 before the loop."""
-    bn = jnp.linalg.norm(b)
-    bn = jnp.where(bn > 0, bn, 1.0)
-    r = b - matvec(x0)
-    one = jnp.ones((), b.dtype)
-
-    def cond(s):
-        _, r, _, _, k = s
-        return (k < maxiter) & (jnp.linalg.norm(r) > tol * bn)
-
-    def body(s):
-        x, r, p, rz_old, k = s
-        z = precond(r)
-        rz = jnp.vdot(r, z)
-        p = z + jnp.where(k == 0, 0.0, rz / rz_old) * p
-        Ap = matvec(p)
-        alpha = rz / jnp.vdot(p, Ap)
-        return x + alpha * p, r - alpha * Ap, p, rz, k + 1
-
-    x, r, _, _, k = jax.lax.while_loop(cond, body, (x0, r, jnp.zeros_like(b), one, jnp.asarray(0)))
-    return x, k, jnp.linalg.norm(r) / bn

@@ -27,17 +27,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..errors import TimeStepError
 from . import newton, sparse
 from . import system as sysm
-from .newton import NewtonInfo, NewtonOptions
+from .newton import NewtonOptions
 
 __all__ = [
     "State", "initial_state", "ImplicitOptions", "implicit_step", "explicit_step", "stable_time_step",

@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import SolverError
 from . import linear, newton, sparse
 from . import system as sysm
-from .newton import NewtonInfo, NewtonOptions
+from .newton import NewtonOptions
 
 __all__ = ["SolverError", "equilibrium", "equilibrium_path", "solve_static", "StaticResult", "prepare"]
 
@@ -106,7 +106,6 @@ def solve_static(
     options: NewtonOptions = NewtonOptions(),
     load_steps: int = 1,
     max_halvings: int = 6,
-    save_on_failure=None,
     amg=None,
 ) -> StaticResult:
     """Solve the static equilibrium with adaptive load stepping (module docstring).
@@ -114,8 +113,8 @@ def solve_static(
     ``x0`` rest/start positions (default the first body's rest positions must be given — pass
     them); ``x_fixed`` prescribed targets (N,3) at full load; ``load_steps`` initial number of
     equal increments; an increment whose Newton solve fails is halved up to ``max_halvings``
-    times.  On final failure raises :class:`SolverError` with the last good state (saved to
-    ``save_on_failure`` with :func:`tissuejax.results.save_state` when a path is given)."""
+    times.  On final failure raises :class:`SolverError` with the last good state
+    (``err.state``; the caller saves it, e.g. :func:`tissuejax.results.save_failure`)."""
     if x0 is None:
         raise ValueError("solve_static needs the start positions x0 (N,3), e.g. jnp.asarray(mesh.nodes)")
     x0 = jnp.asarray(x0)
@@ -152,13 +151,7 @@ def solve_static(
         if halvings > max_halvings or not np.isfinite(ds):
             msg = f"static solve failed at load factor {s_try:.4g} (last converged load {s:.4g}): {_describe(info)}. "
             msg += "Try more load steps, a smaller omega_min, linear='direct', or check the material parameters and constraints (a body with no fixed DOFs and no contact is singular)."
-            path = None
-            if save_on_failure is not None:
-                from .. import results
-
-                path = results.save_state(save_on_failure, t=s, x=np.asarray(x), step=len(loads), reason=msg)
-                msg += f" Last good state saved to {path}."
-            raise SolverError(msg, state=np.asarray(x), info=info, path=path)
+            raise SolverError(msg, state={"t": s, "x": np.asarray(x), "step": len(loads)}, info=info)
         ds = ds / 2.0
     return StaticResult(
         x=x, loads=loads, infos=infos,

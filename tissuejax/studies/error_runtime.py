@@ -24,6 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..precision import require_x64
 from . import metrics, problems, runners
 
 __all__ = ["StudyConfig", "QUICK", "FULL", "TINY", "reference", "run_study", "check_invariants", "sneddon_sphere_force", "lem_available"]
@@ -271,6 +272,7 @@ def _write_partial(rows, refs, config, out, t_start) -> None:
 def run_study(config: StudyConfig, out_dir: str | os.PathLike = "tissuejax-studies", *, log: Callable = print, with_lem: bool = True) -> dict:
     """Run ``config``; write the tables, plot, summary and JSON lines into ``out_dir`` (see
     :func:`tissuejax.studies.report.write_error_runtime`).  Returns {"rows", "refs", "paths"}."""
+    require_x64("the error-against-run-time study")
     from . import report
 
     out = Path(out_dir)

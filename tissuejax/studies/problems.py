@@ -32,7 +32,7 @@ averaged over the tetrahedra around each edge.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp

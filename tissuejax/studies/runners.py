@@ -267,7 +267,9 @@ def _run_dynamic(problem, spec: SolverSpec, tols, *, omega1: float, dt_implicit:
         out = _block(compiled(b.system, b.drive, b.params, state, hh))
         if spec.kind == "implicit":
             new, nb, ni, nin = out
-            bad += int(nb); its += int(ni); inner += int(nin)
+            bad += int(nb)
+            its += int(ni)
+            inner += int(nin)
         else:
             new = out
         steps += chunk

@@ -34,13 +34,14 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import mesh as tmesh
+from ..precision import require_x64
 from .. import results
 from .. import scene as tscene
 from .. import terms
@@ -538,6 +539,7 @@ def _run_case(case: str, model: str, solver: str, value, state: dict | None = No
 def run_stability(config: str = "full", out_dir="tissuejax-studies/stability", *, models=FULL_MODELS, log: Callable = print) -> dict:
     """Run the plan, write ``stability.csv``, ``stability.md`` and ``stability.png`` into
     ``out_dir``.  Returns {"records", "paths"}."""
+    require_x64("the stability study")
     from . import report
 
     out = Path(out_dir)

@@ -1,0 +1,333 @@
+r"""Declarative scenes: a TOML file → a validated, typed :class:`Scene` (:func:`load_scene`) →
+only the parts it names (:func:`build` → :class:`Built`) → a run that writes its outputs
+(:func:`run_scene`).
+
+The parsed description (frozen dataclasses, no arrays) is kept apart from the built objects
+(meshes, the :class:`~tissuejax.solvers.system.System`, the parameter PyTree, the compiled
+solve/step functions).  The builder composes only what the scene names: no contact term
+without a ``[[tool]]``, no velocity state for a static scene, no stability bound for an
+implicit scene, no gravity term without ``[gravity]``.
+
+Every key is checked: an unknown or misspelled key at any level is an error that lists the
+valid keys (and suggests the closest one); wrong types and out-of-range values are errors
+naming the key path, e.g. ``body[0].material.nu must be in (-1, 0.5), got 0.7``.
+
+Scene file reference (SI units throughout: m, s, kg, N, Pa)
+------------------------------------------------------------
+
+``[scene]``
+    ``name`` (str, default: the file stem), ``description`` (str), ``kind`` =
+    ``"static"`` (default; one equilibrium reached in ``solver.load_steps`` increments; the
+    "time" of a static scene is the load factor s ∈ [0, 1], one frame per increment) |
+    ``"quasistatic"`` (a sequence of static equilibria at times t_k, e.g. an indentation
+    following a tool trajectory) | ``"dynamic"`` (time integration from rest).
+
+``[[body]]`` (one or more; their nodes are concatenated in order into one system)
+    ``name`` (default ``"body<i>"``; the energy-term name in ``params``), ``mesh`` (table,
+    required, below), ``model`` = ``"fem"`` (default) | ``"springs"`` (a spring on every mesh
+    edge), ``law`` (fem: one of :data:`tissuejax.models.fem.LAWS`, default
+    ``"stable_neohookean"``; springs: one of ``springs.SPRING_LAWS``, default
+    ``"relative"``), ``material`` = {``E`` [Pa] > 0, ``nu`` ∈ (−1, 0.5), ``rho`` [kg/m³] > 0}
+    with optional per-region overrides ``[body.material.regions.<region>]`` {E, nu, rho}
+    (FEM needs all three for every region; springs need ``rho`` for the lumped mass),
+    ``springs`` = {``k`` (relative law [N], others [N/m]; default for ``"relative"``:
+    E·l0²), ``c`` [N·s] ≥ 0 (stored in params; dashpots are not yet used by the solvers),
+    ``dmax`` [m] (hyperbolic), ``beta`` [1/m] (exponential), ``k3`` [N/m³] (polynomial)},
+    ``dtype`` = ``"float64"`` (default) | ``"float32"`` (all bodies must agree).
+
+``body.mesh``
+    ``{generator = NAME, ...its arguments}`` or ``{file = "path", region_names = [...]}``
+    (path relative to the scene file; any volume format :func:`tissuejax.io.read_mesh`
+    reads).  Generators: ``beam`` (``res`` = "base" | "r2" | "r4" | [nx, ny, nz], ``size``
+    [3] m), ``box`` (``nx``, ``ny``, ``nz`` required, ``size``, ``origin``),
+    ``layered_slab`` (``size_xy`` [2] m and ``layers`` = [{name, thickness [m], cells}, ...]
+    bottom first, required; ``n_xy`` [2], ``origin``), ``thigh`` (``bone_radius``,
+    ``outer_radius``, ``length``, ``skin_thickness`` [m], ``n_core``, ``n_tissue``,
+    ``n_z``, ``include_bone``), ``cylinder`` (``radius``, ``height`` [m] required, ``n_xy``,
+    ``n_z``, ``origin``).  ``node_sets = {NAME = {min = [3], max = [3]}}`` adds named boxes.
+
+Node selectors (``nodes = ...``)
+    a node-set name of the mesh (e.g. ``"clamp"``, ``"tip"``, ``"bottom"``, ``"bone"``,
+    ``"skin"``), ``"all"``, ``"surface"``, or a box ``{min = [x, y, z], max = [x, y, z]}``
+    [m] (inclusive; ``inf``/``-inf`` allowed).  With several bodies add ``body = "name"``
+    where a set name exists in more than one body (boxes and "all"/"surface" span all
+    bodies unless ``body`` is given).
+
+``[[constraint]]``
+    ``type = "fixed"``: ``nodes``, ``body``, ``components`` (subset of ``"xyz"``, default
+    all) held at rest.  ``type = "displacement"``: the same plus ``value`` = [ux, uy, uz] m
+    (prescribed displacement of the selected components), ``ramp``, ``ramp_time``.  A later
+    constraint overrides an earlier one on shared DOFs.
+
+Ramps (``ramp = ...``, for displacements, gravity and loads)
+    ``"load"`` (default): scaled by the load factor s of a static scene (s = 1 in the other
+    kinds: applied in full from the start); ``"time"``: scaled by min(t / ramp_time, 1),
+    ``ramp_time`` [s] > 0 defaulting to the scene's end time; ``"none"``: in full from the
+    first solve.
+
+``[gravity]``
+    ``g`` [3] m/s² (default [0, 0, −9.81]), ``ramp``, ``ramp_time``.
+
+``[[load]]``
+    ``type = "force"``: ``name``, ``nodes``, ``body``, ``force`` [3] N (the total, spread
+    over the nodes), ``distribution`` = ``"uniform"`` (equal shares, default) | ``"area"``
+    (by lumped surface area), ``ramp``, ``ramp_time``.  ``type = "pressure"``: ``name``,
+    ``nodes``, ``body``, ``pressure`` [Pa] (> 0 pushes inward) on the boundary triangles
+    whose three nodes are selected (a dead load, :func:`tissuejax.terms.pressure_forces`),
+    ``ramp``, ``ramp_time``.
+
+``[[tool]]`` (rigid, frictionless penalty contact; its reaction force is recorded every frame)
+    ``name``; ``shape`` = ``"sphere"`` (``radius``) | ``"plane"`` (``normal``) |
+    ``"capsule"`` (``radius``, ``length``, ``axis`` of the segment) | ``"flat_punch"``
+    (``radius``, ``height`` (default = radius), ``axis`` = pressing direction) |
+    ``"box_punch"`` (``half_extents`` [3], ``axes`` [3][3] rows, default identity); a plane
+    normal or punch axis defaults to the trajectory's direction.
+    ``contact`` = {``stiffness`` (required; [Pa/m] with ``area_weighted = true``, the
+    default, else [N/m]), ``eps`` [m] = 1e-4 (smooth onset), ``nodes`` = "surface",
+    ``body``}.  ``trajectory`` moves the tool's reference point (sphere/punch/box centre,
+    plane point, capsule mid-point): ``{type = "indent", start, direction, depth, t_load =
+    1, t_hold = 0, t_unload = t_load}`` | ``{type = "linear", start, velocity [m/s], t_end
+    [s]}`` | ``{type = "constant", position}`` | ``{type = "keyframes", times [s], positions
+    [[3], ...]}``.
+
+``[solver]``
+    ``type`` = ``"static"`` (kinds static and quasistatic) | ``"implicit"`` (default for
+    dynamic) | ``"explicit"`` | ``"ode"``.  Newton settings (static, implicit): ``method``
+    ("newton" | "modified"), ``refresh``, ``linear`` ("cg" | "sor" | "direct"), ``precond``
+    (one of ``solvers.linear.PRECONDITIONERS``: "block_jacobi", "jacobi", "none", "amg", "lu"), ``operator`` ("assembled" |
+    "matrix_free"), ``rtol``, ``atol`` [N], ``max_iter``, ``lin_rtol``, ``lin_maxiter``,
+    ``forcing``, ``omega``, ``omega_min``, ``line_search``, ``project`` (PSD-projected
+    element Hessians, default true), ``sor_omega`` (see
+    :class:`~tissuejax.solvers.newton.NewtonOptions`).  static: ``load_steps`` = 1, ``halvings``
+    = 6 (a failed increment is retried as two halves, recursively).  quasistatic:
+    ``n_steps`` = 20 or ``times`` [s], ``duration`` [s] (default the latest trajectory end,
+    else 1), ``load_steps`` (for the first equilibrium), ``halvings`` = 4.  implicit:
+    ``dt`` [s] = 1/60, ``duration`` [s] = 1, ``alpha`` [1/s], ``beta`` [s], ``baraff_witkin``,
+    ``halvings`` = 4.  explicit: ``dt`` [s] or ``"auto"`` (``safety`` × the stable step,
+    safety = 0.9), ``duration``, ``alpha``, ``beta``, ``scheme`` ("symplectic" |
+    "forward"); a dt above the stability bound 2/ω_max is refused.  ode (diffrax): ``dt``
+    [s] (the output interval; steps are adaptive), ``duration``, ``alpha``, ``beta``,
+    ``method`` ("tsit5" | "dopri5" | "kvaerno5"), ``rtol``, ``atol``, ``max_steps``.
+
+``[output]``
+    ``every`` = 1 (a frame every n steps; the last step always), ``xdmf`` = true, ``hdf5``
+    = true, ``plot`` = true, ``positions`` = true (positions in the HDF5 file), ``probes``
+    = [{``name``, ``type``, ``nodes`` | ``point``, ``body``, ``component`` = "xyz" | "x" |
+    "y" | "z" | "norm", ``term``}, ...]: ``mean_displacement`` (mean u over the nodes [m]),
+    ``max_displacement`` (largest ‖u‖, or the signed component of largest magnitude [m]),
+    ``point_displacement`` (u of the node nearest to ``point`` [m]), ``reaction`` (Σ ∂E/∂x
+    over the nodes: the force the supports apply to the body [N]), ``energy`` (of ``term``,
+    default the total [J]).
+
+Outputs of :func:`run_scene` in its directory: ``frames.xdmf`` + ``frames.h5`` (ParaView;
+displacement ``u`` and, with tools, ``contact_force`` per node), ``results.h5``
+(:func:`tissuejax.results.write_results` schema: positions, tool forces and positions,
+per-frame solver statistics, probes, parameters, the scene text, the status), ``plot.png``
+(tool force against indentation depth, else the first probe against time or load) and, when
+a run diverges or is interrupted, ``state.h5`` (:func:`tissuejax.results.save_state`).
+"""
+
+
+from __future__ import annotations
+
+# The package's modules: keys (strict TOML tables), spec (the description and its parser),
+# kinds (the body-kind registry), build (Built), run (runners and outputs).  The names of spec,
+# build and run are importable from tissuejax.scene; the key toolkit as tissuejax.scene.keys.
+from . import keys  # noqa: F401
+from .spec import (  # noqa: F401
+    BODY_KEYS,
+    BOX_KEYS,
+    BodySpec,
+    COMPONENTS,
+    CONSTRAINT_KEYS,
+    CONTACT_KEYS,
+    ConstraintSpec,
+    ContactSpec,
+    FILES,
+    FILE_KEYS,
+    GENERATOR_ARGS,
+    GENERATOR_REQUIRED,
+    GRAVITY_KEYS,
+    GravitySpec,
+    KIND_SOLVERS,
+    LAYER_KEYS,
+    LOAD_KEYS,
+    LoadSpec,
+    MATERIAL_KEYS,
+    MaterialSpec,
+    MeshSpec,
+    NEWTON_KEYS,
+    ODE_METHODS,
+    OUTPUT_KEYS,
+    OutputSpec,
+    PROBE_KEYS,
+    ProbeSpec,
+    RAMPS,
+    RAMP_KEYS,
+    REGION_KEYS,
+    RUN_FILES,
+    Ramp,
+    SCENE_KEYS,
+    SCENE_KINDS,
+    SHAPE_KEYS,
+    SOLVER_KEYS,
+    SOLVER_TYPES,
+    SPRING_KEYS,
+    SPRING_LAW_PARAMS,
+    Scene,
+    SceneInfo,
+    Selector,
+    SolverSpec,
+    SpringSpec,
+    TOOL_KEYS,
+    TOP_KEYS,
+    TRAJECTORY_KEYS,
+    ToolSpec,
+    TrajectorySpec,
+    _GENERATORS,
+    _POS,
+    _beam_res,
+    _components,
+    _cross_check,
+    _layers,
+    _looks_like_path,
+    _newton_options,
+    _override_value,
+    _parse_body,
+    _parse_constraint,
+    _parse_contact,
+    _parse_load,
+    _parse_material,
+    _parse_mesh,
+    _parse_node_sets,
+    parse_output,
+    _parse_probe,
+    parse_ramp,
+    _parse_selector,
+    _parse_solver,
+    _parse_springs,
+    _parse_tool,
+    parse_trajectory,
+    _selector_value,
+    _unique,
+    apply_overrides,
+    builtin,
+    builtin_path,
+    list_builtin,
+    load_scene,
+    parse_scene,
+)
+from .build import (  # noqa: F401
+    Built,
+    BuiltBody,
+    BuiltTool,
+    Drive,
+    Probe,
+    FrameContext,
+    _Sliced,
+    _bind,
+    _body_term,
+    box_nodes,
+    _build_solver,
+    _cast,
+    _check_assembled,
+    _check_tool_travel,
+    _combine,
+    _explicit_fn,
+    _fixed_and_targets,
+    _implicit_fn,
+    _jit_energy,
+    _jit_gradient,
+    _jit_params_at,
+    _jit_stable_time_step,
+    _jit_term_energy,
+    _load_forces,
+    _lumped_mass,
+    _make_mesh,
+    _make_probe,
+    make_tool,
+    _offset_term,
+    _per_tet,
+    ramp_factor,
+    _region_values,
+    scene_error,
+    _select,
+    _solve_fn,
+    _tool_term,
+    build,
+    tool_travel_per_step,
+)
+from .run import (  # noqa: F401
+    _Failure,
+    RUNNERS,
+    Recorder,
+    _Stats,
+    _blame,
+    _contact_predictor,
+    contact_predictor,
+    _describe,
+    _hints,
+    _host,
+    _host_pair,
+    _implicit_segment,
+    io_failure,
+    _io_status,
+    _midpoint,
+    _params_tree,
+    _plot,
+    _progress_total,
+    _run_explicit,
+    _run_implicit,
+    _run_ode,
+    _run_static,
+    _solve_segment,
+    _stack,
+    _static_error,
+    _summary,
+    untouched_tools,
+    _write_outputs,
+    publish_run,
+    run_scene,
+)
+from .kinds import BODY_KIND_MODULES, BodyKind, body_kinds, register_body_kind  # noqa: F401
+from ..errors import SceneError, SolverError  # noqa: F401
+
+__all__ = [
+    "SceneError",
+    "Scene",
+    "SceneInfo",
+    "MeshSpec",
+    "MaterialSpec",
+    "SpringSpec",
+    "BodySpec",
+    "Selector",
+    "Ramp",
+    "ConstraintSpec",
+    "GravitySpec",
+    "LoadSpec",
+    "ContactSpec",
+    "TrajectorySpec",
+    "ToolSpec",
+    "SolverSpec",
+    "ProbeSpec",
+    "OutputSpec",
+    "Built",
+    "BuiltBody",
+    "BuiltTool",
+    "Probe",
+    "Drive",
+    "load_scene",
+    "parse_scene",
+    "apply_overrides",
+    "build",
+    "run_scene",
+    "builtin",
+    "builtin_path",
+    "list_builtin",
+    "SolverError",
+    "BodyKind",
+    "register_body_kind",
+    "body_kinds",
+]
+
+
