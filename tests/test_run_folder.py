@@ -435,8 +435,13 @@ def test_sigterm_stops_a_run_like_sigint(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_kill_pid_on_tissuejax_run_writes_the_last_state(tmp_path):
-    """A real ``kill PID`` (SIGTERM) from outside while ``tissuejax run`` streams its frames."""
+@pytest.mark.parametrize("delay", [0.5, 6.0], ids=["during-compile", "while-streaming"])
+def test_kill_pid_on_tissuejax_run_writes_the_last_state(tmp_path, delay):
+    """A real ``kill PID`` (SIGTERM) from outside ``tissuejax run``, ``delay`` seconds after its
+    run folder opened: early, the signal usually lands while XLA compiles the first solve (the
+    case that crashed in native code during interpreter shutdown, now skipped by
+    ``cli.entry``); later, while the frames stream.  Either way: exit 130, no crash, an
+    "interrupted" results.h5, the last good state, no temporaries."""
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "tissuejax.cli", "run", "slab_indentation", "--out", str(out), "--no-progress",
                           "--set", "body.0.mesh.n_xy=[6, 6]", "--set", "body.0.mesh.layers.0.cells=2", "--set", "solver.n_steps=2000"],
@@ -446,16 +451,17 @@ def test_kill_pid_on_tissuejax_run_writes_the_last_state(tmp_path):
 
         t0 = time.monotonic()
         while not (out.is_dir() and any(n.startswith(".frames.tmp-") for n in os.listdir(out))) and time.monotonic() - t0 < 240:
-            time.sleep(0.2)
-        time.sleep(1.0)
+            time.sleep(0.05)
+        time.sleep(delay)
         p.terminate()
         stdout, stderr = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == EXIT_INTERRUPTED, stderr[-3000:]
+    assert p.returncode == EXIT_INTERRUPTED, (p.returncode, stderr[-3000:])
     res = read_results(out / "results.h5")
-    assert res["status"] == "interrupted" and 1 < res["times"].size < 2001 and results.load_state(out / "state.h5")["step"] >= 1
+    assert res["status"] == "interrupted" and res["times"].size < 2001
+    assert results.load_state(out / "state.h5")["step"] >= 0
     assert _leftovers(out) == [] and "interrupted" in stdout
 
 

@@ -180,6 +180,7 @@ import numpy as np
 
 from .errors import SweepError
 from . import results, tools
+from . import interrupts
 from . import scene as sc
 from .scene import keys
 from .precision import enable_x64, x64_enabled
@@ -922,13 +923,15 @@ def _run_chunk(payload: Mapping[str, Any]) -> dict:
         try:
             with _EXCLUSIVE:  # the scene runner's own compiled steps are not inspected
                 r = _run_single(builts[i])
-        except (SceneError, ValueError) as err:
-            r = {"status": "failed", "message": f"{type(err).__name__}: {err}", "row": None, "iterations": 0}
-        except FloatingPointError as err:
-            r = {"status": "failed", "message": f"non-finite values: {err}", "row": None, "iterations": 0}
         except Exception as err:  # noqa: BLE001 - e.g. equinox runtime errors raised from compiled code
-            if isinstance(err, (KeyboardInterrupt, SystemExit)):
-                raise
+            if interrupts.requested():  # an error the interrupt caused where it landed (a JAX host callback): not the scenario's
+                raise KeyboardInterrupt from None
+            if isinstance(err, (SceneError, ValueError)):
+                r = {"status": "failed", "message": f"{type(err).__name__}: {err}", "row": None, "iterations": 0}
+            elif isinstance(err, FloatingPointError):
+                r = {"status": "failed", "message": f"non-finite values: {err}", "row": None, "iterations": 0}
+            else:
+                r = {"status": "failed", "message": f"{type(err).__name__}: {str(err).strip().splitlines()[0] if str(err).strip() else ''}", "row": None, "iterations": 0}
             r = {"status": "failed", "message": f"{type(err).__name__}: {str(err).strip().splitlines()[0] if str(err).strip() else ''}", "row": None, "iterations": 0}
         r["path"] = "single"
         r["wall_s"] = time.perf_counter() - t1
@@ -1374,6 +1377,7 @@ def run_sweep(
                         client.cancel(futures)
                     close()
         except KeyboardInterrupt:
+            interrupts.clear()  # handled here: the committed chunks stay
             status = "interrupted"
     summary = _file_summary(path)
     xla = [c.get("xla_bytes") for c in chunk_infos if c.get("xla_bytes")]

@@ -34,11 +34,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import signal
+import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 EXIT_OK, EXIT_BAD_SCENE, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
 EXIT_HAPTIC_LOOP = 4  #: tissuejax haptic: a loop thread or the physics process failed
@@ -399,26 +399,6 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """While the command runs, SIGTERM (``kill PID``) raises KeyboardInterrupt in the main
-    thread, so every command stops exactly as on Ctrl-C; the previous handler is restored
-    after.  Outside the main thread (no signal handlers there) nothing changes."""
-    def _term(signum, frame):
-        raise KeyboardInterrupt
-
-    try:
-        prev = signal.signal(signal.SIGTERM, _term)
-    except ValueError:  # not in the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        with contextlib.suppress(ValueError, TypeError):
-            signal.signal(signal.SIGTERM, prev if prev is not None else signal.SIG_DFL)
-
-
 def main(argv: list[str] | None = None) -> int:
     """The ``tissuejax`` command; returns the exit code (module docstring)."""
     args = _parser().parse_args(argv)
@@ -430,7 +410,9 @@ def main(argv: list[str] | None = None) -> int:
     from tissuejax.mesh import MeshError
     from tissuejax.results import OutputError
 
-    with _sigterm_as_interrupt():
+    from tissuejax import interrupts
+
+    with interrupts.handle_signals():  # SIGTERM as Ctrl-C; an interrupt swallowed by a gc callback is raised again
         try:
             return int(args.func(args) or 0)
         except (ValueError, KeyError, FileNotFoundError, MeshError) as exc:  # bad scene / user errors: one clear line
@@ -445,9 +427,26 @@ def main(argv: list[str] | None = None) -> int:
             print(f"tissuejax: error: {msg}", file=sys.stderr)
             return EXIT_FILESYSTEM
         except KeyboardInterrupt:
+            interrupts.clear()
             print("tissuejax: interrupted", file=sys.stderr)
             return EXIT_INTERRUPTED
 
 
+def entry() -> None:
+    """The ``tissuejax`` console command: :func:`main`, then exit with its code.  After an
+    interrupt the process leaves without interpreter finalisation (``os._exit``, streams
+    flushed first): Ctrl-C or SIGTERM can land while XLA compiles or runs on its own threads,
+    and tearing the interpreter down under them may then crash in native code (SIGSEGV, seen
+    when ``tissuejax run`` was killed during its first compile), after every output has been
+    written and published (the run folder's files are fsync-ed and renamed before this)."""
+    code = main()
+    if code == EXIT_INTERRUPTED:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -113,6 +113,7 @@ import h5py
 import numpy as np
 from meshio.xdmf import TimeSeriesWriter
 
+from . import interrupts
 from .errors import ResultsError, OutputError
 from .io import atomic_path, describe_os_error, is_temp_of, mesh_to_meshio, temp_path
 from .mesh import Mesh, SurfaceMesh
@@ -1249,7 +1250,10 @@ class Progress:
         self.close()
 
     def update(self, n: int = 1, **postfix: Any) -> None:
-        """Advance by ``n`` steps and set the ``postfix`` values shown after the bar."""
+        """Advance by ``n`` steps and set the ``postfix`` values shown after the bar.  A safe
+        point for interrupts: raises ``KeyboardInterrupt`` while one is pending
+        (:func:`tissuejax.interrupts.check`: a Ctrl-C or SIGTERM that a gc callback swallowed)."""
+        interrupts.check()
         self.n += n
         if postfix:
             self.postfix.update(postfix)

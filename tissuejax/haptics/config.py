@@ -56,6 +56,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .. import interrupts
 from .. import scene as sc
 from ..scene import SceneError, keys
 from .devices import DEVICE_TYPES, RECORDED_GAPS, DeviceLimits, Hand, Script
@@ -396,6 +397,7 @@ def run_haptic(hs: HapticScene, out_dir: str | Path, *, device: Any = None, dura
         err.files = write_outputs(err.run, Path(out_dir), name=hs.name, text=text, params=params) if err.run is not None else {}
         raise
     except KeyboardInterrupt:
+        interrupts.clear()  # handled here: zero force was written, the recording is written next
         files = write_outputs(loop.last_run, Path(out_dir), name=hs.name, text=text, params=params) if loop.last_run is not None else {}
         raise SessionInterrupted(files) from None
     files = write_outputs(run, Path(out_dir), name=hs.name, text=text, params=params)

@@ -84,6 +84,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .. import interrupts
 from .devices import Device
 from .local import Renderer
 from .options import FAULT_KINDS, PHYSICS_BACKENDS, Fault, HapticLoopError, LoopOptions
@@ -358,7 +359,9 @@ class HapticLoop:
                 self._dev_lock.release()
 
     def _watchdog(self, limit: float) -> None:
-        """Main thread: fault when the haptic thread has not started a tick for ``limit`` s."""
+        """Main thread: fault when the haptic thread has not started a tick for ``limit`` s; also
+        the main thread's safe point for a pending interrupt (:func:`tissuejax.interrupts.check`)."""
+        interrupts.check()
         beat = self._beat
         now = time.perf_counter()
         if self.fault is None and now - beat > limit:

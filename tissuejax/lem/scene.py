@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import results, tools
+from .. import interrupts
 from .. import scene as sc
 from ..scene import keys
 from ..solvers.static import SolverError
@@ -379,17 +380,19 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
                 folder.phase(f"frame:{len(rec['t'])}")
                 bar.update(1, contacts=int(sol.n_contacts))
         message = f"completed {len(rec['t'])} frames"
-    except SolverError as err:
-        status, message = "diverged", str(err)
-        st = err.state
-        good = {"t": st["t"], "x": np.asarray(st["x"]), "step": st["step"]}
-    except KeyboardInterrupt:
-        status, message = "interrupted", f"interrupted by the user after {len(rec['t'])} frames"
-        if rec["x"]:
-            good = {"t": rec["t"][-1], "x": rec["x"][-1], "step": len(rec["t"])}
-    except BaseException:
-        folder.abort()
-        raise
+    except BaseException as err:
+        if isinstance(err, KeyboardInterrupt) or interrupts.requested():  # also an error the interrupt caused where it landed
+            interrupts.clear()  # handled here: the outputs below are written in full
+            status, message = "interrupted", f"interrupted by the user after {len(rec['t'])} frames"
+            if rec["x"]:
+                good = {"t": rec["t"][-1], "x": rec["x"][-1], "step": len(rec["t"])}
+        elif isinstance(err, SolverError):
+            status, message = "diverged", str(err)
+            st = err.state
+            good = {"t": st["t"], "x": np.asarray(st["x"]), "step": st["step"]}
+        else:
+            folder.abort()
+            raise
     nf = len(rec["t"])
     nt = 1 if built.tool is not None else 0
     F = np.asarray(rec["F"]).reshape(nf, nt, 3)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import interrupts
 from .. import io as tio
 from .. import results, tools
 from ..solvers import dynamic, newton
@@ -583,16 +584,21 @@ def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool =
             with results.Progress(_progress_total(built), scene.name, enabled=progress, unit="step") as bar:
                 RUNNERS[scene.solver.type](built, rec, bar)
             message = f"completed {rec.n_frames} frames"
-        except SolverError as err:
-            status, message = "diverged", str(err)
-            good = (err.state if isinstance(err.state, dict) else None) or rec.last
-        except KeyboardInterrupt:
-            status, message = "interrupted", f"interrupted by the user after {rec.n_frames} frames"
-            good = rec.last
-        except OSError as err:  # the frames could not be streamed (disk full, a file-size limit, ...) or another file-system failure
-            rec.abort_xdmf()
-            errors.append((f"the frames ({FILES['xdmf']} + {FILES['xdmf_data']})" if err is rec.xdmf_error else "a file of the run", err))
-            status, message, good = "failed", f"the run stopped after {rec.n_frames} frames", rec.last
+        except BaseException as err:
+            if isinstance(err, KeyboardInterrupt) or interrupts.requested():
+                # Ctrl-C / SIGTERM; also an error it caused where it landed (e.g. inside a JAX host callback)
+                interrupts.clear()  # handled here: the outputs below are written in full
+                status, message = "interrupted", f"interrupted by the user after {rec.n_frames} frames"
+                good = rec.last
+            elif isinstance(err, SolverError):
+                status, message = "diverged", str(err)
+                good = (err.state if isinstance(err.state, dict) else None) or rec.last
+            elif isinstance(err, OSError):  # the frames could not be streamed (disk full, a file-size limit, ...) or another file-system failure
+                rec.abort_xdmf()
+                errors.append((f"the frames ({FILES['xdmf']} + {FILES['xdmf_data']})" if err is rec.xdmf_error else "a file of the run", err))
+                status, message, good = "failed", f"the run stopped after {rec.n_frames} frames", rec.last
+            else:
+                raise
         files, state_file, status, message = _write_outputs(built, rec, folder, status, message, good, errors)
     except BaseException:
         rec.abort_xdmf()
