@@ -211,6 +211,25 @@ def _check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _schema(args: argparse.Namespace) -> int:
+    """``tissuejax schema``: the JSON Schema of a scene file (for editors: e.g. the Even Better
+    TOML extension's ``#:schema`` directive), to stdout or written atomically to ``--out``."""
+    from tissuejax.io import atomic_path
+    from tissuejax.scene import schema
+
+    text = json.dumps(schema.json_schema(), indent=2) + "\n"
+    if args.out is None:
+        sys.stdout.write(text)
+        return EXIT_OK
+    from tissuejax.results import check_output_file
+
+    out = check_output_file(Path(args.out), "schema file (--out)")
+    with atomic_path(out) as tmp:
+        Path(tmp).write_text(text, encoding="utf-8")
+    print(f"wrote {out}")
+    return EXIT_OK
+
+
 def _scenes(args: argparse.Namespace) -> int:
     from tissuejax import scene as sc
 
@@ -351,6 +370,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--build", action="store_true", help="also build it (meshes, node sets, regions, time-step bound); a sweep builds every scenario")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_check)
+
+    p = sub.add_parser("schema", help="print the JSON Schema of a scene file (for editor completion and checks)")
+    p.add_argument("--out", default=None, help="write it to this file instead of stdout")
+    p.set_defaults(func=_schema)
 
     p = sub.add_parser("scenes", help="list the built-in scenes")
     p.set_defaults(func=_scenes)

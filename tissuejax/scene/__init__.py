@@ -133,7 +133,7 @@ from __future__ import annotations
 # The package's modules: keys (strict TOML tables), spec (the description and its parser),
 # kinds (the body-kind registry), build (Built), run (runners and outputs).  The names of spec,
 # build and run are importable from tissuejax.scene; the key toolkit as tissuejax.scene.keys.
-from . import keys  # noqa: F401
+from . import keys, schema  # noqa: F401
 from .spec import (  # noqa: F401
     BODY_KEYS,
     BOX_KEYS,
@@ -146,7 +146,7 @@ from .spec import (  # noqa: F401
     FILES,
     FILE_KEYS,
     GENERATOR_ARGS,
-    GENERATOR_REQUIRED,
+    GENERATORS,
     GRAVITY_KEYS,
     GravitySpec,
     KIND_SOLVERS,
@@ -193,6 +193,9 @@ from .spec import (  # noqa: F401
     list_builtin,
     load_scene,
     parse_scene,
+    from_model,
+    trajectory_spec,
+    output_spec,
 )
 from .build import (  # noqa: F401
     Built,

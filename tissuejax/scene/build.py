@@ -23,7 +23,7 @@ from ..solvers import dynamic, newton, static
 from ..solvers import system as sysm
 from .kinds import kind_of_scene
 from .keys import closest as _closest
-from .spec import BodySpec, LoadSpec, MaterialSpec, MeshSpec, ProbeSpec, Scene, Selector, ToolSpec, _GENERATORS
+from .spec import GENERATORS, BodySpec, LoadSpec, MaterialSpec, MeshSpec, ProbeSpec, Scene, Selector, ToolSpec
 
 
 # ========================================================================================
@@ -145,7 +145,7 @@ def _make_mesh(spec: MeshSpec, base_dir: str) -> Mesh:
             p = p if p.is_absolute() else Path(base_dir) / p
             mesh = tio.read_mesh(p, region_names=list(spec.region_names) if spec.region_names else None)
         else:
-            mesh = _GENERATORS[spec.generator](**spec.kwargs)
+            mesh = GENERATORS[spec.generator](**spec.kwargs)
     except (MeshError, KeyError, ValueError, FileNotFoundError, TypeError) as err:
         raise scene_error(spec.path, err) from None
     extra = {}

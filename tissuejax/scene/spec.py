@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
 import tomllib
 from importlib import resources
@@ -16,78 +15,55 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..errors import SceneError
-from .. import mesh as tmesh
 from ..mesh import Mesh
-from ..models import fem, springs
-from ..solvers import linear, newton
+from ..solvers import newton
+from . import schema
 from .kinds import kind_of_raw
-from .keys import REQUIRED as _REQUIRED, Table as _Table, boolean as _boolean, choice as _choice, closest as _closest, direction as _direction, discriminator as _discriminator, int_vector as _int_vector, integer as _integer, sequence as _list, identifier as _name, _projection, real as _real, reals as _reals, show as _show, string as _string, tables as _tables, vector as _vector
+from .keys import Table as _Table, closest as _closest
 
 
 # ========================================================================================
-# Schema: the valid keys of every table (also the reference the error messages list)
+# The valid keys of every table, read from the schema (tissuejax.scene.schema)
+_k = schema.keys_of
 SCENE_KINDS = ("static", "quasistatic", "dynamic")
-SOLVER_TYPES = ("static", "implicit", "explicit", "ode")
-KIND_SOLVERS = {"static": ("static",), "quasistatic": ("static",), "dynamic": ("implicit", "explicit", "ode")}
+SOLVER_TYPES = tuple(schema.SOLVERS)
+KIND_SOLVERS = schema.KIND_SOLVERS
 RAMPS = ("load", "time", "none")
 COMPONENTS = ("xyz", "x", "y", "z", "norm")
 
-TOP_KEYS = ("scene", "body", "constraint", "gravity", "load", "tool", "solver", "output")
-SCENE_KEYS = ("name", "description", "kind")
-BODY_KEYS = ("name", "mesh", "model", "law", "material", "springs", "dtype")
-MATERIAL_KEYS = ("E", "nu", "rho", "regions")
-REGION_KEYS = ("E", "nu", "rho")
-SPRING_KEYS = ("k", "c", "dmax", "beta", "k3")
-SPRING_LAW_PARAMS = {"hyperbolic": ("dmax",), "exponential": ("beta",), "polynomial": ("k3",)}
-FILE_KEYS = ("file", "region_names", "node_sets")
-LAYER_KEYS = ("name", "thickness", "cells")
-BOX_KEYS = ("min", "max")
-RAMP_KEYS = ("ramp", "ramp_time")
-CONSTRAINT_KEYS = {
-    "fixed": ("type", "nodes", "body", "components"),
-    "displacement": ("type", "nodes", "body", "components", "value") + RAMP_KEYS,
-}
-GRAVITY_KEYS = ("g",) + RAMP_KEYS
-LOAD_KEYS = {
-    "force": ("type", "name", "nodes", "body", "force", "distribution") + RAMP_KEYS,
-    "pressure": ("type", "name", "nodes", "body", "pressure") + RAMP_KEYS,
-}
-SHAPE_KEYS = {
-    "sphere": ("radius",),
-    "plane": ("normal",),
-    "capsule": ("radius", "length", "axis"),
-    "flat_punch": ("radius", "height", "axis"),
-    "box_punch": ("half_extents", "axes"),
-}
-TOOL_KEYS = ("name", "shape", "contact", "trajectory")
-CONTACT_KEYS = ("stiffness", "eps", "area_weighted", "nodes", "body")
-TRAJECTORY_KEYS = {
-    "indent": ("type", "start", "direction", "depth", "t_load", "t_hold", "t_unload"),
-    "linear": ("type", "start", "velocity", "t_end"),
-    "constant": ("type", "position"),
-    "keyframes": ("type", "times", "positions"),
-}
-NEWTON_KEYS = (
-    "method", "refresh", "linear", "precond", "operator", "rtol", "atol", "max_iter",
-    "lin_rtol", "lin_maxiter", "forcing", "omega", "omega_min", "line_search", "project", "sor_omega",
-    "lu_refresh_iters", "lu_corotate",
-)
+TOP_KEYS = _k(schema.SceneFile)
+SCENE_KEYS = _k(schema.SceneTable)
+BODY_KEYS = tuple(dict.fromkeys(_k(schema.FEMBody) + _k(schema.SpringBody)))
+MATERIAL_KEYS = _k(schema.Material)
+REGION_KEYS = _k(schema.Region)
+SPRING_KEYS = _k(schema.Springs)
+SPRING_LAW_PARAMS = schema.SPRING_LAW_PARAMS
+FILE_KEYS = _k(schema.MeshFile)
+LAYER_KEYS = _k(schema.Layer)
+BOX_KEYS = _k(schema.Box)
+RAMP_KEYS = _k(schema._Ramped)
+CONSTRAINT_KEYS = {"fixed": _k(schema.Fixed), "displacement": _k(schema.Displacement)}
+GRAVITY_KEYS = _k(schema.Gravity)
+LOAD_KEYS = {"force": _k(schema.Force), "pressure": _k(schema.Pressure)}
+TOOL_KEYS = _k(schema._Tool)[:1] + ("shape",) + _k(schema._Tool)[1:]
+SHAPE_KEYS = {name: tuple(k for k in _k(m) if k not in TOOL_KEYS) for name, m in schema.SHAPES.items()}
+CONTACT_KEYS = _k(schema.Contact)
+TRAJECTORY_KEYS = {"indent": _k(schema.Indent), "linear": _k(schema.LinearMove), "constant": _k(schema.Constant), "keyframes": _k(schema.Keyframes)}
+NEWTON_KEYS = _k(schema._Newton)
 SOLVER_KEYS = {
-    "static": ("type",) + NEWTON_KEYS + ("load_steps", "halvings"),
-    "quasistatic": ("type",) + NEWTON_KEYS + ("load_steps", "halvings", "n_steps", "times", "duration"),
-    "implicit": ("type",) + NEWTON_KEYS + ("dt", "duration", "alpha", "beta", "baraff_witkin", "halvings"),
-    "explicit": ("type", "dt", "safety", "duration", "alpha", "beta", "scheme"),
-    "ode": ("type", "dt", "duration", "alpha", "beta", "method", "rtol", "atol", "max_steps"),
+    "static": tuple(k for k in _k(schema.Static) if k not in schema.QUASISTATIC_KEYS),
+    "quasistatic": _k(schema.Static),
+    "implicit": _k(schema.Implicit),
+    "explicit": _k(schema.Explicit),
+    "ode": _k(schema.ODE),
 }
-OUTPUT_KEYS = ("every", "xdmf", "hdf5", "plot", "positions", "probes")
-PROBE_KEYS = {
-    "mean_displacement": ("name", "type", "nodes", "body", "component"),
-    "max_displacement": ("name", "type", "nodes", "body", "component"),
-    "point_displacement": ("name", "type", "point", "body", "component"),
-    "reaction": ("name", "type", "nodes", "body", "component"),
-    "energy": ("name", "type", "term"),
-}
+OUTPUT_KEYS = _k(schema.Output)
+PROBE_KEYS = {name: _k(m) for name, m in schema.PROBES.items()}
 ODE_METHODS = ("tsit5", "dopri5", "kvaerno5")
+GENERATOR_ARGS = {g: tuple(k for k in _k(m) if k not in ("generator", "node_sets")) for g, m in schema.GENERATORS.items()}
+"""generator name → its arguments (the valid keys of ``body.mesh`` besides generator, node_sets)."""
+GENERATORS: dict[str, Callable[..., Mesh]] = schema.GENERATOR_FUNCTIONS
+del _k
 
 #: output file names inside the run directory
 FILES = {"xdmf": "frames.xdmf", "xdmf_data": "frames.h5", "results": "results.h5", "plot": "plot.png", "state": "state.h5"}
@@ -388,336 +364,146 @@ class Scene:
 
 
 # ========================================================================================
-# Parsing
-def _parse_selector(t: _Table, key: str = "nodes", default: Any = _REQUIRED, body_key: str = "body") -> Selector:
-    body = t.get(body_key, _name, None) if body_key else None
-    path = t.key_path(key)
-    if key not in t.data:
-        if default is _REQUIRED:
-            raise SceneError(f"{path} is required: a node-set name, \"all\", \"surface\" or a box {{min = [x, y, z], max = [x, y, z]}}")
-        return dataclasses.replace(default, body=body, path=path)
-    return _selector_value(t.data[key], path, body)
+# From the validated tables (tissuejax.scene.schema) to the spec
+def _selector(value: Any, path: str, body: str | None = None) -> Selector:
+    """A node selection (a name or a :class:`~tissuejax.scene.schema.Box`) at key path ``path``."""
+    if isinstance(value, str):
+        return Selector(name=value, body=body, path=path)
+    return Selector(lo=tuple(value.min), hi=tuple(value.max), body=body, path=path)
 
 
-def _selector_value(v: Any, path: str, body: str | None = None) -> Selector:
-    if isinstance(v, str):
-        return Selector(name=_name(v, path), body=body, path=path)
-    if isinstance(v, dict):
-        bt = _Table(v, path, BOX_KEYS)
-        lo = bt.get("min", _vector(3, allow_inf=True), (-math.inf,) * 3)
-        hi = bt.get("max", _vector(3, allow_inf=True), (math.inf,) * 3)
-        if any(a > b for a, b in zip(lo, hi)):
-            raise SceneError(f"{path}: min {list(lo)} must be <= max {list(hi)} in every component")
-        return Selector(lo=lo, hi=hi, body=body, path=path)
-    raise SceneError(f"{path} must be a node-set name (string) or a box {{min = [...], max = [...]}}, got {_show(v)}")
+def _ramp(t: Any) -> Ramp:
+    return Ramp(t.ramp, t.ramp_time)
 
 
 def parse_ramp(t: _Table) -> Ramp:
-    kind = t.get("ramp", _choice(RAMPS), "load")
-    rt = t.get("ramp_time", _real("(0, inf)"), None)
-    if rt is not None and kind != "time":
-        raise SceneError(f"{t.key_path('ramp_time')} is only used with ramp = \"time\" (ramp is {kind!r})")
-    return Ramp(kind, rt)
+    """The ramp of a :class:`~tissuejax.scene.keys.Table` (``ramp``, ``ramp_time``)."""
+    m = schema.validate_table(schema._Ramped, {k: t.data[k] for k in RAMP_KEYS if k in t.data}, t.path)
+    return _ramp(m)
 
 
-def _beam_res(v: Any, path: str) -> str | tuple[int, int, int]:
-    if isinstance(v, str):
-        return _choice(tuple(tmesh.BEAM_RESOLUTIONS))(v, path)
-    return _int_vector(3)(v, path)
+def _node_sets(m: Any, path: str) -> tuple[tuple[str, Selector], ...]:
+    return tuple((name, _selector(box, f"{path}.node_sets.{name}")) for name, box in m.node_sets.items())
 
 
-def _layers(v: Any, path: str) -> tuple[tuple[str, float, int], ...]:
-    out = []
-    for i, item in enumerate(_tables(v, path)):
-        lt = _Table(item, f"{path}[{i}]", LAYER_KEYS)
-        out.append((lt.get("name", _name), lt.get("thickness", _real("(0, inf)")), lt.get("cells", _integer(1))))
-    if not out:
-        raise SceneError(f"{path} must list at least one layer {{name, thickness, cells}}")
-    return tuple(out)
-
-
-_POS = "(0, inf)"
-GENERATOR_ARGS: dict[str, dict[str, Callable[[Any, str], Any]]] = {
-    "beam": {"res": _beam_res, "size": _vector(3, _POS)},
-    "box": {"nx": _integer(1), "ny": _integer(1), "nz": _integer(1), "size": _vector(3, _POS), "origin": _vector(3)},
-    "layered_slab": {"size_xy": _vector(2, _POS), "layers": _layers, "n_xy": _int_vector(2), "origin": _vector(3)},
-    "thigh": {
-        "bone_radius": _real(_POS), "outer_radius": _real(_POS), "length": _real(_POS),
-        "skin_thickness": _real("[0, inf)"), "n_core": _integer(1), "n_tissue": _integer(1),
-        "n_z": _integer(1), "include_bone": _boolean,
-    },
-    "cylinder": {"radius": _real(_POS), "height": _real(_POS), "n_xy": _integer(1), "n_z": _integer(1), "origin": _vector(3)},
-}
-"""generator name → {argument: converter} (the valid keys of ``body.mesh`` per generator)."""
-GENERATOR_REQUIRED = {"box": ("nx", "ny", "nz"), "layered_slab": ("size_xy", "layers"), "cylinder": ("radius", "height")}
-_GENERATORS: dict[str, Callable[..., Mesh]] = {
-    "beam": tmesh.beam, "box": tmesh.box, "layered_slab": tmesh.layered_slab, "thigh": tmesh.thigh, "cylinder": tmesh.cylinder,
-}
-
-
-def _parse_node_sets(t: _Table) -> tuple[tuple[str, Selector], ...]:
-    v = t.raw("node_sets")
-    if v is None:
-        return ()
-    path = t.key_path("node_sets")
-    if not isinstance(v, dict):
-        raise SceneError(f"{path} must be a table {{NAME = {{min = [...], max = [...]}}}}, got {_show(v)}")
-    out = []
-    for name, box in v.items():
-        sel = _selector_value(box, f"{path}.{name}")
-        if sel.name is not None:
-            raise SceneError(f"{path}.{name} must be a box {{min = [x, y, z], max = [x, y, z]}}")
-        out.append((_name(name, f"{path}.{name}"), sel))
-    return tuple(out)
-
-
-def _parse_mesh(v: Any, path: str) -> MeshSpec:
-    if not isinstance(v, dict):
-        raise SceneError(f"{path} must be a table {{generator = ..., ...}} or {{file = ...}}, got {_show(v)}")
-    if "file" in v and "generator" in v:
-        raise SceneError(f"{path}: give either generator = ... or file = ..., not both")
-    if "file" in v:
-        t = _Table(v, path, FILE_KEYS)
-        names = t.get("region_names", lambda x, p: tuple(_name(s, f"{p}[{i}]") for i, s in enumerate(_list(x, p, what="names"))), None)
-        return MeshSpec(None, file=t.get("file", _string), region_names=names, node_sets=_parse_node_sets(t), path=path)
-    if "generator" not in v:
-        raise SceneError(f"{path} needs generator = one of {', '.join(repr(g) for g in GENERATOR_ARGS)}, or file = \"path\"")
-    gen = _choice(tuple(GENERATOR_ARGS))(v["generator"], f"{path}.generator")
-    spec = GENERATOR_ARGS[gen]
-    t = _Table(v, path, ("generator",) + tuple(spec) + ("node_sets",))
+def _mesh_spec(m: Any, path: str) -> MeshSpec:
+    if isinstance(m, schema.MeshFile):
+        names = None if m.region_names is None else tuple(m.region_names)
+        return MeshSpec(None, file=m.file, region_names=names, node_sets=_node_sets(m, path), path=path)
     args = []
-    for key, conv in spec.items():
-        if t.has(key):
-            args.append((key, t.get(key, conv)))
-        elif key in GENERATOR_REQUIRED.get(gen, ()):
-            raise SceneError(f"{t.key_path(key)} is required for generator {gen!r}")
-    return MeshSpec(gen, tuple(args), node_sets=_parse_node_sets(t), path=path)
+    for key in schema.keys_of(type(m)):
+        if key in ("generator", "node_sets") or key not in m.model_fields_set:
+            continue
+        v = getattr(m, key)
+        if key == "layers":
+            v = tuple((layer.name, layer.thickness, layer.cells) for layer in v)
+        args.append((key, v))
+    return MeshSpec(m.generator, tuple(args), node_sets=_node_sets(m, path), path=path)
 
 
-def _parse_material(v: Any, path: str, model: str) -> MaterialSpec:
-    t = _Table(v, path, MATERIAL_KEYS)
-    convs = {"E": _real("(0, inf)"), "nu": _real("(-1, 0.5)"), "rho": _real("(0, inf)")}
-    vals = {k: t.get(k, c, None) for k, c in convs.items()}
-    regions = []
-    reg = t.raw("regions")
-    if reg is not None:
-        rpath = t.key_path("regions")
-        if not isinstance(reg, dict):
-            raise SceneError(f"{rpath} must be a table of region tables, e.g. [{rpath}.skin] E = 1e5")
-        for rname, rv in reg.items():
-            rt = _Table(rv, f"{rpath}.{rname}", REGION_KEYS)
-            over = tuple((k, rt.get(k, c)) for k, c in convs.items() if rt.has(k))
-            regions.append((rname, over))
-    if model == "fem":
-        for k in ("E", "nu", "rho"):
-            if vals[k] is None and not regions:
-                raise SceneError(f"{path}.{k} is required for an FEM body (or give it per region in {path}.regions)")
-    elif vals["rho"] is None and not regions:
-        raise SceneError(f"{path}.rho is required (the lumped nodal masses)")
-    return MaterialSpec(vals["E"], vals["nu"], vals["rho"], tuple(regions), path)
+def _material_spec(m: schema.Material, path: str) -> MaterialSpec:
+    regions = tuple((name, tuple((k, getattr(r, k)) for k in ("E", "nu", "rho") if getattr(r, k) is not None)) for name, r in m.regions.items())
+    return MaterialSpec(m.E, m.nu, m.rho, regions, path)
 
 
-def _parse_springs(v: Any, path: str, law: str, material: MaterialSpec) -> SpringSpec:
-    t = _Table({} if v is None else v, path, SPRING_KEYS)
-    allowed = ("k", "c") + SPRING_LAW_PARAMS.get(law, ())
-    for key in t.data:
-        if key not in allowed:
-            raise SceneError(f"{t.key_path(key)} is not a parameter of spring law {law!r} (its parameters: {', '.join(allowed)})")
-    k = t.get("k", _real("[0, inf)"), None)
-    if k is None and (law != "relative" or material.E is None):
-        raise SceneError(f"{path}.k is required (the relative law defaults it to E·l0² when material.E is given)")
-    conv = {"dmax": _real("(0, inf)"), "beta": _real("[0, inf)"), "k3": _real("[0, inf)")}
-    extra = []
-    for key in SPRING_LAW_PARAMS.get(law, ()):
-        extra.append((key, t.get(key, conv[key])))
-    return SpringSpec(k=k, c=t.get("c", _real("[0, inf)"), 0.0), extra=tuple(extra))
-
-
-def _parse_body(v: Any, i: int) -> BodySpec:
+def _body_spec(b: Any, i: int) -> BodySpec:
     path = f"body[{i}]"
-    t = _Table(v, path, BODY_KEYS)
-    model = t.get("model", _choice(("fem", "springs")), "fem")
-    if model == "fem":
-        law = t.get("law", _choice(fem.LAWS), "stable_neohookean")
-        if t.has("springs"):
-            raise SceneError(f"{path}.springs is only used with model = \"springs\"")
-    else:
-        law = t.get("law", _choice(tuple(springs.SPRING_LAWS)), "relative")
-    mesh = t.get("mesh", _parse_mesh)
-    material = t.get("material", lambda x, p: _parse_material(x, p, model))
-    spr = _parse_springs(t.raw("springs"), t.key_path("springs"), law, material) if model == "springs" else None
+    spr = None
+    if b.model == "springs":
+        s = b.springs or schema.Springs()
+        spr = SpringSpec(k=s.k, c=s.c, extra=tuple((key, getattr(s, key)) for key in SPRING_LAW_PARAMS.get(b.law, ())))
     return BodySpec(
-        name=t.get("name", _name, f"body{i}"), mesh=mesh, model=model, law=law, material=material, springs=spr,
-        dtype=t.get("dtype", _choice(("float64", "float32")), "float64"), path=path,
+        name=b.name or f"body{i}", mesh=_mesh_spec(b.mesh, f"{path}.mesh"), model=b.model, law=b.law,
+        material=_material_spec(b.material, f"{path}.material"), springs=spr, dtype=b.dtype, path=path,
     )
 
 
-def _components(v: Any, path: str) -> str:
-    s = _string(v, path)
-    if not s or any(c not in "xyz" for c in s) or len(set(s)) != len(s):
-        raise SceneError(f"{path} must be a non-empty subset of \"xyz\" (e.g. \"xyz\", \"z\", \"xy\"), got {s!r}")
-    return "".join(c for c in "xyz" if c in s)
-
-
-def _parse_constraint(v: Any, i: int) -> ConstraintSpec:
+def _constraint_spec(c: Any, i: int) -> ConstraintSpec:
     path = f"constraint[{i}]"
-    kind = _discriminator(v, path, "type", tuple(CONSTRAINT_KEYS))
-    t = _Table(v, path, CONSTRAINT_KEYS[kind])
-    nodes = _parse_selector(t)
-    comps = t.get("components", _components, "xyz")
-    if kind == "fixed":
-        return ConstraintSpec("fixed", nodes, comps, path=path)
-    return ConstraintSpec("displacement", nodes, comps, value=t.get("value", _vector(3)), ramp=parse_ramp(t), path=path)
+    nodes = _selector(c.nodes, f"{path}.nodes", c.body)
+    if c.type == "fixed":
+        return ConstraintSpec("fixed", nodes, c.components, path=path)
+    return ConstraintSpec("displacement", nodes, c.components, value=tuple(c.value), ramp=_ramp(c), path=path)
 
 
-def _parse_load(v: Any, i: int) -> LoadSpec:
+def _load_spec(ld: Any, i: int) -> LoadSpec:
     path = f"load[{i}]"
-    kind = _discriminator(v, path, "type", tuple(LOAD_KEYS))
-    t = _Table(v, path, LOAD_KEYS[kind])
-    common = dict(name=t.get("name", _name, f"load{i}"), type=kind, nodes=_parse_selector(t), ramp=parse_ramp(t), path=path)
-    if kind == "force":
-        return LoadSpec(force=t.get("force", _vector(3)), distribution=t.get("distribution", _choice(("uniform", "area")), "uniform"), **common)
-    return LoadSpec(pressure=t.get("pressure", _real()), **common)
+    common = dict(name=ld.name or f"load{i}", type=ld.type, nodes=_selector(ld.nodes, f"{path}.nodes", ld.body), ramp=_ramp(ld), path=path)
+    if ld.type == "force":
+        return LoadSpec(force=tuple(ld.force), distribution=ld.distribution, **common)
+    return LoadSpec(pressure=ld.pressure, **common)
 
 
-def _parse_contact(v: Any, path: str) -> ContactSpec:
-    t = _Table(v, path, CONTACT_KEYS)
-    return ContactSpec(
-        stiffness=t.get("stiffness", _real("(0, inf)")), eps=t.get("eps", _real("(0, inf)"), 1e-4),
-        area_weighted=t.get("area_weighted", _boolean, True), nodes=_parse_selector(t, default=Selector(name="surface")),
-    )
+def trajectory_spec(m: Any) -> TrajectorySpec:
+    """The :class:`TrajectorySpec` of a validated trajectory table."""
+    if m.type == "indent":
+        return TrajectorySpec("indent", start=tuple(m.start), direction=tuple(m.direction), depth=m.depth, t_load=m.t_load, t_hold=m.t_hold, t_unload=m.t_unload)
+    if m.type == "linear":
+        return TrajectorySpec("linear", start=tuple(m.start), velocity=tuple(m.velocity), t_end=m.t_end)
+    if m.type == "constant":
+        return TrajectorySpec("constant", start=tuple(m.position))
+    positions = tuple(tuple(p) for p in m.positions)
+    return TrajectorySpec("keyframes", start=positions[0], times=tuple(m.times), positions=positions)
 
 
 def parse_trajectory(v: Any, path: str) -> TrajectorySpec:
-    kind = _discriminator(v, path, "type", tuple(TRAJECTORY_KEYS))
-    t = _Table(v, path, TRAJECTORY_KEYS[kind])
-    if kind == "indent":
-        return TrajectorySpec(
-            "indent", start=t.get("start", _vector(3)), direction=t.get("direction", _direction),
-            depth=t.get("depth", _real("[0, inf)")), t_load=t.get("t_load", _real(_POS), 1.0),
-            t_hold=t.get("t_hold", _real("[0, inf)"), 0.0), t_unload=t.get("t_unload", _real("[0, inf)"), None),
-        )
-    if kind == "linear":
-        return TrajectorySpec("linear", start=t.get("start", _vector(3)), velocity=t.get("velocity", _vector(3)), t_end=t.get("t_end", _real(_POS)))
-    if kind == "constant":
-        return TrajectorySpec("constant", start=t.get("position", _vector(3)))
-    times = t.get("times", _reals("[0, inf)"))
-    if any(b <= a for a, b in zip(times, times[1:])):
-        raise SceneError(f"{path}.times must increase strictly, got {list(times)}")
-    pos_raw = _list(t.get("positions", lambda x, p: x), t.key_path("positions"), len(times), "points [x, y, z] (one per time)")
-    positions = tuple(_vector(3)(p, f"{t.key_path('positions')}[{k}]") for k, p in enumerate(pos_raw))
-    return TrajectorySpec("keyframes", start=positions[0], times=times, positions=positions)
+    """Validate a trajectory table found at key path ``path``."""
+    return trajectory_spec(schema.validate_table(schema.Trajectory, v, path))
 
 
-def _parse_tool(v: Any, i: int) -> ToolSpec:
+def _tool_spec(t: Any, i: int) -> ToolSpec:
     path = f"tool[{i}]"
-    shape = _discriminator(v, path, "shape", tuple(SHAPE_KEYS))
-    t = _Table(v, path, TOOL_KEYS + SHAPE_KEYS[shape])
-    traj = t.get("trajectory", parse_trajectory)
+    traj = trajectory_spec(t.trajectory)
     kw: dict[str, Any] = {}
-    if shape in ("sphere", "capsule", "flat_punch"):
-        kw["radius"] = t.get("radius", _real(_POS))
-    if shape == "capsule":
-        kw["length"] = t.get("length", _real("[0, inf)"))
-        kw["axis"] = t.get("axis", _direction)
-    if shape == "flat_punch":
-        kw["height"] = t.get("height", _real(_POS), kw["radius"])
-        kw["axis"] = t.get("axis", _direction, None)
-    if shape == "plane":
-        kw["normal"] = t.get("normal", _direction, None)
-    if shape == "box_punch":
-        kw["half_extents"] = t.get("half_extents", _vector(3, _POS))
-        if t.has("axes"):
-            rows = _list(t.raw("axes"), t.key_path("axes"), 3, "rows [3]")
-            kw["axes"] = tuple(_vector(3)(r, f"{t.key_path('axes')}[{k}]") for k, r in enumerate(rows))
+    for key in SHAPE_KEYS[t.shape]:
+        v = getattr(t, key)
+        kw[key] = tuple(tuple(r) for r in v) if key == "axes" and v is not None else (tuple(v) if isinstance(v, tuple) else v)
+    if t.shape == "flat_punch" and kw["height"] is None:
+        kw["height"] = kw["radius"]
     for key in ("axis", "normal"):
         if key in kw and kw[key] is None:
             if traj.unit_direction is None:
                 raise SceneError(f"{path}.{key} is required: the {traj.type!r} trajectory has no direction to default it to")
             kw[key] = tuple(float(c) for c in traj.unit_direction)
-    return ToolSpec(name=t.get("name", _name, f"tool{i}"), shape=shape, contact=t.get("contact", _parse_contact), trajectory=traj, path=path, **kw)
+    c = t.contact
+    contact = ContactSpec(stiffness=c.stiffness, eps=c.eps, area_weighted=c.area_weighted, nodes=_selector(c.nodes, f"{path}.contact.nodes", c.body))
+    return ToolSpec(name=t.name or f"tool{i}", shape=t.shape, contact=contact, trajectory=traj, path=path, **kw)
 
 
-def _newton_options(t: _Table, defaults: Mapping[str, Any]) -> newton.NewtonOptions:
-    convs = {
-        "method": _choice(("newton", "modified")), "refresh": _integer(1), "linear": _choice(("cg", "sor", "direct")),
-        "precond": _choice(linear.PRECONDITIONERS), "operator": _choice(("assembled", "matrix_free")),
-        "rtol": _real("[0, inf)"), "atol": _real("[0, inf)"), "max_iter": _integer(1), "lin_rtol": _real("(0, 1)"),
-        "lin_maxiter": _integer(1), "forcing": _boolean, "omega": _real("(0, 1]"), "omega_min": _real("(0, 1]"),
-        "line_search": _boolean, "project": _projection, "sor_omega": _real("(0, 2)"),
-        "lu_refresh_iters": _integer(0), "lu_corotate": _boolean,
-    }
-    kw = dict(defaults)
-    kw.update({k: t.get(k, c) for k, c in convs.items() if t.has(k)})
-    try:
-        return newton.NewtonOptions(**kw)
-    except ValueError as err:
-        raise SceneError(f"{t.path}: {err}") from None
-
-
-def _parse_solver(v: Any, kind: str) -> SolverSpec:
-    path = "solver"
-    v = {} if v is None else v
-    stype = _discriminator(v, path, "type", SOLVER_TYPES, KIND_SOLVERS[kind][0])
-    if stype not in KIND_SOLVERS[kind]:
-        raise SceneError(f"solver.type = {stype!r} does not fit scene.kind = {kind!r}; use {' or '.join(repr(s) for s in KIND_SOLVERS[kind])}")
-    keyset = "quasistatic" if kind == "quasistatic" else stype
-    t = _Table(v, path, SOLVER_KEYS[keyset])
-    pos, nonneg = _real(_POS), _real("[0, inf)")
-    if stype == "static":
-        out = dict(type="static", newton=_newton_options(t, {}), load_steps=t.get("load_steps", _integer(1), 1))
+def _solver_spec(s: Any, kind: str) -> SolverSpec:
+    if s.type == "static":
+        out = dict(type="static", newton=s.newton_options(), load_steps=s.load_steps)
         if kind == "quasistatic":
-            if t.has("times") and (t.has("n_steps") or t.has("duration")):
-                raise SceneError("solver.times lists the quasistatic times; do not combine it with n_steps or duration")
-            times = t.get("times", _reals("[0, inf)"), None)
-            if times is not None and any(b <= a for a, b in zip(times, times[1:])):
-                raise SceneError(f"solver.times must increase strictly, got {list(times)}")
-            out.update(times=times, n_steps=t.get("n_steps", _integer(1), 20), duration=t.get("duration", pos, None),
-                       halvings=t.get("halvings", _integer(0), 4))
+            out.update(times=s.times, n_steps=20 if s.n_steps is None else s.n_steps, duration=s.duration, halvings=4 if s.halvings is None else s.halvings)
         else:
-            out["halvings"] = t.get("halvings", _integer(0), 6)
+            out["halvings"] = 6 if s.halvings is None else s.halvings
         return SolverSpec(**out)
-    common = dict(type=stype, duration=t.get("duration", pos, 1.0), alpha=t.get("alpha", nonneg, 0.0), beta=t.get("beta", nonneg, 0.0))
-    if stype == "implicit":
-        return SolverSpec(
-            newton=_newton_options(t, {"max_iter": 10, "rtol": 1e-6}), dt=t.get("dt", pos, 1.0 / 60.0),
-            baraff_witkin=t.get("baraff_witkin", _boolean, False), halvings=t.get("halvings", _integer(0), 4), **common,
-        )
-    if stype == "explicit":
-        raw_dt = t.raw("dt", "auto")
-        if isinstance(raw_dt, str) and raw_dt != "auto":
-            raise SceneError(f"solver.dt must be a time step in seconds or \"auto\", got {raw_dt!r}")
-        auto = raw_dt == "auto"
-        dt = None if auto else pos(raw_dt, "solver.dt")
-        return SolverSpec(dt=dt, dt_auto=auto, safety=t.get("safety", _real("(0, 1]"), 0.9),
-                          scheme=t.get("scheme", _choice(("symplectic", "forward")), "symplectic"), **common)
-    return SolverSpec(
-        dt=t.get("dt", pos, 1.0 / 60.0), method=t.get("method", _choice(ODE_METHODS), "tsit5"),
-        rtol=t.get("rtol", pos, 1e-6), atol=t.get("atol", pos, 1e-9), max_steps=t.get("max_steps", _integer(1), 100_000), **common,
-    )
+    common = dict(type=s.type, duration=s.duration, alpha=s.alpha, beta=s.beta)
+    if s.type == "implicit":
+        return SolverSpec(newton=s.newton_options({"max_iter": 10, "rtol": 1e-6}), dt=s.dt, baraff_witkin=s.baraff_witkin, halvings=s.halvings, **common)
+    if s.type == "explicit":
+        auto = s.dt == "auto"
+        return SolverSpec(dt=None if auto else s.dt, dt_auto=auto, safety=s.safety, scheme=s.scheme, **common)
+    return SolverSpec(dt=s.dt, method=s.method, rtol=s.rtol, atol=s.atol, max_steps=s.max_steps, **common)
 
 
-def _parse_probe(v: Any, i: int) -> ProbeSpec:
+def _probe_spec(p: Any, i: int) -> ProbeSpec:
     path = f"output.probes[{i}]"
-    kind = _discriminator(v, path, "type", tuple(PROBE_KEYS))
-    t = _Table(v, path, PROBE_KEYS[kind])
-    name = t.get("name", _name)
-    if kind == "energy":
-        return ProbeSpec(name, kind, term=t.get("term", _name, None), component="norm", path=path)
-    comp = t.get("component", _choice(COMPONENTS), "xyz")
-    if kind == "point_displacement":
-        return ProbeSpec(name, kind, point=t.get("point", _vector(3)), nodes=Selector(name="all", body=t.get("body", _name, None), path=path),
-                         component=comp, path=path)
-    return ProbeSpec(name, kind, nodes=_parse_selector(t), component=comp, path=path)
+    if p.type == "energy":
+        return ProbeSpec(p.name, "energy", term=p.term, component="norm", path=path)
+    if p.type == "point_displacement":
+        return ProbeSpec(p.name, p.type, point=tuple(p.point), nodes=Selector(name="all", body=p.body, path=path), component=p.component, path=path)
+    return ProbeSpec(p.name, p.type, nodes=_selector(p.nodes, f"{path}.nodes", p.body), component=p.component, path=path)
+
+
+def output_spec(m: schema.Output) -> OutputSpec:
+    """The :class:`OutputSpec` of a validated ``[output]`` table."""
+    return OutputSpec(every=m.every, xdmf=m.xdmf, hdf5=m.hdf5, plot=m.plot, positions=m.positions, probes=tuple(_probe_spec(p, i) for i, p in enumerate(m.probes)))
 
 
 def parse_output(v: Any) -> OutputSpec:
-    t = _Table({} if v is None else v, "output", OUTPUT_KEYS)
-    probes = tuple(_parse_probe(p, i) for i, p in enumerate(t.get("probes", _tables, [])))
-    return OutputSpec(
-        every=t.get("every", _integer(1), 1), xdmf=t.get("xdmf", _boolean, True), hdf5=t.get("hdf5", _boolean, True),
-        plot=t.get("plot", _boolean, True), positions=t.get("positions", _boolean, True), probes=probes,
-    )
+    """Validate an ``[output]`` table (None: the defaults)."""
+    return output_spec(schema.validate_table(schema.Output, {} if v is None else v, "output"))
 
 
 def _unique(names: Iterable[tuple[str, str]], what: str) -> None:
@@ -772,44 +558,42 @@ def _cross_check(scene: Scene) -> None:
                 raise SceneError(f"{where}.ramp = \"time\" is not supported by an ode scene (its loads are constant); use solver.type = \"implicit\"")
 
 
-def parse_scene(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> Scene:
-    """Validate a TOML document (already parsed into a dict) into a :class:`Scene`.
-    Raises :class:`SceneError` naming the key path of the first problem."""
-    kind = kind_of_raw(raw)  # e.g. a body with model = "lem": the long-element scene keys
-    if kind is not None:
-        return kind.parse(raw, text=text, base_dir=base_dir, default_name=default_name)
-    top = _Table(dict(raw), "", TOP_KEYS)
-    st = _Table(top.raw("scene", {}), "scene", SCENE_KEYS)
-    info = SceneInfo(st.get("name", _name, default_name), st.get("description", _string, ""), st.get("kind", _choice(SCENE_KINDS), "static"))
-    bodies = tuple(_parse_body(b, i) for i, b in enumerate(top.get("body", _tables)))
-    if not bodies:
-        raise SceneError("the scene needs at least one [[body]]")
-    dtypes = {b.dtype for b in bodies}
-    if len(dtypes) > 1:
-        raise SceneError(f"all bodies must use the same dtype (one system), got {sorted(dtypes)}")
-    gravity = None
-    tools_ = tuple(_parse_tool(tl, i) for i, tl in enumerate(top.get("tool", _tables, [])))
-    solver = _parse_solver(top.raw("solver"), info.kind)
-    if info.kind == "quasistatic" and solver.times is None and solver.duration is None:
+def from_model(m: schema.SceneFile, *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> Scene:
+    """The :class:`Scene` of a validated :class:`~tissuejax.scene.schema.SceneFile` (the checks
+    across tables run here: unique names, body references, what the solver can drive)."""
+    kind = m.scene.kind
+    info = SceneInfo(m.scene.name or default_name, m.scene.description, kind)
+    tools_ = tuple(_tool_spec(t, i) for i, t in enumerate(m.tool))
+    solver = _solver_spec(m.solver, kind)
+    if kind == "quasistatic" and solver.times is None and solver.duration is None:
         end = max((t.trajectory.end_time for t in tools_), default=0.0)
         solver = dataclasses.replace(solver, duration=end if end > 0 else 1.0)
-    if top.has("gravity"):
-        gt = _Table(top.raw("gravity"), "gravity", GRAVITY_KEYS)
-        gravity = GravitySpec(gt.get("g", _vector(3), (0.0, 0.0, -9.81)), parse_ramp(gt))
+    gravity = None if m.gravity is None else GravitySpec(tuple(m.gravity.g), _ramp(m.gravity))
     scene = Scene(
         info=info,
-        bodies=bodies,
-        constraints=tuple(_parse_constraint(c, i) for i, c in enumerate(top.get("constraint", _tables, []))),
+        bodies=tuple(_body_spec(b, i) for i, b in enumerate(m.body)),
+        constraints=tuple(_constraint_spec(c, i) for i, c in enumerate(m.constraint)),
         gravity=gravity,
-        loads=tuple(_parse_load(ld, i) for i, ld in enumerate(top.get("load", _tables, []))),
+        loads=tuple(_load_spec(ld, i) for i, ld in enumerate(m.load)),
         tools=tools_,
         solver=solver,
-        output=parse_output(top.raw("output")),
-        text=text,
+        output=output_spec(m.output),
+        text=text or m.to_toml(),
         base_dir=str(base_dir),
     )
     _cross_check(scene)
     return scene
+
+
+def parse_scene(raw: Mapping[str, Any] | schema.SceneFile, *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> Scene:
+    """Validate a TOML document (already parsed into a dict), or a Python-built
+    :class:`~tissuejax.scene.schema.SceneFile`, into a :class:`Scene`.  Raises one
+    :class:`SceneError` naming the key path of every problem (the first on its first line)."""
+    if not isinstance(raw, schema.SceneFile):
+        kind = kind_of_raw(raw)  # e.g. a body with model = "lem": the long-element scene keys
+        if kind is not None:
+            return kind.parse(raw, text=text, base_dir=base_dir, default_name=default_name)
+    return from_model(schema.validate(raw), text=text, base_dir=base_dir, default_name=default_name)
 
 
 # ----------------------------------------------------------------------------------------
@@ -863,9 +647,14 @@ def _looks_like_path(source: Any) -> bool:
     return isinstance(source, str) and "\n" not in source and (source.endswith(".toml") or Path(source).is_file())
 
 
-def load_scene(source: str | os.PathLike, overrides: Sequence[str] = ()) -> Scene:
-    """Parse and validate a scene: ``source`` is a path to a ``.toml`` file or the TOML text
-    itself; ``overrides`` are ``key=value`` strings (:func:`apply_overrides`)."""
+def load_scene(source: str | os.PathLike | schema.SceneFile, overrides: Sequence[str] = ()) -> Scene:
+    """Parse and validate a scene: ``source`` is a path to a ``.toml`` file, the TOML text itself
+    or a Python-built :class:`~tissuejax.scene.schema.SceneFile`; ``overrides`` are ``key=value``
+    strings (:func:`apply_overrides`)."""
+    if isinstance(source, schema.SceneFile):
+        if not overrides:
+            return from_model(source, base_dir=Path.cwd())
+        source = source.to_toml()
     if _looks_like_path(source):
         path = Path(source)
         if not path.is_file():
