@@ -143,7 +143,7 @@ def test_two_column_csv_with_geometry_toml(tmp_path):
     np.testing.assert_allclose(tr.force, [0.0, 0.01, 0.03])
     assert "sample index" in rec.provenance["time_note"]
     (tmp_path / "bad.toml").write_text('protocol = "indentation"\nprobes = 1\n')
-    with pytest.raises(R.RecordingError, match=r"unknown key\(s\) \['probes'\]"):
+    with pytest.raises(R.RecordingError, match=r"unknown key 'probes'; did you mean 'probe'\?"):
         R.geometry_from_toml(tmp_path / "bad.toml")
 
 

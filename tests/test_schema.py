@@ -17,11 +17,15 @@ from tissuejax.scene import schema as s
 FEM_BUILTINS = [n for n in sc.list_builtin() if 'model = "lem"' not in sc.builtin_path(n).read_text()]
 
 
-@pytest.fixture(scope="module")
-def validator():
-    js = s.json_schema()
+def _validator(kind):
+    js = s.json_schema(kind)
     jsonschema.Draft202012Validator.check_schema(js)
     return jsonschema.Draft202012Validator(js)
+
+
+@pytest.fixture(scope="module")
+def validator():
+    return _validator("scene")
 
 
 def _raw(name):
@@ -32,10 +36,35 @@ def _same(a, b):
     return dataclasses.replace(a, text="", base_dir=".") == dataclasses.replace(b, text="", base_dir=".")
 
 
-@pytest.mark.parametrize("name", FEM_BUILTINS)
+@pytest.mark.parametrize("name", sc.list_builtin())
 def test_every_shipped_scene_meets_the_json_schema(validator, name):
     errors = sorted(validator.iter_errors(_raw(name)), key=str)
     assert not errors, [e.message for e in errors]
+
+
+def test_haptic_sweep_and_geometry_files_meet_their_json_schemas(tmp_path):
+    from tissuejax import batch, recording
+    from tissuejax.haptics import config as hcfg
+
+    haptic, sweep, geometry = _validator("haptic"), _validator("sweep"), _validator("geometry")
+    for name in hcfg.list_builtin():
+        raw = tomllib.loads(hcfg.builtin_path(name).read_text())
+        assert not list(haptic.iter_errors(raw)), name
+        bad = sc.apply_overrides(raw, ["loop.haptic_rate=50"])  # below the 100 Hz floor
+        assert list(haptic.iter_errors(bad))
+        with pytest.raises(sc.SceneError, match=r"loop.haptic_rate must be in \[100, 10000\], got 50"):
+            s.validate(bad, hcfg.schema.HapticFile)
+    for name in batch.builtin_sweeps():
+        raw = tomllib.loads(batch.builtin_sweep_path(name).read_text())
+        assert not list(sweep.iter_errors(raw)), name
+        assert list(sweep.iter_errors(sc.apply_overrides(raw, ["sweep.mode=grdi"])))
+    geom = {"protocol": "indentation", "probe": {"kind": "sphere", "radius": 0.005}, "specimen": {"generator": "box", "nx": 2, "ny": 2, "nz": 2},
+            "site": {"contact_point": [0.5, 0.5, 1.0], "direction": [0, 0, -1]}, "units": {"displacement": "mm", "force": "mN"}}
+    assert not list(geometry.iter_errors(geom))
+    assert list(geometry.iter_errors(geom | {"units": {"force": "Newton"}}))
+    (tmp_path / "g.toml").write_text(s.to_toml(geom | {"units": {"force": "Newton"}}))
+    with pytest.raises(recording.RecordingError, match=r"units.force must be one of .*'N'"):
+        recording.geometry_from_toml(tmp_path / "g.toml")
 
 
 @pytest.mark.parametrize(
@@ -86,12 +115,27 @@ def test_python_builder_gives_the_shipped_beam_scene():
     assert sc.load_scene(built, ["body.0.mesh.res=base"]).bodies[0].mesh.kwargs == {"res": "base"}
 
 
-@pytest.mark.parametrize("name", FEM_BUILTINS)
+@pytest.mark.parametrize("name", sc.list_builtin())
 def test_every_shipped_scene_survives_the_round_trip_through_to_toml(name):
+    from tissuejax.lem import schema as lem_schema
+
+    model = s.SceneFile if name in FEM_BUILTINS else lem_schema.LEMSceneFile
     scene = sc.builtin(name)
-    m = s.validate(_raw(name))
+    m = s.validate(_raw(name), model)
     assert _same(sc.load_scene(m.to_toml()), scene)
-    assert s.validate(tomllib.loads(m.to_toml())) == m
+    assert s.validate(tomllib.loads(m.to_toml()), model) == m
+
+
+def test_long_element_tables_keep_their_own_rules():
+    from tissuejax.lem import schema as lem_schema
+
+    raw = _raw("lem_liver")
+    with pytest.raises(sc.SceneError, match=r"tool\[0\].contact: a long-element body imposes the contact displacements"):
+        s.validate(sc.apply_overrides(raw, ["tool.0.contact={stiffness = 1.0}"]), lem_schema.LEMSceneFile)
+    with pytest.raises(sc.SceneError, match=r"body\[0\].lem.support is only used with mode = \"anchored\""):
+        sc.load_scene(sc.builtin_path("lem_liver"), ["body.0.lem.mode=two_ended", "body.0.lem.support=-z"])
+    with pytest.raises(sc.SceneError, match=r"unknown key 'body\[0\].lem.spcing'; did you mean 'spacing'\?"):
+        sc.load_scene(sc.builtin_path("lem_liver"), ["body.0.lem.spcing=0.01"])
 
 
 def test_python_builder_refuses_bad_values_naming_the_class_and_key():
@@ -122,8 +166,11 @@ def test_solver_keys_follow_the_scene_kind():
 def test_cli_schema_prints_and_writes_the_schema(tmp_path, capsys):
     assert cli.main(["schema"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["title"] == "tissuejax scene" and "body" in printed["required"]
+    assert printed["title"] == "tissuejax scene file" and {"SceneFile", "LEMSceneFile"} <= set(printed["$defs"])
     out = tmp_path / "scene.schema.json"
     assert cli.main(["schema", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {out}"
     assert json.loads(out.read_text()) == printed
     assert [p.name for p in tmp_path.iterdir()] == ["scene.schema.json"]  # no temporary left
+    assert cli.main(["schema", "sweep"]) == 0 and json.loads(capsys.readouterr().out)["title"] == "tissuejax sweep file"
+    assert cli.main(["schema", "swep"]) == 2 and "did you mean 'sweep'?" in capsys.readouterr().err

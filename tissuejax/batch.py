@@ -171,18 +171,19 @@ import threading
 import time
 import tomllib
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Annotated, Any, Callable, Mapping, Sequence, Union
 
 import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
+from pydantic import BeforeValidator, model_validator
 
 from .errors import SweepError
 from . import results, tools
 from . import interrupts
 from . import scene as sc
-from .scene import keys
+from .scene import keys, schema
 from .precision import enable_x64, x64_enabled
 from .io import atomic_path
 from .scene import SceneError, SolverError
@@ -206,9 +207,6 @@ __all__ = [
 FORMAT = "tissuejax-batch"
 FORMAT_VERSION = 1
 
-TOP_KEYS = ("sweep", "parameter")
-SWEEP_KEYS = ("name", "description", "scene", "set", "mode", "samples", "seed", "chunk")
-PARAMETER_KEYS = ("key", "name", "values", "start", "stop", "num", "spacing", "distribution", "low", "high", "integer")
 MODES = ("grid", "random")
 SPACINGS = ("linear", "log")
 DISTRIBUTIONS = ("uniform", "log_uniform")
@@ -327,6 +325,8 @@ def _scene(text: str, base: str, name: str, overrides: Sequence[str]) -> sc.Scen
     return sc.parse_scene(raw, text=note, base_dir=base, default_name=name)
 
 
+# ========================================================================================
+# The sweep file's tables (tissuejax.scene.schema models; tissuejax schema sweep)
 def _number(v: Any, path: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise SweepError(f"{path} must be a number, got {keys.show(v)}")
@@ -335,18 +335,99 @@ def _number(v: Any, path: str) -> float:
     return float(v)
 
 
-def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
+def _chunk(v: Any, path: str) -> int | str:
+    return v if v == "auto" else keys.integer(1)(v, path)
+
+
+def _override(v: Any, path: str) -> str:
+    s = keys.string(v, path)
+    if "=" not in s:
+        raise SweepError(f"{path} = {s!r}: expected \"key=value\", e.g. \"body.0.mesh.n_xy=[8, 8]\"")
+    return s
+
+
+def _values(v: Any, path: str) -> tuple:
+    vals = keys.sequence(v, path, what="values")
+    if not vals:
+        raise SweepError(f"{path} must not be empty")
+    return tuple(vals)
+
+
+Number = schema.field(_number, {"type": "number"}, float)
+
+
+class SweepTable(schema.Table):
+    """``[sweep]``: the scene (a .toml path relative to this file, or a built-in name), overrides
+    for every scenario (``set``), the mode (grid: every combination; random: ``samples`` draws
+    with ``seed``) and the scenarios per vmapped call (``chunk``)."""
+
+    name: schema.Name | None = None
+    description: schema.Str = ""
+    scene: schema.Str
+    set: Annotated[list[schema.field(_override, {"type": "string", "pattern": "="}, str)], BeforeValidator(lambda v: list(v) if isinstance(v, tuple) else v)] = []
+    mode: schema.Choice(MODES) = "grid"
+    samples: schema.Integer(1) | None = None
+    seed: schema.Integer(0) | None = None
+    chunk: schema.field(_chunk, {"anyOf": [{"type": "integer", "minimum": 1}, {"const": "auto"}]}, Union[int, str]) = "auto"
+
+    @model_validator(mode="after")
+    def _mode_keys(self) -> "SweepTable":
+        if self.mode == "random" and self.samples is None:
+            raise schema.refuse(f"{schema.HERE}.samples is required")
+        if self.mode == "grid":
+            for k in ("samples", "seed"):
+                if k in self.model_fields_set:
+                    raise schema.refuse(f"{schema.HERE}.{k} applies to mode = \"random\" only; a grid runs every combination")
+        return self
+
+
+class ParameterTable(schema.Table):
+    """``[[parameter]]``: a dotted scene ``key`` and its values: a list (``values``), a range
+    (``start``, ``stop``, ``num``, ``spacing``; grid mode) or a distribution (``distribution``,
+    ``low``, ``high``; random mode); ``integer`` rounds them."""
+
+    key: schema.Str
+    name: schema.Name | None = None
+    values: schema.field(_values, {"type": "array", "minItems": 1}, tuple) | None = None
+    start: Number | None = None
+    stop: Number | None = None
+    num: schema.Integer(1) | None = None
+    spacing: schema.Choice(SPACINGS) | None = None
+    distribution: schema.Choice(DISTRIBUTIONS) | None = None
+    low: Number | None = None
+    high: Number | None = None
+    integer: schema.Bool = False
+
+    @model_validator(mode="after")
+    def _dotted_key(self) -> "ParameterTable":
+        k = self.key
+        if not k or any(not p for p in k.split(".")) or "=" in k:
+            raise schema.refuse(f"{schema.HERE}.key must be a dotted scene key such as body.0.material.E, got {k!r}")
+        return self
+
+
+class SweepFile(schema.Table):
+    """A sweep file."""
+
+    sweep: SweepTable
+    parameter: schema.Tables(ParameterTable) = []
+
+
+TOP_KEYS = schema.keys_of(SweepFile)
+SWEEP_KEYS = schema.keys_of(SweepTable)
+PARAMETER_KEYS = schema.keys_of(ParameterTable)
+
+
+def _parse_parameter(pm: ParameterTable, i: int, mode: str, seen: set) -> Parameter:
     path = f"parameter[{i}]"
-    t = keys.Table(v, path, PARAMETER_KEYS)
-    key = t.get("key", keys.string)
-    if not key or any(not p for p in key.split(".")) or "=" in key:
-        raise SweepError(f"{path}.key must be a dotted scene key such as body.0.material.E, got {key!r}")
-    name = t.get("name", keys.identifier, key)
+    key = pm.key
+    name = pm.name or key
     if key in seen or name in seen:
         raise SweepError(f"{path}: the key or name {key if key in seen else name!r} is swept twice; sweep each scene key once")
     seen.update({key, name})
-    integer = t.get("integer", keys.boolean, False)
-    forms = {"values": t.has("values"), "range": any(t.has(k) for k in ("start", "stop", "num", "spacing")), "distribution": any(t.has(k) for k in ("distribution", "low", "high"))}
+    integer = pm.integer
+    given = pm.model_fields_set
+    forms = {"values": "values" in given, "range": bool(given & {"start", "stop", "num", "spacing"}), "distribution": bool(given & {"distribution", "low", "high"})}
     used = [k for k, on in forms.items() if on]
     allowed = ("values", "range") if mode == "grid" else ("values", "distribution")
     for u in used:
@@ -356,19 +437,22 @@ def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
             raise SweepError(f"{path}: {what} belong to sweep.mode = {other!r}; in {mode!r} mode give " + (" or ".join({"values": "values = [...]", "range": "start, stop, num", "distribution": "distribution, low, high"}[a] for a in allowed)))
     if len(used) != 1:
         raise SweepError(f"{path} ({key}): give exactly one of " + " or ".join({"values": "values = [...]", "range": "start, stop, num (and spacing)", "distribution": "distribution, low, high"}[a] for a in allowed) + (f"; got {' and '.join(used)}" if used else ""))
+
+    def need(k: str) -> Any:
+        if getattr(pm, k) is None:
+            raise SweepError(f"{path}.{k} is required")
+        return getattr(pm, k)
+
     rnd = lambda x: int(round(x)) if integer else x  # noqa: E731
     if used[0] == "values":
-        vals = t.get("values", lambda x, p: keys.sequence(x, p, what="values"))
-        if not vals:
-            raise SweepError(f"{path}.values must not be empty")
-        if any(isinstance(x, (dict, list)) for x in vals) and integer:
+        vals = pm.values
+        if any(isinstance(x, (dict, list, tuple)) for x in vals) and integer:
             raise SweepError(f"{path}.integer applies to numeric values only")
         vals = tuple(rnd(float(x)) if integer and isinstance(x, (int, float)) and not isinstance(x, bool) else x for x in vals)
         return Parameter(key, name, vals, None, None, None, integer, path)
     if used[0] == "range":
-        start, stop = t.get("start", _number), t.get("stop", _number)
-        num = t.get("num", keys.integer(1))
-        spacing = t.get("spacing", keys.choice(SPACINGS), "linear")
+        start, stop, num = need("start"), need("stop"), need("num")
+        spacing = pm.spacing or "linear"
         if spacing == "log":
             if start <= 0 or stop <= 0:
                 raise SweepError(f"{path}: spacing = \"log\" needs start > 0 and stop > 0, got {start:g}, {stop:g}")
@@ -379,8 +463,7 @@ def _parse_parameter(v: Any, i: int, mode: str, seen: set) -> Parameter:
         if integer and len(set(vals)) < len(vals):
             raise SweepError(f"{path}: integer = true rounds {num} points between {start:g} and {stop:g} to repeated values {list(vals)}; use fewer points or values = [...]")
         return Parameter(key, name, vals, None, None, None, integer, path)
-    dist = t.get("distribution", keys.choice(DISTRIBUTIONS))
-    low, high = t.get("low", _number), t.get("high", _number)
+    dist, low, high = need("distribution"), need("low"), need("high")
     if not low < high:
         raise SweepError(f"{path}: need low < high, got low = {low:g}, high = {high:g}")
     if dist == "log_uniform" and low <= 0:
@@ -430,7 +513,7 @@ def builtin_sweeps() -> list[str]:
         return []
 
 
-def _builtin_sweep_path(name: str) -> Path:
+def builtin_sweep_path(name: str) -> Path:
     from importlib import resources
 
     return Path(str(resources.files("tissuejax") / "scenes" / "sweeps" / f"{name}.toml"))
@@ -447,7 +530,7 @@ def load_sweep(source: str | os.PathLike, *, chunk: int | None = None) -> Sweep:
             raise SweepError(f"sweep file not found: {path}")
         text, base, stem = path.read_text(encoding="utf-8"), path.resolve().parent, path.stem
     elif "\n" not in src and "=" not in src and src in builtin_sweeps():
-        path = _builtin_sweep_path(src)
+        path = builtin_sweep_path(src)
         text, base, stem = path.read_text(encoding="utf-8"), path.resolve().parent, src
     elif "\n" not in src and "=" not in src:
         names = builtin_sweeps()
@@ -462,39 +545,25 @@ def load_sweep(source: str | os.PathLike, *, chunk: int | None = None) -> Sweep:
     return parse_sweep(raw, text=text, base_dir=base, default_name=stem, chunk=chunk)
 
 
-def parse_sweep(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "sweep", chunk: int | None = None) -> Sweep:
-    """Validate a parsed sweep document (see the module docstring) into a :class:`Sweep`."""
+def parse_sweep(raw: Mapping[str, Any] | SweepFile, *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "sweep", chunk: int | None = None) -> Sweep:
+    """Validate a parsed sweep document (see the module docstring), or a Python-built
+    :class:`SweepFile`, into a :class:`Sweep`."""
     try:
-        top = keys.Table(dict(raw), "", TOP_KEYS)
-        st = keys.Table(top.get("sweep", lambda v, p: v), "sweep", SWEEP_KEYS)
-        name = st.get("name", keys.identifier, default_name)
-        desc = st.get("description", keys.string, "")
-        mode = st.get("mode", keys.choice(MODES), "grid")
-        common = tuple(st.get("set", lambda v, p: [keys.string(x, f"{p}[{k}]") for k, x in enumerate(keys.sequence(v, p, what="strings"))], []))
-        for k, o in enumerate(common):
-            if "=" not in o:
-                raise SweepError(f"sweep.set[{k}] = {o!r}: expected \"key=value\", e.g. \"body.0.mesh.n_xy=[8, 8]\"")
-        if mode == "random":
-            samples = st.get("samples", keys.integer(1))
-            seed = st.get("seed", keys.integer(0), 0)
-        else:
-            for k in ("samples", "seed"):
-                if st.has(k):
-                    raise SweepError(f"sweep.{k} applies to mode = \"random\" only; a grid runs every combination")
-            samples, seed = None, 0
-        ch = st.raw("chunk", "auto")
-        if ch != "auto":
-            ch = keys.integer(1)(ch, "sweep.chunk")
-        ch = chunk if chunk is not None else (None if ch == "auto" else ch)
+        m = schema.validate(raw, SweepFile)
+        st = m.sweep
+        name, desc, mode, common = st.name or default_name, st.description, st.mode, tuple(st.set)
+        samples, seed = (st.samples, 0 if st.seed is None else st.seed) if mode == "random" else (None, 0)
+        ch = chunk if chunk is not None else (None if st.chunk == "auto" else st.chunk)
         if ch is not None and ch < 1:
             raise SweepError(f"chunk must be >= 1, got {ch}")
-        src, scene_text, scene_base, scene_name = _resolve_scene(st.get("scene", keys.string), Path(base_dir), "sweep.scene")
+        src, scene_text, scene_base, scene_name = _resolve_scene(st.scene, Path(base_dir), "sweep.scene")
         seen: set = set()
-        params = tuple(_parse_parameter(p, i, mode, seen) for i, p in enumerate(top.get("parameter", keys.tables)))
+        params = tuple(_parse_parameter(p, i, mode, seen) for i, p in enumerate(m.parameter))
     except SweepError:
         raise
     except SceneError as err:
         raise SweepError(str(err)) from None
+    text = text or m.to_toml()
     if not params:
         raise SweepError("the sweep needs at least one [[parameter]]")
     try:

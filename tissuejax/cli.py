@@ -212,12 +212,13 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _schema(args: argparse.Namespace) -> int:
-    """``tissuejax schema``: the JSON Schema of a scene file (for editors: e.g. the Even Better
-    TOML extension's ``#:schema`` directive), to stdout or written atomically to ``--out``."""
+    """``tissuejax schema [KIND]``: the JSON Schema of a scene (default), haptic, sweep or geometry
+    file (for editors: e.g. the Even Better TOML extension's ``#:schema`` directive), to stdout
+    or written atomically to ``--out``."""
     from tissuejax.io import atomic_path
     from tissuejax.scene import schema
 
-    text = json.dumps(schema.json_schema(), indent=2) + "\n"
+    text = json.dumps(schema.json_schema(args.kind), indent=2) + "\n"
     if args.out is None:
         sys.stdout.write(text)
         return EXIT_OK
@@ -371,7 +372,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_check)
 
-    p = sub.add_parser("schema", help="print the JSON Schema of a scene file (for editor completion and checks)")
+    p = sub.add_parser("schema", help="print the JSON Schema of a scene, haptic, sweep or geometry file (for editor completion and checks)")
+    p.add_argument("kind", nargs="?", default="scene", help="scene (default), haptic, sweep or geometry")
     p.add_argument("--out", default=None, help="write it to this file instead of stdout")
     p.set_defaults(func=_schema)
 

@@ -49,11 +49,12 @@ import json
 import math
 import re
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
 
-from .errors import RecordingError
+from .errors import RecordingError, SceneError
+from .scene import schema as _s
 
 __all__ = [
     "RecordingError",
@@ -675,8 +676,66 @@ def read_csv(
     )
 
 
+class ProbeGeometry(_s.Table):
+    """The probe [m]: kind, radius (sphere, flat punch), width and length (echographic)."""
+
+    kind: _s.Choice(PROBE_KINDS)
+    radius: _s.Real("(0, inf)") | None = None
+    width: _s.Real("(0, inf)") | None = None
+    length: _s.Real("(0, inf)") | None = None
+
+
+class SiteTable(_s.Table):
+    """Where the probe touches [m]: the contact point, the pressing direction, the probe axis."""
+
+    contact_point: _s.Vector(3) | None = None
+    direction: _s.Direction | None = None
+    axis: _s.Direction | None = None
+
+
+def _column(v: Any, path: str) -> str | int:
+    if isinstance(v, int) and not isinstance(v, bool):
+        return _s.keys.integer(0)(v, path)
+    return _s.keys.string(v, path)
+
+
+Column = _s.field(_column, {"anyOf": [{"type": "string"}, {"type": "integer", "minimum": 0}]}, Union[str, int])
+
+
+class Columns(_s.Table):
+    """CSV columns by name or 0-based index."""
+
+    time: Column | None = None
+    displacement: Column | None = None
+    force: Column | None = None
+
+
+class Units(_s.Table):
+    """Units of the CSV columns (e.g. "mm", "N", "s")."""
+
+    time: _s.Choice(tuple(UNITS["time"])) | None = None
+    displacement: _s.Choice(tuple(UNITS["length"])) | None = None
+    force: _s.Choice(tuple(UNITS["force"])) | None = None
+
+
+class GeometryFile(_s.Table):
+    """A recording's geometry file: the protocol, the probe, the specimen mesh, the contact
+    site, the CSV columns and units, the indentation speed [m/s] and the force noise [N]."""
+
+    protocol: _s.Choice(PROTOCOLS) | None = None
+    description: _s.Str | None = None
+    probe: ProbeGeometry | None = None
+    specimen: _s.MeshTable | None = None
+    site: SiteTable | None = None
+    columns: Columns | None = None
+    units: Units | None = None
+    speed: _s.Real("(0, inf)") | None = None
+    force_std: _s.Real("(0, inf)") | None = None
+
+
 def geometry_from_toml(path: str | Path) -> dict[str, Any]:
-    """Keyword arguments for :func:`read_csv` from a small TOML file::
+    """Keyword arguments for :func:`read_csv` from a small TOML file (its tables:
+    :class:`GeometryFile`; ``tissuejax schema geometry``)::
 
         protocol = "indentation"            # or "platen_compression"
         description = "..."
@@ -687,41 +746,38 @@ def geometry_from_toml(path: str | Path) -> dict[str, Any]:
         [units]     displacement = "mm", force = "N", time = "s"
         speed = 1e-4        # m/s, when there is no time column
 
-    Unknown keys are errors naming the valid ones."""
+    Every key is checked: an unknown key is an error naming the valid ones and the closest."""
     import tomllib
 
     path = Path(path)
-    with open(path, "rb") as fh:
-        raw = tomllib.load(fh)
-    valid = {"protocol", "description", "probe", "specimen", "site", "columns", "units", "speed", "force_std"}
-    extra = set(raw) - valid
-    if extra:
-        raise RecordingError(f"{path}: unknown key(s) {sorted(extra)}; valid keys: {sorted(valid)}")
-    out: dict[str, Any] = {}
-    for k in ("protocol", "description", "speed", "force_std"):
-        if k in raw:
-            out[k] = raw[k]
-    if "probe" in raw:
-        p = dict(raw["probe"])
-        bad = set(p) - {"kind", "radius", "width", "length"}
-        if bad:
-            raise RecordingError(f"{path}: [probe] unknown key(s) {sorted(bad)}; valid: kind, radius, width, length")
-        out["probe"] = Probe(p.pop("kind", None), **p)
-    if "specimen" in raw:
-        s = dict(raw["specimen"])
-        if "file" in s:
-            f = Path(s.pop("file"))
-            out["specimen"] = Specimen(file=str(f if f.is_absolute() else (path.parent / f)), region_names=tuple(s.pop("region_names")) if "region_names" in s else None)
+    try:
+        with open(path, "rb") as fh:
+            raw = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as err:
+        raise RecordingError(f"{path}: invalid TOML: {err}") from None
+    try:
+        m = _s.validate(raw, GeometryFile)
+    except SceneError as err:
+        raise RecordingError(f"{path}: {err}") from None
+    out: dict[str, Any] = {k: getattr(m, k) for k in ("protocol", "description", "speed", "force_std") if getattr(m, k) is not None}
+    if m.probe is not None:
+        out["probe"] = Probe(m.probe.kind, **{k: getattr(m.probe, k) for k in ("radius", "width", "length") if getattr(m.probe, k) is not None})
+    if m.specimen is not None:
+        sp = m.specimen
+        if isinstance(sp, _s.MeshFile):
+            f = Path(sp.file)
+            out["specimen"] = Specimen(file=str(f if f.is_absolute() else (path.parent / f)), region_names=None if sp.region_names is None else tuple(sp.region_names))
         else:
-            out["specimen"] = Specimen(generator=s.pop("generator", None), args=s)
-    if "site" in raw:
-        s = dict(raw["site"])
-        bad = set(s) - {"contact_point", "direction", "axis"}
-        if bad:
-            raise RecordingError(f"{path}: [site] unknown key(s) {sorted(bad)}; valid: contact_point, direction, axis")
-        out.update(s)
-    if "columns" in raw:
-        out["columns"] = dict(raw["columns"])
-    if "units" in raw:
-        out["units"] = dict(raw["units"])
+            args = {k: getattr(sp, k) for k in sp.model_fields_set if k not in ("generator", "node_sets")}
+            if "layers" in args:
+                args["layers"] = tuple((x.name, x.thickness, x.cells) for x in args["layers"])
+            out["specimen"] = Specimen(generator=sp.generator, args=args)
+    if m.site is not None:
+        out.update({k: getattr(m.site, k) for k in ("contact_point", "direction", "axis") if getattr(m.site, k) is not None})
+    if m.columns is not None:
+        out["columns"] = {k: v for k, v in m.columns.model_dump().items() if v is not None}
+    if m.units is not None:
+        out["units"] = {k: v for k, v in m.units.model_dump().items() if v is not None}
     return out
+
+

@@ -59,23 +59,24 @@ import numpy as np
 from .. import interrupts
 from .. import scene as sc
 from ..scene import SceneError, keys
-from .devices import DEVICE_TYPES, RECORDED_GAPS, DeviceLimits, Hand, Script
-from .local import MODEL_KINDS
-from .loop import PHYSICS_BACKENDS, LoopOptions
+from . import schema
+from .devices import DEVICE_TYPES, DeviceLimits, Hand, Script
+from .loop import LoopOptions
 
 __all__ = ["HapticScene", "SessionInterrupted", "load_haptic_scene", "list_builtin", "builtin_path", "run_haptic", "make_device", "make_physics", "physics_recipe", "physics_from_scene", "write_outputs"]
 
-TOP_KEYS = ("haptic", "loop", "device", "echo")
-HAPTIC_KEYS = ("name", "description", "physics", "tool", "model", "duration")
-LOOP_KEYS = ("haptic_rate", "physics_rate", "k_initial", "k_min", "stiffness_every", "spin", "priority", "sphere_radius", "physics_backend", "cpu_affinity",
-             "watchdog_ticks", "physics_timeout")
-DEVICE_KEYS = ("type", "max_force", "max_stiffness", "max_force_step", "max_speed", "stale_after", "script", "hand", "recorded", "mapping")
-SCRIPT_KEYS = ("start", "moves", "repeat")
-MOVE_KEYS = ("duration", "move")
-HAND_KEYS = ("mass", "stiffness", "damping", "enabled")
-RECORDED_KEYS = ("file", "repeat", "gaps", "max_gap")
-MAPPING_KEYS = ("origin", "scale")
-ECHO_KEYS = ("atlas", "probe_area", "frames")
+_k = sc.schema.keys_of
+TOP_KEYS = _k(schema.HapticFile)
+HAPTIC_KEYS = _k(schema.HapticTable)
+LOOP_KEYS = _k(schema.Loop)
+DEVICE_KEYS = _k(schema.Device)
+SCRIPT_KEYS = _k(schema.ScriptTable)
+MOVE_KEYS = _k(schema.Move)
+HAND_KEYS = _k(schema.HandTable)
+RECORDED_KEYS = _k(schema.Recorded)
+MAPPING_KEYS = _k(schema.MappingTable)
+ECHO_KEYS = _k(schema.Echo)
+del _k
 _POS = "(0, inf)"
 
 
@@ -108,87 +109,44 @@ class HapticScene:
     recorded_gaps: dict = dataclasses.field(default_factory=lambda: {"gaps": "refuse", "max_gap": 0.05})
 
 
-def _integer1(v: Any, path: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise SceneError(f"{path} must be an integer >= 1, got {v!r}")
-    return int(v)
-
-
-def _parse_script(v: Any, path: str) -> Script:
-    t = keys.Table(v, path, SCRIPT_KEYS)
-    start = t.get("start", keys.vector(3))
-    moves = []
-    for i, m in enumerate(keys.sequence(t.raw("moves", []), t.key_path("moves"), what="tables")):
-        mt = keys.Table(m, f"{t.key_path('moves')}[{i}]", MOVE_KEYS)
-        moves.append((mt.get("duration", keys.real(_POS)), mt.get("move", keys.vector(3), (0.0, 0.0, 0.0))))
-    if not moves:
-        raise SceneError(f"{t.key_path('moves')} needs at least one {{duration, move}} entry")
-    return Script.from_segments(start, moves, t.get("repeat", keys.boolean, False))
-
-
 def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, physics_overrides: Sequence[str] = ()) -> HapticScene:
-    """Validate a haptic scene's TOML table tree (module docstring)."""
-    top = keys.Table(raw, "", TOP_KEYS)
-    h = keys.Table(top.get("haptic", lambda v, p: v), "haptic", HAPTIC_KEYS)
-    name = h.get("name", keys.string, default_name)
-    ppath = Path(h.get("physics", keys.string))
+    """Validate a haptic scene's TOML table tree (module docstring; the tables are
+    :mod:`tissuejax.haptics.schema`)."""
+    m = sc.schema.validate(raw, schema.HapticFile)
+    h, lt, dt = m.haptic, m.loop, m.device
+    ppath = Path(h.physics)
     if not ppath.is_absolute():
         ppath = base_dir / ppath
     if not ppath.is_file():
         raise SceneError(f"haptic.physics: physics scene file not found: {ppath}")
     physics = sc.load_scene(ppath, list(physics_overrides))
-    tool = h.get("tool", keys.string, None)
-    model = h.get("model", keys.choice(MODEL_KINDS), "plane")
-    duration = h.get("duration", keys.real(_POS), 10.0)
-    lt = keys.Table(top.raw("loop", {}), "loop", LOOP_KEYS)
     try:
         loop = LoopOptions(
-            haptic_rate=lt.get("haptic_rate", keys.real("[100, 10000]"), 1000.0),
-            physics_rate=lt.get("physics_rate", keys.real("[1, 1000]"), 60.0),
-            model=model,
-            k_initial=lt.get("k_initial", keys.real(_POS), 300.0),
-            k_min=lt.get("k_min", keys.real("[0, inf)"), 20.0),
-            stiffness_every=lt.get("stiffness_every", _integer1, 1),
-            spin=lt.get("spin", keys.real("[0, 0.01]"), None),
-            priority=lt.get("priority", keys.choice(("auto", "fifo", "normal")), "auto"),
-            sphere_radius=lt.get("sphere_radius", keys.real(_POS), None),
-            physics_backend=lt.get("physics_backend", keys.choice(PHYSICS_BACKENDS), "process"),
-            cpu_affinity=lt.get("cpu_affinity", keys.boolean, True),
-            watchdog_ticks=lt.get("watchdog_ticks", _integer1, 10),
-            physics_timeout=lt.get("physics_timeout", keys.real("(0, 60]"), 0.5),
+            haptic_rate=lt.haptic_rate, physics_rate=lt.physics_rate, model=h.model, k_initial=lt.k_initial, k_min=lt.k_min,
+            stiffness_every=lt.stiffness_every, spin=lt.spin, priority=lt.priority, sphere_radius=lt.sphere_radius,
+            physics_backend=lt.physics_backend, cpu_affinity=lt.cpu_affinity, watchdog_ticks=lt.watchdog_ticks, physics_timeout=lt.physics_timeout,
         )
     except ValueError as err:
         if isinstance(err, SceneError):
             raise
         raise SceneError(f"loop: {err}") from None
-    dt = keys.Table(top.raw("device", {}), "device", DEVICE_KEYS)
-    dtype = dt.get("type", keys.choice(DEVICE_TYPES), "simulated")
-    limits = DeviceLimits(dt.get("max_force", keys.real(_POS), 7.0), dt.get("max_stiffness", keys.real(_POS), 1000.0), dt.get("max_force_step", keys.real(_POS), 0.5),
-                          dt.get("max_speed", keys.real(_POS), 5.0), dt.get("stale_after", keys.real(_POS), 0.02))
-    script = _parse_script(dt.raw("script"), "device.script") if dt.has("script") else None
+    limits = DeviceLimits(dt.max_force, dt.max_stiffness, dt.max_force_step, dt.max_speed, dt.stale_after)
+    script = None
+    if dt.script is not None:
+        script = Script.from_segments(tuple(dt.script.start), [(mv.duration, tuple(mv.move)) for mv in dt.script.moves], dt.script.repeat)
     hand: Hand | None = Hand()
-    if dt.has("hand"):
-        ht = keys.Table(dt.raw("hand"), "device.hand", HAND_KEYS)
-        hand = Hand(ht.get("mass", keys.real(_POS), 0.1), ht.get("stiffness", keys.real("[0, inf)"), 300.0), ht.get("damping", keys.real("[0, inf)"), 6.0))
-        if not ht.get("enabled", keys.boolean, True):
-            hand = None
+    if dt.hand is not None:
+        hand = Hand(dt.hand.mass, dt.hand.stiffness, dt.hand.damping) if dt.hand.enabled else None
     recorded, rrep, rgaps = None, False, {"gaps": "refuse", "max_gap": 0.05}
-    if dt.has("recorded"):
-        rt = keys.Table(dt.raw("recorded"), "device.recorded", RECORDED_KEYS)
-        recorded = Path(rt.get("file", keys.string))
+    if dt.recorded is not None:
+        recorded = Path(dt.recorded.file)
         recorded = recorded if recorded.is_absolute() else base_dir / recorded
-        rrep = rt.get("repeat", keys.boolean, False)
-        rgaps = {"gaps": rt.get("gaps", keys.choice(RECORDED_GAPS), "refuse"), "max_gap": rt.get("max_gap", keys.real(_POS), 0.05)}
-    mapping = {}
-    if dt.has("mapping"):
-        mt = keys.Table(dt.raw("mapping"), "device.mapping", MAPPING_KEYS)
-        mapping = {"origin": mt.get("origin", keys.vector(3), (0.0, 0.0, 0.0)), "scale": mt.get("scale", keys.real(_POS), 1.0)}
-    echo = None
-    if top.has("echo"):
-        et = keys.Table(top.raw("echo"), "echo", ECHO_KEYS)
-        echo = {"atlas": et.get("atlas", keys.string), "probe_area": et.get("probe_area", keys.real(_POS)), "frames": et.get("frames", _integer1, 4)}
-    return HapticScene(name, h.get("description", keys.string, ""), physics, ppath, tool, model, duration, loop, dtype, limits, script, hand, recorded, rrep, mapping, echo, base_dir, text,
-                       recorded_gaps=rgaps)
+        rrep = dt.recorded.repeat
+        rgaps = {"gaps": dt.recorded.gaps, "max_gap": dt.recorded.max_gap}
+    mapping = {} if dt.mapping is None else {"origin": tuple(dt.mapping.origin), "scale": dt.mapping.scale}
+    echo = None if m.echo is None else {"atlas": m.echo.atlas, "probe_area": m.echo.probe_area, "frames": m.echo.frames}
+    return HapticScene(h.name if h.name is not None else default_name, h.description, physics, ppath, h.tool, h.model, h.duration, loop, dt.type,
+                       limits, script, hand, recorded, rrep, mapping, echo, base_dir, text, recorded_gaps=rgaps)
 
 
 def list_builtin() -> list[str]:

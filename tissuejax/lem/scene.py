@@ -51,7 +51,7 @@ import numpy as np
 from .. import results, tools
 from .. import interrupts
 from .. import scene as sc
-from ..scene import keys
+from . import schema
 from ..solvers.static import SolverError
 from . import geometry as geo
 from .build import build as lem_build
@@ -60,19 +60,7 @@ from .solve import factorize, solve
 
 __all__ = ["is_lem", "parse_scene", "build", "run_scene", "LEMBuilt", "LEMBodySpec", "LEMSpec", "SurfaceSpec"]
 
-BODY_KEYS = ("name", "model", "surface", "material", "lem", "dtype")
-MATERIAL_KEYS = ("E", "rho")
-LEM_KEYS = ("spacing", "families", "mode", "support", "tension", "baseline", "max_contacts", "max_iter", "min_alignment")
-TOOL_SHAPES = ("sphere", "plane", "flat_punch", "box_punch")
-SOLVER_KEYS = ("type", "load_steps", "n_steps", "times", "duration")
 PROBES = ("point_displacement", "mean_displacement", "max_displacement")
-_P = "(0, inf)"
-SURFACE_GENERATORS = {
-    "liver": {"subdivisions": keys.integer(0), "semi_axes": keys.vector(3, _P), "center": keys.vector(3), "taper": keys.real("[0, 1)"),
-              "arch": keys.real(), "bend": keys.real()},
-    "ellipsoid": {"semi_axes": keys.vector(3, _P), "center": keys.vector(3), "subdivisions": keys.integer(0)},
-    "box": {"size": keys.vector(3, _P), "origin": keys.vector(3), "n": keys.integer(1)},
-}
 _SURFACE_FN = {"liver": geo.liver_surface, "ellipsoid": geo.ellipsoid_surface, "box": geo.box_surface}
 
 
@@ -116,133 +104,60 @@ class LEMBodySpec(sc.BodySpec):
 
 
 # ----------------------------------------------------------------------------------------
-# parsing
-def _families(v: Any, path: str) -> tuple:
-    items = keys.sequence(v, path, what='axis names "x", "y", "z"')
-    out = []
-    for k, a in enumerate(items):
-        if a not in ("x", "y", "z") or a in out:
-            raise sc.SceneError(f"{path}[{k}] must be one of \"x\", \"y\", \"z\" (each at most once), got {keys.show(a)}")
-        out.append(a)
-    if not out:
-        raise sc.SceneError(f"{path} must list 1 to 3 axes")
-    return tuple(sorted("xyz".index(a) for a in out))
-
-
-def _parse_surface(v: Any, path: str) -> SurfaceSpec:
-    if not isinstance(v, dict):
-        raise sc.SceneError(f"{path} must be a table {{generator = ...}} or {{file = ...}}, got {keys.show(v)}")
-    if "file" in v:
-        t = keys.Table(v, path, ("file",))
-        return SurfaceSpec(None, file=t.get("file", keys.string), path=path)
-    if "generator" not in v:
-        raise sc.SceneError(f"{path} needs generator = one of {', '.join(repr(g) for g in SURFACE_GENERATORS)}, or file = \"path\"")
-    gen = keys.choice(tuple(SURFACE_GENERATORS))(v["generator"], f"{path}.generator")
-    spec = SURFACE_GENERATORS[gen]
-    t = keys.Table(v, path, ("generator",) + tuple(spec))
-    return SurfaceSpec(gen, tuple((k, t.get(k, c)) for k, c in spec.items() if t.has(k)), path=path)
-
-
-def _parse_body(v: Any, i: int) -> LEMBodySpec:
+# parsing: the tables are validated by tissuejax.lem.schema, then turned into the spec
+def _body_spec(b: schema.LEMBody, i: int) -> LEMBodySpec:
     path = f"body[{i}]"
-    t = keys.Table(v, path, BODY_KEYS)
-    mt = keys.Table(t.raw("material", {}), t.key_path("material"), MATERIAL_KEYS)
-    E = mt.get("E", keys.real(_P))
-    rho = mt.get("rho", keys.real("[0, inf)"), 1050.0)
-    lt = keys.Table(t.get("lem", lambda x, p: x), t.key_path("lem"), LEM_KEYS)
-    mode = lt.get("mode", keys.choice(("two_ended", "anchored")), "two_ended")
-    support = lt.get("support", keys.choice(("-x", "+x", "-y", "+y", "-z", "+z")), None)
-    if support is not None and mode != "anchored":
-        raise sc.SceneError(f"{lt.key_path('support')} is only used with mode = \"anchored\"")
-    lem = LEMSpec(
-        spacing=lt.get("spacing", keys.real(_P)), families=lt.get("families", _families, (0, 1, 2)), mode=mode, support=support,
-        tension=lt.get("tension", keys.real("[0, inf)"), None), baseline=lt.get("baseline", keys.boolean, False),
-        max_contacts=lt.get("max_contacts", keys.integer(1), 64), max_iter=lt.get("max_iter", keys.integer(1), 16),
-        min_alignment=lt.get("min_alignment", keys.real("[0, 1]"), 0.5),
-    )
-    if t.get("dtype", keys.choice(("float64",)), "float64") != "float64":  # pragma: no cover - choice enforces it
-        raise sc.SceneError(f"{path}.dtype: LEM bodies run in float64")
+    srf = b.surface
+    if isinstance(srf, schema.SurfaceFile):
+        surface = SurfaceSpec(None, file=srf.file, path=f"{path}.surface")
+    else:
+        args = tuple((k, getattr(srf, k)) for k in sc.schema.keys_of(type(srf)) if k != "generator" and k in srf.model_fields_set)
+        surface = SurfaceSpec(srf.generator, args, path=f"{path}.surface")
+    s = b.lem
+    lem = LEMSpec(spacing=s.spacing, families=tuple("xyz".index(a) for a in s.families), mode=s.mode, support=s.support, tension=s.tension, baseline=s.baseline,
+                  max_contacts=s.max_contacts, max_iter=s.max_iter, min_alignment=s.min_alignment)
     return LEMBodySpec(
-        name=t.get("name", keys.identifier, f"body{i}"), mesh=sc.MeshSpec(None, path=f"{path}.surface"), model="lem", law="lem",
-        material=sc.MaterialSpec(E=E, rho=rho, path=t.key_path("material")), path=path,
-        surface=t.get("surface", _parse_surface), lem=lem,
+        name=b.name or f"body{i}", mesh=sc.MeshSpec(None, path=f"{path}.surface"), model="lem", law="lem",
+        material=sc.MaterialSpec(E=b.material.E, rho=b.material.rho, path=f"{path}.material"), path=path, surface=surface, lem=lem,
     )
 
 
-def _parse_tool(v: Any, i: int) -> sc.ToolSpec:
+def _tool_spec(t: Any, i: int) -> sc.ToolSpec:
     path = f"tool[{i}]"
-    shape = keys.discriminator(v, path, "shape", TOOL_SHAPES)
-    if isinstance(v, dict) and "contact" in v:
-        raise sc.SceneError(f"{path}.contact: a long-element body imposes the contact displacements (no penalty); remove the contact table")
-    t = keys.Table(v, path, ("name", "shape", "trajectory") + sc.SHAPE_KEYS[shape])
-    traj = t.get("trajectory", sc.parse_trajectory)
+    traj = sc.trajectory_spec(t.trajectory)
     kw: dict[str, Any] = {}
-    if shape in ("sphere", "flat_punch"):
-        kw["radius"] = t.get("radius", keys.real(_P))
-    if shape == "flat_punch":
-        kw["height"] = t.get("height", keys.real(_P), kw["radius"])
-        kw["axis"] = t.get("axis", keys.direction, None)
-    if shape == "plane":
-        kw["normal"] = t.get("normal", keys.direction, None)
-    if shape == "box_punch":
-        kw["half_extents"] = t.get("half_extents", keys.vector(3, _P))
-        if t.has("axes"):
-            rows = keys.sequence(t.raw("axes"), t.key_path("axes"), 3, "rows [3]")
-            kw["axes"] = tuple(keys.vector(3)(r, f"{t.key_path('axes')}[{k}]") for k, r in enumerate(rows))
+    for key in sc.SHAPE_KEYS[t.shape]:
+        v = getattr(t, key)
+        kw[key] = tuple(tuple(r) for r in v) if key == "axes" and v is not None else (tuple(v) if isinstance(v, tuple) else v)
+    if t.shape == "flat_punch" and kw["height"] is None:
+        kw["height"] = kw["radius"]
     for key in ("axis", "normal"):
         if key in kw and kw[key] is None:
             if traj.unit_direction is None:
                 raise sc.SceneError(f"{path}.{key} is required: the {traj.type!r} trajectory has no direction to default it to")
             kw[key] = tuple(float(c) for c in traj.unit_direction)
-    return sc.ToolSpec(name=t.get("name", keys.identifier, f"tool{i}"), shape=shape, contact=None, trajectory=traj, path=path, **kw)
+    return sc.ToolSpec(name=t.name or f"tool{i}", shape=t.shape, contact=None, trajectory=traj, path=path, **kw)
 
 
-def _parse_solver(v: Any, kind: str, tools_: tuple) -> sc.SolverSpec:
-    t = keys.Table({} if v is None else v, "solver", SOLVER_KEYS)
-    if t.get("type", keys.choice(("static",)), "static") != "static":  # pragma: no cover
-        raise sc.SceneError("solver.type must be \"static\" for a long-element body")
-    if kind == "dynamic":
-        raise sc.SceneError("scene.kind = \"dynamic\" is not available for a long-element body (the LEM solve is static, SPEC §4.1); use \"quasistatic\"")
-    load_steps = t.get("load_steps", keys.integer(1), 1)
+def _solver_spec(s: schema.LEMSolver, kind: str, tools_: tuple) -> sc.SolverSpec:
     if kind == "static":
-        for k in ("n_steps", "times", "duration"):
-            if t.has(k):
-                raise sc.SceneError(f"solver.{k} is only used with scene.kind = \"quasistatic\"")
-        return sc.SolverSpec("static", load_steps=load_steps)
-    if t.has("times") and (t.has("n_steps") or t.has("duration")):
-        raise sc.SceneError("solver.times lists the quasistatic times; do not combine it with n_steps or duration")
-    times = t.get("times", keys.reals("[0, inf)"), None)
-    if times is not None and any(b <= a for a, b in zip(times, times[1:])):
-        raise sc.SceneError(f"solver.times must increase strictly, got {list(times)}")
-    duration = t.get("duration", keys.real(_P), None)
-    if times is None and duration is None:
+        return sc.SolverSpec("static", load_steps=s.load_steps)
+    duration = s.duration
+    if s.times is None and duration is None:
         end = max((tl.trajectory.end_time for tl in tools_), default=0.0)
         duration = end if end > 0 else 1.0
-    return sc.SolverSpec("static", load_steps=load_steps, times=times, n_steps=t.get("n_steps", keys.integer(1), 20), duration=duration)
+    return sc.SolverSpec("static", load_steps=s.load_steps, times=s.times, n_steps=20 if s.n_steps is None else s.n_steps, duration=duration)
 
 
-def parse_scene(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> sc.Scene:
-    """Validate a scene whose body is a long-element body (module docstring)."""
-    top = keys.Table(dict(raw), "", sc.TOP_KEYS)
-    st = keys.Table(top.raw("scene", {}), "scene", sc.SCENE_KEYS)
-    info = sc.SceneInfo(st.get("name", keys.identifier, default_name), st.get("description", keys.string, ""),
-                        st.get("kind", keys.choice(sc.SCENE_KINDS), "static"))
-    raw_bodies = top.get("body", keys.tables)
-    if len(raw_bodies) != 1:
-        raise sc.SceneError(f"a scene with a long-element body has exactly one [[body]], got {len(raw_bodies)}")
-    body = _parse_body(raw_bodies[0], 0)
-    for key, what in (("constraint", "[[constraint]]"), ("load", "[[load]]")):
-        if top.has(key):
-            raise sc.SceneError(f"{what} is not available for a long-element body: supports come from lem.mode = \"anchored\" "
-                                "(support = \"-z\"), loads from gravity and the tool")
-    tools_ = tuple(_parse_tool(tl, i) for i, tl in enumerate(top.get("tool", keys.tables, [])))
-    if len(tools_) > 1:
-        raise sc.SceneError(f"a long-element scene takes at most one [[tool]], got {len(tools_)}")
-    gravity = None
-    if top.has("gravity"):
-        gt = keys.Table(top.raw("gravity"), "gravity", sc.GRAVITY_KEYS)
-        gravity = sc.GravitySpec(gt.get("g", keys.vector(3), (0.0, 0.0, -9.81)), sc.parse_ramp(gt))
-    output = sc.parse_output(top.raw("output"))
+def parse_scene(raw: Mapping[str, Any] | schema.LEMSceneFile, *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> sc.Scene:
+    """Validate a scene whose body is a long-element body (module docstring): a TOML dict or a
+    Python-built :class:`~tissuejax.lem.schema.LEMSceneFile`."""
+    m = sc.schema.validate(raw, schema.LEMSceneFile)
+    info = sc.SceneInfo(m.scene.name or default_name, m.scene.description, m.scene.kind)
+    body = _body_spec(m.body[0], 0)
+    tools_ = tuple(_tool_spec(tl, i) for i, tl in enumerate(m.tool))
+    gravity = None if m.gravity is None else sc.GravitySpec(tuple(m.gravity.g), sc.Ramp(m.gravity.ramp, m.gravity.ramp_time))
+    output = sc.output_spec(m.output)
     names = [body.name] + [tl.name for tl in tools_]
     if len(set(names)) != len(names):
         raise sc.SceneError(f"body and tool names must differ, got {names}")
@@ -256,8 +171,8 @@ def parse_scene(raw: Mapping[str, Any], *, text: str = "", base_dir: str | os.Pa
         seen.add(pr.name)
         if pr.nodes is not None and pr.nodes.name not in (None, "all", "surface"):
             raise sc.SceneError(f"{pr.path}.nodes: a long-element body has the node selections \"all\", \"surface\" or a box, got {pr.nodes.name!r}")
-    return sc.Scene(info=info, bodies=(body,), gravity=gravity, tools=tools_, solver=_parse_solver(top.raw("solver"), info.kind, tools_),
-                    output=output, text=text, base_dir=str(base_dir))
+    return sc.Scene(info=info, bodies=(body,), gravity=gravity, tools=tools_, solver=_solver_spec(m.solver, info.kind, tools_),
+                    output=output, text=text or m.to_toml(), base_dir=str(base_dir))
 
 
 # ----------------------------------------------------------------------------------------
@@ -452,4 +367,4 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
     return summary
 
 
-sc.register_body_kind(sc.BodyKind("lem", detect=is_lem, parse=parse_scene, build=build, run=run_scene, built_type=LEMBuilt))
+sc.register_body_kind(sc.BodyKind("lem", detect=is_lem, parse=parse_scene, build=build, run=run_scene, built_type=LEMBuilt, schema=schema.LEMSceneFile))

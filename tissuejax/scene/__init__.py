@@ -130,9 +130,10 @@ a run diverges or is interrupted, ``state.h5`` (:func:`tissuejax.results.save_st
 
 from __future__ import annotations
 
-# The package's modules: keys (strict TOML tables), spec (the description and its parser),
+# The package's modules: keys (value converters and messages), schema (the pydantic tables of
+# every file: validator, Python builder, JSON Schema), spec (the description and its checks),
 # kinds (the body-kind registry), build (Built), run (runners and outputs).  The names of spec,
-# build and run are importable from tissuejax.scene; the key toolkit as tissuejax.scene.keys.
+# build and run are importable from tissuejax.scene; the tables as tissuejax.scene.schema.
 from . import keys, schema  # noqa: F401
 from .spec import (  # noqa: F401
     BODY_KEYS,
@@ -184,9 +185,6 @@ from .spec import (  # noqa: F401
     TRAJECTORY_KEYS,
     ToolSpec,
     TrajectorySpec,
-    parse_output,
-    parse_ramp,
-    parse_trajectory,
     apply_overrides,
     builtin,
     builtin_path,

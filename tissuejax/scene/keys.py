@@ -1,9 +1,10 @@
-"""Strict TOML tables for every tissuejax configuration file (scenes, sweeps, haptic scenes).
+"""The value converters and messages behind every tissuejax configuration file.
 
-:class:`Table` wraps one TOML table with its valid keys: an unknown key is an error that lists
-the valid ones and suggests the closest; the converters (:func:`real`, :func:`integer`,
-:func:`vector`, :func:`choice`, ...) turn a raw value into a typed one or raise
-:class:`~tissuejax.errors.SceneError` naming the key path, the value and what is allowed.
+Each converter (:func:`real`, :func:`integer`, :func:`vector`, :func:`choice`, ...) turns a raw
+TOML value into a typed one or raises :class:`~tissuejax.errors.SceneError` naming the key path,
+the value and what is allowed; :func:`closest` gives the "did you mean" suggestion.  The tables
+themselves (valid keys, defaults, kinds) are the pydantic models of
+:mod:`tissuejax.scene.schema`, whose field types wrap these converters.
 """
 
 from __future__ import annotations
@@ -16,14 +17,11 @@ import numpy as np
 
 from ..errors import SceneError
 
-__all__ = ["REQUIRED", "Table", "boolean", "choice", "closest", "direction", "discriminator", "freeze", "identifier", "int_vector", "integer", "real", "reals", "sequence", "show", "string", "tables", "vector"]
+__all__ = ["boolean", "choice", "choice_message", "closest", "interval", "projection", "unknown_key_message", "direction", "identifier", "int_vector", "integer", "real", "reals", "sequence", "show", "string", "vector"]
 
 
 # ========================================================================================
 # Low-level validation helpers
-REQUIRED = object()
-
-
 def show(v: Any) -> str:
     if isinstance(v, dict):
         return "a table"
@@ -38,7 +36,7 @@ def closest(word: str, options: Sequence[str]) -> str | None:
     return low[hit[0]] if hit else None
 
 
-def _unknown_key_message(key: str, path: str, valid: Sequence[str]) -> str:
+def unknown_key_message(key: str, path: str, valid: Sequence[str]) -> str:
     full = f"{path}.{key}" if path else key
     close = closest(key, valid)
     hint = f"; did you mean {close!r}?" if close else "."
@@ -46,49 +44,19 @@ def _unknown_key_message(key: str, path: str, valid: Sequence[str]) -> str:
     return f"unknown key {full!r}{hint} Valid keys {where}: {', '.join(valid)}"
 
 
-def _choice_message(path: str, value: Any, choices: Sequence[str]) -> str:
+def choice_message(path: str, value: Any, choices: Sequence[str]) -> str:
     close = closest(str(value), choices) if isinstance(value, str) else None
     hint = f" (did you mean {close!r}?)" if close else ""
     return f"{path} must be one of {', '.join(repr(c) for c in choices)}; got {show(value)}{hint}"
 
 
-class Table:
-    """A TOML table under validation: unknown keys are rejected on construction; ``get``
-    converts and checks one key (its path is ``<path>.<key>``)."""
-
-    def __init__(self, data: Any, path: str, keys: Sequence[str]):
-        if not isinstance(data, dict):
-            raise SceneError(f"{path or 'the scene'} must be a table, got {show(data)}")
-        for k in data:
-            if k not in keys:
-                raise SceneError(_unknown_key_message(k, path, keys))
-        self.data = data
-        self.path = path
-
-    def key_path(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def get(self, key: str, conv: Callable[[Any, str], Any], default: Any = REQUIRED) -> Any:
-        if key not in self.data:
-            if default is REQUIRED:
-                raise SceneError(f"{self.key_path(key)} is required")
-            return default
-        return conv(self.data[key], self.key_path(key))
-
-    def raw(self, key: str, default: Any = None) -> Any:
-        return self.data.get(key, default)
-
-
-def _interval(spec: str) -> tuple[float, float, bool, bool]:
+def interval(spec: str) -> tuple[float, float, bool, bool]:
     lo, hi = (float(p) for p in spec[1:-1].split(","))
     return lo, hi, spec[0] == "[", spec[-1] == "]"
 
 
-def _interval_words(spec: str) -> str:
-    lo, hi, lo_in, hi_in = _interval(spec)
+def interval_words(spec: str) -> str:
+    lo, hi, lo_in, hi_in = interval(spec)
     if math.isinf(hi) and not math.isinf(lo):
         return f"{'>=' if lo_in else '>'} {lo:g}"
     if math.isinf(lo) and not math.isinf(hi):
@@ -98,7 +66,7 @@ def _interval_words(spec: str) -> str:
 
 def real(spec: str = "(-inf, inf)", *, allow_inf: bool = False) -> Callable[[Any, str], float]:
     """Converter: a (finite, unless ``allow_inf``) number within the interval ``spec``."""
-    lo, hi, lo_in, hi_in = _interval(spec)
+    lo, hi, lo_in, hi_in = interval(spec)
 
     def conv(v: Any, path: str) -> float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -108,7 +76,7 @@ def real(spec: str = "(-inf, inf)", *, allow_inf: bool = False) -> Callable[[Any
             raise SceneError(f"{path} must be a finite number, got {v}")
         ok = (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
         if not ok and not (allow_inf and math.isinf(v)):
-            raise SceneError(f"{path} must be {_interval_words(spec)}, got {v:g}")
+            raise SceneError(f"{path} must be {interval_words(spec)}, got {v:g}")
         return v
 
     return conv
@@ -131,7 +99,7 @@ def boolean(v: Any, path: str) -> bool:
     return v
 
 
-def _projection(v: Any, path: str) -> bool | str:
+def projection(v: Any, path: str) -> bool | str:
     if isinstance(v, bool) or v == "auto":
         return v
     raise SceneError(f"{path} must be true, false or \"auto\" (project only where the tangent is indefinite), got {show(v)}")
@@ -153,7 +121,7 @@ def identifier(v: Any, path: str) -> str:
 def choice(choices: Sequence[str]) -> Callable[[Any, str], str]:
     def conv(v: Any, path: str) -> str:
         if not isinstance(v, str) or v not in choices:
-            raise SceneError(_choice_message(path, v, choices))
+            raise SceneError(choice_message(path, v, choices))
         return v
 
     return conv
@@ -202,34 +170,3 @@ def reals(spec: str = "(-inf, inf)") -> Callable[[Any, str], tuple[float, ...]]:
         return tuple(one(x, f"{path}[{i}]") for i, x in enumerate(items))
 
     return conv
-
-
-def tables(v: Any, path: str) -> list:
-    """An array of tables ([[name]] or name = [{...}, ...])."""
-    if isinstance(v, dict):
-        raise SceneError(f"{path} must be an array of tables: write [[{path}]] (double brackets) or {path} = [{{...}}]")
-    items = sequence(v, path, what="tables")
-    for i, it in enumerate(items):
-        if not isinstance(it, dict):
-            raise SceneError(f"{path}[{i}] must be a table, got {show(it)}")
-    return items
-
-
-def discriminator(data: Any, path: str, key: str, choices: Sequence[str], default: str | None = None) -> str:
-    if not isinstance(data, dict):
-        raise SceneError(f"{path} must be a table, got {show(data)}")
-    if key not in data:
-        if default is not None:
-            return default
-        raise SceneError(f"{path}.{key} is required: one of {', '.join(repr(c) for c in choices)}")
-    return choice(choices)(data[key], f"{path}.{key}")
-
-
-def freeze(v: Any) -> Any:
-    if isinstance(v, list):
-        return tuple(freeze(x) for x in v)
-    if isinstance(v, dict):
-        return tuple((k, freeze(x)) for k, x in v.items())
-    return v
-
-

@@ -29,7 +29,9 @@ class BodyKind:
     TOML document (dict) is a scene of this kind; ``parse(raw, *, text, base_dir,
     default_name)`` -> :class:`~tissuejax.scene.Scene`; ``build(scene)`` -> the kind's built
     object (of type ``built_type``); ``run(scene_or_built, out_dir, progress, *, phase_hook)``
-    -> the summary dict of :func:`tissuejax.scene.run_scene`."""
+    -> the summary dict of :func:`tissuejax.scene.run_scene`; ``schema``: the pydantic model of
+    the kind's scene file (:mod:`tissuejax.scene.schema`), which joins the JSON Schema of scene
+    files (None: not described there)."""
 
     name: str
     detect: Callable[[Mapping[str, Any]], bool]
@@ -37,6 +39,7 @@ class BodyKind:
     build: Callable[[Any], Any]
     run: Callable[..., dict]
     built_type: type
+    schema: type | None = None
 
 
 def register_body_kind(kind: BodyKind) -> None:

@@ -44,7 +44,9 @@ __all__ = [
     "Reaction", "EnergyProbe", "Output", "validate", "validate_table", "json_schema", "keys_of", "to_toml",
 ]
 
-_PATH = "\x00"  # placeholder for the key path in a converter's message (filled from the error's location)
+HERE = "\x00"
+"""Placeholder for the key path in a message (filled in from the error's location)."""
+_PATH = HERE
 _TAG = "\x01"  # prefix of a discriminated-union tag (dropped from the key path)
 _POS = "(0, inf)"
 _NONNEG = "[0, inf)"
@@ -63,7 +65,8 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _fail(message: str) -> PydanticCustomError:
+def refuse(message: str) -> PydanticCustomError:
+    """The error a table validator raises: ``message`` with :data:`HERE` for the table's key path."""
     return PydanticCustomError("tissuejax", "{message}", {"message": message})
 
 
@@ -72,18 +75,18 @@ def _checked(conv: Callable[[Any, str], Any]) -> Callable[[Any], Any]:
         try:
             return conv(_plain(v), _PATH)
         except SceneError as err:
-            raise _fail(str(err)) from None
+            raise refuse(str(err)) from None
 
     return run
 
 
-def _field(conv: Callable[[Any, str], Any], schema: dict, py: Any = Any) -> Any:
+def field(conv: Callable[[Any, str], Any], schema: dict, py: Any = Any) -> Any:
     """The pydantic type of a value checked by ``conv(value, path)`` (a keys converter)."""
     return Annotated[py, BeforeValidator(_checked(conv)), WithJsonSchema(schema)]
 
 
 def _number_schema(spec: str) -> dict:
-    lo, hi, lo_in, hi_in = keys._interval(spec)
+    lo, hi, lo_in, hi_in = keys.interval(spec)
     out: dict[str, Any] = {"type": "number"}
     if not math.isinf(lo):
         out["minimum" if lo_in else "exclusiveMinimum"] = lo
@@ -94,31 +97,31 @@ def _number_schema(spec: str) -> dict:
 
 def Real(spec: str = "(-inf, inf)") -> Any:
     """A finite number in the interval ``spec`` (e.g. ``"(0, inf)"``)."""
-    return _field(keys.real(spec), _number_schema(spec), float)
+    return field(keys.real(spec), _number_schema(spec), float)
 
 
 def Integer(minimum: int | None = None) -> Any:
-    return _field(keys.integer(minimum), {"type": "integer"} | ({} if minimum is None else {"minimum": minimum}), int)
+    return field(keys.integer(minimum), {"type": "integer"} | ({} if minimum is None else {"minimum": minimum}), int)
 
 
 def Choice(options: tuple[str, ...]) -> Any:
-    return _field(keys.choice(options), {"type": "string", "enum": list(options)}, str)
+    return field(keys.choice(options), {"type": "string", "enum": list(options)}, str)
 
 
 def Vector(n: int = 3, spec: str = "(-inf, inf)", *, allow_inf: bool = False) -> Any:
     item = _number_schema(spec)
-    return _field(keys.vector(n, spec, allow_inf=allow_inf), {"type": "array", "items": item, "minItems": n, "maxItems": n}, tuple[float, ...])
+    return field(keys.vector(n, spec, allow_inf=allow_inf), {"type": "array", "items": item, "minItems": n, "maxItems": n}, tuple[float, ...])
 
 
 def _vec_schema(n: int = 3) -> dict:
     return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
 
 
-Bool = _field(keys.boolean, {"type": "boolean"}, bool)
-Str = _field(keys.string, {"type": "string"}, str)
-Name = _field(keys.identifier, {"type": "string", "minLength": 1, "pattern": "^[^/\\s]([^/]*[^/\\s])?$"}, str)
-Direction = _field(keys.direction, _vec_schema() | {"description": "a non-zero direction"}, tuple[float, ...])
-Times = _field(keys.reals(_NONNEG), {"type": "array", "items": {"type": "number", "minimum": 0}, "minItems": 1}, tuple[float, ...])
+Bool = field(keys.boolean, {"type": "boolean"}, bool)
+Str = field(keys.string, {"type": "string"}, str)
+Name = field(keys.identifier, {"type": "string", "minLength": 1, "pattern": "^[^/\\s]([^/]*[^/\\s])?$"}, str)
+Direction = field(keys.direction, _vec_schema() | {"description": "a non-zero direction"}, tuple[float, ...])
+Times = field(keys.reals(_NONNEG), {"type": "array", "items": {"type": "number", "minimum": 0}, "minItems": 1}, tuple[float, ...])
 
 
 def _components(v: Any, path: str) -> str:
@@ -128,14 +131,14 @@ def _components(v: Any, path: str) -> str:
     return "".join(c for c in "xyz" if c in s)
 
 
-Components = _field(_components, {"type": "string", "pattern": "^(?!.*(.).*\\1)[xyz]{1,3}$"}, str)
+Components = field(_components, {"type": "string", "pattern": "^(?!.*(.).*\\1)[xyz]{1,3}$"}, str)
 
 
-def _projection(v: Any, path: str) -> bool | str:
-    return keys._projection(v, path)
+def projection(v: Any, path: str) -> bool | str:
+    return keys.projection(v, path)
 
 
-Projection = _field(_projection, {"anyOf": [{"type": "boolean"}, {"const": "auto"}]}, Union[bool, str])
+Projection = field(projection, {"anyOf": [{"type": "boolean"}, {"const": "auto"}]}, Union[bool, str])
 
 
 def _beam_res(v: Any, path: str) -> str | tuple[int, ...]:
@@ -144,7 +147,7 @@ def _beam_res(v: Any, path: str) -> str | tuple[int, ...]:
     return keys.int_vector(3)(v, path)
 
 
-BeamRes = _field(_beam_res, {"anyOf": [{"enum": list(tmesh.BEAM_RESOLUTIONS)}, {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 3, "maxItems": 3}]}, Union[str, tuple[int, ...]])
+BeamRes = field(_beam_res, {"anyOf": [{"enum": list(tmesh.BEAM_RESOLUTIONS)}, {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 3, "maxItems": 3}]}, Union[str, tuple[int, ...]])
 
 
 def _explicit_dt(v: Any, path: str) -> float | str:
@@ -155,7 +158,7 @@ def _explicit_dt(v: Any, path: str) -> float | str:
     return keys.real(_POS)(v, path)
 
 
-ExplicitDt = _field(_explicit_dt, {"anyOf": [{"type": "number", "exclusiveMinimum": 0}, {"const": "auto"}]}, Union[float, str])
+ExplicitDt = field(_explicit_dt, {"anyOf": [{"type": "number", "exclusiveMinimum": 0}, {"const": "auto"}]}, Union[float, str])
 
 
 def _array_of_tables(v: Any, path: str) -> list:
@@ -177,10 +180,20 @@ def _checked_tables(v: Any) -> Any:
     try:
         return _array_of_tables(v, _PATH)
     except SceneError as err:
-        raise _fail(str(err)) from None
+        raise refuse(str(err)) from None
 
 
-def _union(tag_key: str, members: Mapping[str, type], *, default: str | None = None, what: str | None = None) -> Any:
+_UNIONS: list[dict] = []  # the context of every discriminated union (its error message is the index)
+
+
+def _discriminator(tag: Callable[[Any], str | None], ctx: dict) -> Discriminator:
+    """A callable discriminator whose failure is reported with ``ctx`` (kept in :data:`_UNIONS`
+    and named by the error message: a Discriminator must stay hashable)."""
+    _UNIONS.append(ctx)
+    return Discriminator(tag, custom_error_type="tissuejax_union", custom_error_message=f"union {len(_UNIONS) - 1}")
+
+
+def tagged_union(tag_key: str, members: Mapping[str, type], *, default: str | None = None, what: str | None = None) -> Any:
     """A table whose kind is chosen by its ``tag_key`` (discriminated union of ``members``)."""
 
     def tag(v: Any) -> str | None:
@@ -194,7 +207,7 @@ def _union(tag_key: str, members: Mapping[str, type], *, default: str | None = N
     ctx = {"key": tag_key, "choices": list(members), "default": default, "what": what}
     return Annotated[
         Union[tuple(Annotated[m, Tag(_TAG + name)] for name, m in members.items())],
-        Discriminator(tag, custom_error_type="tissuejax_union", custom_error_message="invalid table kind", custom_error_context=ctx),
+        _discriminator(tag, ctx),
     ]
 
 
@@ -223,12 +236,17 @@ class Table(BaseModel, metaclass=_TableMeta):
         if isinstance(data, BaseModel):
             return data
         if not isinstance(data, dict):
-            raise _fail(f"{_PATH} must be a table, got {keys.show(data)}")
+            raise refuse(f"{_PATH} must be a table, got {keys.show(data)}")
         valid = keys_of(cls)
         for k in data:
             if k not in valid:
                 raise PydanticCustomError("tissuejax_unknown", "unknown key {key}", {"key": k, "valid": list(valid)})
         return data
+
+    def to_toml(self) -> str:
+        """The table as TOML text (keys left at None and empty tables omitted); validating the
+        text again gives an equal model."""
+        return to_toml(self.model_dump(exclude_none=True))
 
 
 _KIND_KEYS = ("type", "shape", "generator")
@@ -258,7 +276,7 @@ class Box(Table):
     @model_validator(mode="after")
     def _ordered(self) -> "Box":
         if any(a > b for a, b in zip(self.min, self.max)):
-            raise _fail(f"{_PATH}: min {list(self.min)} must be <= max {list(self.max)} in every component")
+            raise refuse(f"{_PATH}: min {list(self.min)} must be <= max {list(self.max)} in every component")
         return self
 
 
@@ -318,7 +336,7 @@ class LayeredSlabMesh(_Mesh):
     generator: Literal["layered_slab"] = "layered_slab"
     size_xy: Vector(2, _POS)
     layers: Annotated[Tables(Layer), Field(min_length=1)]
-    n_xy: _field(keys.int_vector(2), {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 2}, tuple[int, ...]) | None = None
+    n_xy: field(keys.int_vector(2), {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 2}, tuple[int, ...]) | None = None
     origin: Vector(3) | None = None
     node_sets: NodeSets = {}
 
@@ -365,25 +383,31 @@ GENERATOR_FUNCTIONS: dict[str, Callable[..., tmesh.Mesh]] = {
 }
 
 
-def _mesh_tag(v: Any) -> str | None:
-    if isinstance(v, MeshFile):
-        return _TAG + "file"
-    if isinstance(v, _Mesh):
-        return _TAG + v.generator
-    if not isinstance(v, dict):
-        return None
-    if "generator" in v:
-        if "file" in v:
-            return None  # both: refused with "give either generator = ... or file = ..."
-        return _TAG + v["generator"] if isinstance(v["generator"], str) else _TAG + "?"
-    return _TAG + "file" if "file" in v else None
+def generator_union(generators: Mapping[str, type[Table]], file_model: type[Table]) -> Any:
+    """A table that is either ``{generator = NAME, ...}`` (one of ``generators``) or ``{file =
+    "path", ...}`` (``file_model``); giving both, or neither, is refused with the choices."""
+
+    def tag(v: Any) -> str | None:
+        if isinstance(v, file_model):
+            return _TAG + "file"
+        if isinstance(v, BaseModel):
+            return _TAG + str(getattr(v, "generator", "?"))
+        if not isinstance(v, dict):
+            return None
+        if "generator" in v:
+            if "file" in v:
+                return None  # both: refused with "give either generator = ... or file = ..."
+            return _TAG + v["generator"] if isinstance(v["generator"], str) else _TAG + "?"
+        return _TAG + "file" if "file" in v else None
+
+    members = dict(generators) | {"file": file_model}
+    return Annotated[
+        Union[tuple(Annotated[m, Tag(_TAG + g)] for g, m in members.items())],
+        _discriminator(tag, {"key": "generator", "choices": list(generators), "default": None, "what": "generator_or_file"}),
+    ]
 
 
-MeshTable = Annotated[
-    Union[tuple(Annotated[m, Tag(_TAG + g)] for g, m in (GENERATORS | {"file": MeshFile}).items())],
-    Discriminator(_mesh_tag, custom_error_type="tissuejax_union", custom_error_message="invalid mesh",
-                  custom_error_context={"key": "generator", "choices": list(GENERATORS), "default": None, "what": "mesh"}),
-]
+MeshTable = generator_union(GENERATORS, MeshFile)
 
 
 class Region(Table):
@@ -434,7 +458,7 @@ class FEMBody(_Body):
     @classmethod
     def _no_springs(cls, data: Any) -> Any:
         if isinstance(data, dict) and "springs" in data:
-            raise _fail(f"{_PATH}.springs is only used with model = \"springs\"")
+            raise refuse(f"{_PATH}.springs is only used with model = \"springs\"")
         return data
 
     @model_validator(mode="after")
@@ -442,7 +466,7 @@ class FEMBody(_Body):
         m = self.material
         for k in ("E", "nu", "rho"):
             if getattr(m, k) is None and not m.regions:
-                raise _fail(f"{_PATH}.material.{k} is required for an FEM body (or give it per region in {_PATH}.material.regions)")
+                raise refuse(f"{_PATH}.material.{k} is required for an FEM body (or give it per region in {_PATH}.material.regions)")
         return self
 
 
@@ -456,17 +480,17 @@ class SpringBody(_Body):
     @model_validator(mode="after")
     def _law_parameters(self) -> "SpringBody":
         if self.material.rho is None and not self.material.regions:
-            raise _fail(f"{_PATH}.material.rho is required (the lumped nodal masses)")
+            raise refuse(f"{_PATH}.material.rho is required (the lumped nodal masses)")
         s = self.springs or Springs()
         allowed = ("k", "c") + SPRING_LAW_PARAMS.get(self.law, ())
         for key in s.model_fields_set:
             if key not in allowed:
-                raise _fail(f"{_PATH}.springs.{key} is not a parameter of spring law {self.law!r} (its parameters: {', '.join(allowed)})")
+                raise refuse(f"{_PATH}.springs.{key} is not a parameter of spring law {self.law!r} (its parameters: {', '.join(allowed)})")
         if s.k is None and (self.law != "relative" or self.material.E is None):
-            raise _fail(f"{_PATH}.springs.k is required (the relative law defaults it to E·l0² when material.E is given)")
+            raise refuse(f"{_PATH}.springs.k is required (the relative law defaults it to E·l0² when material.E is given)")
         for key in SPRING_LAW_PARAMS.get(self.law, ()):
             if getattr(s, key) is None:
-                raise _fail(f"{_PATH}.springs.{key} is required")
+                raise refuse(f"{_PATH}.springs.{key} is required")
         return self
 
 
@@ -481,19 +505,20 @@ def _body_tag(v: Any) -> str | None:
 
 Body = Annotated[
     Union[Annotated[FEMBody, Tag(_TAG + "fem")], Annotated[SpringBody, Tag(_TAG + "springs")]],
-    Discriminator(_body_tag, custom_error_type="tissuejax_union", custom_error_message="invalid body",
-                  custom_error_context={"key": "model", "choices": ["fem", "springs"], "default": "fem", "what": None}),
+    _discriminator(_body_tag, {"key": "model", "choices": ["fem", "springs"], "default": "fem", "what": None}),
 ]
 
 
-class _Ramped(Table):
+class Ramped(Table):
+    """How a prescribed quantity is applied: ``ramp`` load | time | none, over ``ramp_time`` [s]."""
+
     ramp: Choice(("load", "time", "none")) = "load"
     ramp_time: Real(_POS) | None = None
 
     @model_validator(mode="after")
     def _ramp_time_needs_time(self):
         if self.ramp_time is not None and self.ramp != "time":
-            raise _fail(f"{_PATH}.ramp_time is only used with ramp = \"time\" (ramp is {self.ramp!r})")
+            raise refuse(f"{_PATH}.ramp_time is only used with ramp = \"time\" (ramp is {self.ramp!r})")
         return self
 
 
@@ -506,7 +531,7 @@ class Fixed(Table):
     components: Components = "xyz"
 
 
-class Displacement(_Ramped):
+class Displacement(Ramped):
     """A prescribed displacement ``value`` [m] of the selected components, ramped."""
 
     type: Literal["displacement"] = "displacement"
@@ -516,16 +541,16 @@ class Displacement(_Ramped):
     value: Vector(3)
 
 
-Constraint = _union("type", {"fixed": Fixed, "displacement": Displacement})
+Constraint = tagged_union("type", {"fixed": Fixed, "displacement": Displacement})
 
 
-class Gravity(_Ramped):
+class Gravity(Ramped):
     """Gravity g [m/s²], ramped."""
 
     g: Vector(3) = (0.0, 0.0, -9.81)
 
 
-class Force(_Ramped):
+class Force(Ramped):
     """A total force [N] over the selected nodes (uniform, or by lumped area)."""
 
     type: Literal["force"] = "force"
@@ -536,7 +561,7 @@ class Force(_Ramped):
     distribution: Choice(("uniform", "area")) = "uniform"
 
 
-class Pressure(_Ramped):
+class Pressure(Ramped):
     """A follower pressure [Pa] on the surface faces of the selected nodes."""
 
     type: Literal["pressure"] = "pressure"
@@ -546,7 +571,7 @@ class Pressure(_Ramped):
     pressure: Real()
 
 
-Load = _union("type", {"force": Force, "pressure": Pressure})
+Load = tagged_union("type", {"force": Force, "pressure": Pressure})
 
 
 class Contact(Table):
@@ -600,36 +625,30 @@ class Keyframes(Table):
     def _consistent(self) -> "Keyframes":
         t = self.times
         if any(b <= a for a, b in zip(t, t[1:])):
-            raise _fail(f"{_PATH}.times must increase strictly, got {list(t)}")
+            raise refuse(f"{_PATH}.times must increase strictly, got {list(t)}")
         if len(self.positions) != len(t):
-            raise _fail(f"{_PATH}.positions must be a list of {len(t)} points [x, y, z] (one per time), got {len(self.positions)} entries")
+            raise refuse(f"{_PATH}.positions must be a list of {len(t)} points [x, y, z] (one per time), got {len(self.positions)} entries")
         return self
 
 
-Trajectory = _union("type", {"indent": Indent, "linear": LinearMove, "constant": Constant, "keyframes": Keyframes})
+Trajectory = tagged_union("type", {"indent": Indent, "linear": LinearMove, "constant": Constant, "keyframes": Keyframes})
 
 
-class _Tool(Table):
-    name: Name | None = None
-    contact: Contact
-    trajectory: Trajectory
-
-
-class Sphere(_Tool):
+class SphereShape(Table):
     """A sphere of ``radius`` [m]."""
 
     shape: Literal["sphere"] = "sphere"
     radius: Real(_POS)
 
 
-class Plane(_Tool):
+class PlaneShape(Table):
     """A plane with outward ``normal`` (default: the trajectory's direction)."""
 
     shape: Literal["plane"] = "plane"
     normal: Direction | None = None
 
 
-class Capsule(_Tool):
+class CapsuleShape(Table):
     """A capsule of ``radius`` and segment ``length`` [m] along ``axis``."""
 
     shape: Literal["capsule"] = "capsule"
@@ -638,7 +657,7 @@ class Capsule(_Tool):
     axis: Direction
 
 
-class FlatPunch(_Tool):
+class FlatPunchShape(Table):
     """A flat-ended cylinder of ``radius`` and ``height`` [m] (default: the radius) along ``axis``
     (default: the trajectory's direction)."""
 
@@ -648,7 +667,7 @@ class FlatPunch(_Tool):
     axis: Direction | None = None
 
 
-class BoxPunch(_Tool):
+class BoxPunchShape(Table):
     """A box of ``half_extents`` [m] with rows ``axes`` (default the coordinate axes)."""
 
     shape: Literal["box_punch"] = "box_punch"
@@ -656,8 +675,38 @@ class BoxPunch(_Tool):
     axes: Annotated[list[Vector(3)], BeforeValidator(_checked(lambda v, p: keys.sequence(v, p, 3, "rows [3]"))), Field(min_length=3, max_length=3)] | None = None
 
 
+SHAPE_TABLES: dict[str, type[Table]] = {"sphere": SphereShape, "plane": PlaneShape, "capsule": CapsuleShape, "flat_punch": FlatPunchShape, "box_punch": BoxPunchShape}
+"""tool shape → the table of its keys (a tool table combines it with name, contact, trajectory)."""
+
+
+class _Tool(Table):
+    name: Name | None = None
+    contact: Contact
+    trajectory: Trajectory
+
+
+class Sphere(_Tool, SphereShape):
+    """A spherical tool."""
+
+
+class Plane(_Tool, PlaneShape):
+    """A planar tool."""
+
+
+class Capsule(_Tool, CapsuleShape):
+    """A capsule tool (laparoscopic instrument shaft)."""
+
+
+class FlatPunch(_Tool, FlatPunchShape):
+    """A flat cylindrical punch."""
+
+
+class BoxPunch(_Tool, BoxPunchShape):
+    """A box punch."""
+
+
 SHAPES: dict[str, type[_Tool]] = {"sphere": Sphere, "plane": Plane, "capsule": Capsule, "flat_punch": FlatPunch, "box_punch": BoxPunch}
-Tool = _union("shape", SHAPES)
+Tool = tagged_union("shape", SHAPES)
 
 
 _NEWTON_DEFAULTS = {f.name: f.default for f in dataclasses.fields(_newton.NewtonOptions)}
@@ -702,7 +751,7 @@ class _Newton(Table):
         try:
             self.newton_options()
         except ValueError as err:
-            raise _fail(f"{_PATH}: {err}") from None
+            raise refuse(f"{_PATH}: {err}") from None
         return self
 
 
@@ -724,9 +773,9 @@ class Static(_Newton):
     @model_validator(mode="after")
     def _times_alone(self) -> "Static":
         if self.times is not None and (self.n_steps is not None or self.duration is not None):
-            raise _fail("solver.times lists the quasistatic times; do not combine it with n_steps or duration")
+            raise refuse("solver.times lists the quasistatic times; do not combine it with n_steps or duration")
         if self.times is not None and any(b <= a for a, b in zip(self.times, self.times[1:])):
-            raise _fail(f"solver.times must increase strictly, got {list(self.times)}")
+            raise refuse(f"solver.times must increase strictly, got {list(self.times)}")
         return self
 
 
@@ -767,7 +816,7 @@ class ODE(_Dynamic):
 
 SOLVERS: dict[str, type[Table]] = {"static": Static, "implicit": Implicit, "explicit": Explicit, "ode": ODE}
 KIND_SOLVERS = {"static": ("static",), "quasistatic": ("static",), "dynamic": ("implicit", "explicit", "ode")}
-Solver = _union("type", SOLVERS)
+Solver = tagged_union("type", SOLVERS)
 
 
 class _Probe(Table):
@@ -819,7 +868,7 @@ PROBES: dict[str, type[Table]] = {
     "mean_displacement": MeanDisplacement, "max_displacement": MaxDisplacement, "point_displacement": PointDisplacement,
     "reaction": Reaction, "energy": EnergyProbe,
 }
-Probe = _union("type", PROBES)
+Probe = tagged_union("type", PROBES)
 
 
 class Output(Table):
@@ -865,7 +914,7 @@ class SceneFile(Table):
         else:
             stype = getattr(s, "type", None)
         if isinstance(stype, str) and stype in SOLVERS and stype not in KIND_SOLVERS[kind]:
-            raise _fail(f"solver.type = {stype!r} does not fit scene.kind = {kind!r}; use {' or '.join(repr(t) for t in KIND_SOLVERS[kind])}")
+            raise refuse(f"solver.type = {stype!r} does not fit scene.kind = {kind!r}; use {' or '.join(repr(t) for t in KIND_SOLVERS[kind])}")
         return data
 
     @model_validator(mode="after")
@@ -874,15 +923,11 @@ class SceneFile(Table):
             extra = [k for k in QUASISTATIC_KEYS if k in self.solver.model_fields_set]
             if extra:
                 valid = [k for k in keys_of(Static) if k not in QUASISTATIC_KEYS]
-                raise _fail(keys._unknown_key_message(extra[0], "solver", valid))
+                raise refuse(keys.unknown_key_message(extra[0], "solver", valid))
         if len({b.dtype for b in self.body}) > 1:
-            raise _fail(f"all bodies must use the same dtype (one system), got {sorted({b.dtype for b in self.body})}")
+            raise refuse(f"all bodies must use the same dtype (one system), got {sorted({b.dtype for b in self.body})}")
         return self
 
-    def to_toml(self) -> str:
-        """The scene as TOML text (keys left at None omitted): :func:`tissuejax.scene.load_scene`
-        reads it back to an equal model."""
-        return to_toml(_pruned(self.model_dump(exclude_none=True)))
 
 
 # ========================================================================================
@@ -919,20 +964,21 @@ def _message(err: Mapping[str, Any], base: str = "") -> str:
     if typ == "tissuejax":
         return _fill(ctx["message"], path)
     if typ == "tissuejax_unknown":
-        return keys._unknown_key_message(ctx["key"], path, ctx["valid"])
+        return keys.unknown_key_message(ctx["key"], path, ctx["valid"])
     if typ == "tissuejax_union":
+        ctx = _UNIONS[int(err["msg"].split()[-1])]
         key = ctx["key"]
         if isinstance(value, BaseModel):
             return f"{path} is a {type(value).__name__}, which does not belong here"
         if not isinstance(value, dict):
             return f"{path} must be a table, got {keys.show(value)}"
-        if ctx.get("what") == "mesh" and key in value and "file" in value:
+        if ctx.get("what") == "generator_or_file" and key in value and "file" in value:
             return f"{path}: give either generator = ... or file = ..., not both"
-        if ctx.get("what") == "mesh" and key not in value:
+        if ctx.get("what") == "generator_or_file" and key not in value:
             return f"{path} needs generator = one of {', '.join(repr(g) for g in ctx['choices'])}, or file = \"path\""
         if key not in value:
             return f"{path}.{key} is required: one of {', '.join(repr(c) for c in ctx['choices'])}"
-        return keys._choice_message(f"{path}.{key}", value[key], ctx["choices"])
+        return keys.choice_message(f"{path}.{key}", value[key], ctx["choices"])
     if typ == "tissuejax_selector":
         return f"{path} must be a node-set name (string) or a box {{min = [...], max = [...]}}, got {keys.show(value)}"
     if typ == "missing":
@@ -945,8 +991,12 @@ def _message(err: Mapping[str, Any], base: str = "") -> str:
         return "the scene needs at least one [[body]]"
     if typ == "too_short" and path.endswith("layers"):
         return f"{path} must list at least one layer {{name, thickness, cells}}"
-    if typ in ("too_short", "too_long"):
-        return f"{path} must have {ctx.get('min_length', '')}{'..' + str(ctx.get('max_length')) if ctx.get('max_length') else ''} entries, got {keys.show(value)}"
+    if typ == "too_short":
+        n = ctx.get("min_length", 1)
+        return f"{path} must have at least {n} entr{'y' if n == 1 else 'ies'}, got {len(value) if hasattr(value, '__len__') else keys.show(value)}"
+    if typ == "too_long":
+        n = ctx.get("max_length", 0)
+        return f"{path} must have at most {n} entr{'y' if n == 1 else 'ies'}, got {len(value) if hasattr(value, '__len__') else keys.show(value)}"
     if typ == "dict_type":
         return f"{path} must be a table, got {keys.show(value)}"
     if typ == "list_type":
@@ -972,13 +1022,14 @@ def _raise(err: ValidationError, base: str = "") -> None:
     raise SceneError(text) from None
 
 
-def validate(raw: Any) -> SceneFile:
-    """Validate a scene TOML dict (or a :class:`SceneFile`) into a :class:`SceneFile`; raise one
-    :class:`SceneError` listing every problem (the first on the first line)."""
-    if isinstance(raw, SceneFile):
+def validate(raw: Any, model: type[Table] | None = None) -> Any:
+    """Validate a TOML dict (or an instance) into ``model`` (default :class:`SceneFile`); raise
+    one :class:`SceneError` listing every problem (the first on the first line)."""
+    model = SceneFile if model is None else model
+    if isinstance(raw, model):
         return raw
     try:
-        return SceneFile.model_validate(raw)
+        return model.model_validate(raw)
     except ValidationError as err:
         _raise(err)
     raise AssertionError  # pragma: no cover
@@ -1003,11 +1054,39 @@ def _adapter(model: Any) -> Any:
     return _ADAPTERS[key]
 
 
-def json_schema() -> dict:
-    """The JSON Schema (draft 2020-12) of a tissuejax scene file."""
-    out = SceneFile.model_json_schema()
+SCHEMAS: dict[str, str] = {
+    "scene": "tissuejax.scene.schema:scene_file_types",
+    "haptic": "tissuejax.haptics.schema:HapticFile",
+    "sweep": "tissuejax.batch:SweepFile",
+    "geometry": "tissuejax.recording:GeometryFile",
+}
+"""file kind → ``module:name`` of its top-level table (or of a function returning the type);
+imported on use, so this module imports none of them."""
+
+
+def scene_file_types() -> Any:
+    """The type of a scene file: the FEM/springs :class:`SceneFile`, or the top-level table of a
+    registered body kind (e.g. the long-element scenes)."""
+    from .kinds import body_kinds
+
+    others = tuple(k.schema for k in body_kinds() if k.schema is not None)
+    return Union[(SceneFile,) + others] if others else SceneFile
+
+
+def json_schema(kind: str = "scene") -> dict:
+    """The JSON Schema (draft 2020-12) of a tissuejax file: ``kind`` one of :data:`SCHEMAS`."""
+    import importlib
+
+    if kind not in SCHEMAS:
+        close = keys.closest(kind, list(SCHEMAS))
+        raise SceneError(f"unknown file kind {kind!r}{f' (did you mean {close!r}?)' if close else ''}; kinds: {', '.join(SCHEMAS)}")
+    module, name = SCHEMAS[kind].split(":")
+    target = getattr(importlib.import_module(module), name)
+    if callable(target) and not isinstance(target, type):
+        target = target()
+    out = TypeAdapter(target).json_schema()
     out["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    out["title"] = "tissuejax scene"
+    out["title"] = f"tissuejax {kind} file"
     return out
 
 
@@ -1046,7 +1125,8 @@ def _toml_key(k: str) -> str:
 
 def to_toml(doc: Mapping[str, Any]) -> str:
     """A TOML document: top-level tables as ``[name]``, lists of tables as ``[[name]]``, nested
-    tables inline."""
+    tables inline; empty tables and lists below the top level are left out."""
+    doc = _pruned(doc)
     lines: list[str] = []
     for key, v in doc.items():
         if isinstance(v, dict):

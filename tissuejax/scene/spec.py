@@ -19,7 +19,7 @@ from ..mesh import Mesh
 from ..solvers import newton
 from . import schema
 from .kinds import kind_of_raw
-from .keys import Table as _Table, closest as _closest
+from .keys import closest as _closest
 
 
 # ========================================================================================
@@ -41,12 +41,12 @@ SPRING_LAW_PARAMS = schema.SPRING_LAW_PARAMS
 FILE_KEYS = _k(schema.MeshFile)
 LAYER_KEYS = _k(schema.Layer)
 BOX_KEYS = _k(schema.Box)
-RAMP_KEYS = _k(schema._Ramped)
+RAMP_KEYS = _k(schema.Ramped)
 CONSTRAINT_KEYS = {"fixed": _k(schema.Fixed), "displacement": _k(schema.Displacement)}
 GRAVITY_KEYS = _k(schema.Gravity)
 LOAD_KEYS = {"force": _k(schema.Force), "pressure": _k(schema.Pressure)}
-TOOL_KEYS = _k(schema._Tool)[:1] + ("shape",) + _k(schema._Tool)[1:]
-SHAPE_KEYS = {name: tuple(k for k in _k(m) if k not in TOOL_KEYS) for name, m in schema.SHAPES.items()}
+TOOL_KEYS = ("name", "shape", "contact", "trajectory")
+SHAPE_KEYS = {name: tuple(k for k in _k(m) if k != "shape") for name, m in schema.SHAPE_TABLES.items()}
 CONTACT_KEYS = _k(schema.Contact)
 TRAJECTORY_KEYS = {"indent": _k(schema.Indent), "linear": _k(schema.LinearMove), "constant": _k(schema.Constant), "keyframes": _k(schema.Keyframes)}
 NEWTON_KEYS = _k(schema._Newton)
@@ -376,12 +376,6 @@ def _ramp(t: Any) -> Ramp:
     return Ramp(t.ramp, t.ramp_time)
 
 
-def parse_ramp(t: _Table) -> Ramp:
-    """The ramp of a :class:`~tissuejax.scene.keys.Table` (``ramp``, ``ramp_time``)."""
-    m = schema.validate_table(schema._Ramped, {k: t.data[k] for k in RAMP_KEYS if k in t.data}, t.path)
-    return _ramp(m)
-
-
 def _node_sets(m: Any, path: str) -> tuple[tuple[str, Selector], ...]:
     return tuple((name, _selector(box, f"{path}.node_sets.{name}")) for name, box in m.node_sets.items())
 
@@ -446,11 +440,6 @@ def trajectory_spec(m: Any) -> TrajectorySpec:
     return TrajectorySpec("keyframes", start=positions[0], times=tuple(m.times), positions=positions)
 
 
-def parse_trajectory(v: Any, path: str) -> TrajectorySpec:
-    """Validate a trajectory table found at key path ``path``."""
-    return trajectory_spec(schema.validate_table(schema.Trajectory, v, path))
-
-
 def _tool_spec(t: Any, i: int) -> ToolSpec:
     path = f"tool[{i}]"
     traj = trajectory_spec(t.trajectory)
@@ -499,11 +488,6 @@ def _probe_spec(p: Any, i: int) -> ProbeSpec:
 def output_spec(m: schema.Output) -> OutputSpec:
     """The :class:`OutputSpec` of a validated ``[output]`` table."""
     return OutputSpec(every=m.every, xdmf=m.xdmf, hdf5=m.hdf5, plot=m.plot, positions=m.positions, probes=tuple(_probe_spec(p, i) for i, p in enumerate(m.probes)))
-
-
-def parse_output(v: Any) -> OutputSpec:
-    """Validate an ``[output]`` table (None: the defaults)."""
-    return output_spec(schema.validate_table(schema.Output, {} if v is None else v, "output"))
 
 
 def _unique(names: Iterable[tuple[str, str]], what: str) -> None:
