@@ -100,7 +100,7 @@ def test_element_hessians_match_jax_hessian_per_element(law, beam, fem_setup):
     np.testing.assert_allclose(H, jnp.swapaxes(H, 1, 2), rtol=0, atol=1e-12 * float(jnp.abs(H).max()))
 
 
-@pytest.mark.parametrize("law", fem.LAWS)
+@pytest.mark.parametrize("law", [pytest.param(law, marks=pytest.mark.slow) if law == "corotational" else law for law in fem.LAWS])  # corotational: 10 s
 def test_fem_assembled_matvec_equals_hvp_and_dense_equals_hessian(law, beam, fem_setup):
     x, v, params, pattern, slots = fem_setup
     body = fem.make_body(beam, law)
