@@ -93,7 +93,7 @@ def s1(res: str, law: str, args) -> dict:
     d = tip(mesh, out.x)
     ref = REF["S1"].get(res)
     return base_record(
-        scene="S1", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", solver=dataclasses.asdict(opts) | {"load_steps": args.load_steps},
+        scene="S1", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", solver=opts.flat() | {"load_steps": args.load_steps},
         compile_s=round(compile_s, 4), **_walls(walls), tip_deflection_m=d,
         reference_m=ref, rel_error=None if ref is None else abs(d - ref) / abs(ref),
         newton_iterations=out.newton_iterations, inner_iterations=out.inner_iterations,
@@ -133,7 +133,7 @@ def s2(res: str, law: str, dt: float, args) -> dict:
     ref = REF["S2"].get(res)
     return base_record(
         scene="S2", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", dt=dt, steps=n,
-        solver={"implicit_euler": "baraff_witkin" if args.bw else "newton"} | dataclasses.asdict(iopts.newton_options) | {"alpha": 6.0},
+        solver={"implicit_euler": "baraff_witkin" if args.bw else "newton"} | iopts.newton_options.flat() | {"alpha": 6.0},
         compile_s=round(compile_s, 4), **_walls(walls), wall_per_sim_s=round(wall / (n * dt), 4),
         tip_deflection_m=d, reference_m=ref, rel_error=None if ref is None else abs(d - ref) / abs(ref),
         newton_iterations=its, inner_iterations=inner, all_converged=ok,

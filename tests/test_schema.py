@@ -174,3 +174,23 @@ def test_cli_schema_prints_and_writes_the_schema(tmp_path, capsys):
     assert [p.name for p in tmp_path.iterdir()] == ["scene.schema.json"]  # no temporary left
     assert cli.main(["schema", "sweep"]) == 0 and json.loads(capsys.readouterr().out)["title"] == "tissuejax sweep file"
     assert cli.main(["schema", "swep"]) == 2 and "did you mean 'sweep'?" in capsys.readouterr().err
+
+
+def test_solver_tables_map_one_to_one_onto_the_option_classes():
+    import dataclasses as dc
+
+    from tissuejax.solvers import options as so
+
+    for name, table in s.LINEAR_TABLES.items():
+        fields = {f.name for f in dc.fields(so.LINEAR_SOLVERS[name])}
+        assert set(s.keys_of(table)) - {"type"} == fields - ({"rtol", "forcing"} if name == "direct" else set()), name
+    assert set(s.keys_of(s.LaggedFactorTable)) - {"type"} == {f.name for f in dc.fields(so.LaggedFactor)}
+    nested = sc.builtin("beam_sag", ['solver.linear={type = "cg", rtol = 1e-5, maxiter = 200, precond = {type = "lu", refresh_iters = 12, corotate = false}}'])
+    flat = sc.builtin("beam_sag", ['solver.linear="cg"', "solver.lin_rtol=1e-5", "solver.lin_maxiter=200", 'solver.precond="lu"',
+                                   "solver.lu_refresh_iters=12", "solver.lu_corotate=false"])
+    assert nested.solver.newton == flat.solver.newton
+    assert nested.solver.newton.linear == so.CG(precond=so.LaggedFactor(refresh_iters=12, corotate=False), rtol=1e-5, maxiter=200)
+    with pytest.raises(sc.SceneError, match=r"solver.lin_rtol: with a linear = \{type = ...\} table"):
+        sc.builtin("beam_sag", ['solver.linear={type = "sor"}', "solver.lin_rtol=1e-3"])
+    with pytest.raises(sc.SceneError, match=r"solver.linear.omega must be in \(0, 2\), got 2.5"):
+        sc.builtin("beam_sag", ['solver.linear={type = "sor", omega = 2.5}'])

@@ -669,3 +669,68 @@ def test_block_inverse_closed_form_matches_lapack_and_stays_finite():
     assert err.max() < 1e-10
     assert np.all(np.isfinite(inv[7])) and np.allclose(inv[7], np.diag(np.diag(inv[7])))
     assert "lapack" not in jax.jit(linear._safe_inv3).lower(jnp.asarray(D)).as_text().lower()
+
+
+# ----------------------------------------------------------------------------------------
+# solver options as composable objects (tissuejax.solvers.options)
+def test_composed_options_equal_the_flat_keywords_and_map_back():
+    from tissuejax.solvers import options as so
+    from tissuejax.solvers.newton import FLAT_DEFAULTS, Newton
+
+    composed = Newton(linear=so.CG(precond=so.LaggedFactor(refresh_iters=12, corotate=False), rtol=1e-5, matrix_free=True), rtol=1e-8)
+    flat = NewtonOptions(linear="cg", precond="lu", lu_refresh_iters=12, lu_corotate=False, lin_rtol=1e-5, operator="matrix_free", rtol=1e-8)
+    assert composed == flat and hash(composed) == hash(flat)  # the same compiled-function identity
+    assert NewtonOptions(**composed.flat()) == composed and set(composed.flat()) == set(FLAT_DEFAULTS)
+    assert NewtonOptions(linear="sor", sor_omega=1.2, lin_maxiter=50) == Newton(linear=so.SOR(omega=1.2, max_sweeps=50))
+    assert NewtonOptions() == Newton() and Newton().linear == so.CG(precond=so.BlockJacobi())
+    with pytest.raises(ValueError, match=r"SOR: SOR needs 0 < omega < 2, got 2.5"):
+        so.SOR(omega=2.5)
+    with pytest.raises(ValueError, match="LaggedFactor: refresh_iters must be >= 0"):
+        so.LaggedFactor(refresh_iters=-1)
+    with pytest.raises(ValueError, match="CG: precond must be a Preconditioner"):
+        so.CG(precond="lu")
+    with pytest.raises(ValueError, match="NewtonOptions: operator='matrix_free' works only with linear='cg'"):
+        NewtonOptions(linear="direct", operator="matrix_free")
+
+
+def test_a_new_preconditioner_is_one_registered_class():
+    """A preconditioner class registered under a new name drives CG through the solver and
+    the scene keys, with nothing else changed; the answer equals the built-in one's."""
+    import dataclasses as dc
+    from typing import ClassVar
+
+    import jax.numpy as jnp
+
+    from tissuejax.solvers import linear as lin, options as so
+
+    @so.register_preconditioner
+    @dc.dataclass(frozen=True)
+    class ScaledJacobi(so.Preconditioner):
+        """The block-Jacobi inverse scaled by ``scale`` (CG's answer does not depend on it)."""
+
+        name: ClassVar[str] = "test_scaled_jacobi"
+        scale: float = 2.0
+
+        def make(self, pattern, values, amg=None, *, components=False):
+            base = lin.make_preconditioner("block_jacobi", pattern, values, components=components)
+            return lambda r: self.scale * base(r)
+
+    try:
+        mesh, system, params = _beam()
+        x0 = jnp.asarray(mesh.nodes)
+        ref = static.solve_static(system, params, x0, options=NewtonOptions(linear="cg", precond="block_jacobi", rtol=1e-9, lin_rtol=1e-10))
+        new = static.solve_static(system, params, x0, options=so_newton(so.CG(precond=ScaledJacobi(), rtol=1e-10)))
+        np.testing.assert_allclose(np.asarray(new.x), np.asarray(ref.x), rtol=0, atol=1e-6 * float(jnp.abs(ref.x - x0).max()))
+        assert NewtonOptions(precond="test_scaled_jacobi").linear.precond == ScaledJacobi()
+        from tissuejax import scene as sc
+
+        scene = sc.builtin("beam_sag", ["body.0.mesh.res=base", "solver.linear=cg", "solver.precond=test_scaled_jacobi"])
+        assert scene.solver.newton.linear.precond == ScaledJacobi()  # the scene key reaches it too
+    finally:
+        so.PRECONDITIONERS.pop("test_scaled_jacobi", None)
+
+
+def so_newton(linear_solver):
+    from tissuejax.solvers.newton import Newton
+
+    return Newton(linear=linear_solver, rtol=1e-9)

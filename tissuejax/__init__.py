@@ -22,8 +22,9 @@ from .mesh import Mesh, SurfaceMesh
 from .models import external, fem, springs
 from .precision import enable_x64, x64_enabled
 from .scene import Scene, build, builtin, load_scene, run_scene
-from .solvers import dynamic, newton, static
-from .solvers.newton import NewtonOptions
+from .solvers import dynamic, newton, options, static
+from .solvers.newton import Newton, NewtonOptions
+from .solvers.options import AMG, CG, SOR, BlockJacobi, Direct, Identity, Jacobi, LaggedFactor
 from .solvers.static import equilibrium, solve_static
 from .solvers.system import System, make_system
 from .version import __version__
@@ -50,7 +51,8 @@ __all__ = [
     # models and tools
     "fem", "springs", "external", "tools",
     # systems and solvers
-    "System", "make_system", "newton", "NewtonOptions", "static", "equilibrium", "solve_static", "dynamic",
+    "System", "make_system", "newton", "Newton", "NewtonOptions", "options", "CG", "SOR", "Direct", "Identity", "Jacobi",
+    "BlockJacobi", "AMG", "LaggedFactor", "static", "equilibrium", "solve_static", "dynamic",
     # scenes
     "Scene", "load_scene", "builtin", "build", "run_scene",
     # errors

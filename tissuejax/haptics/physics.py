@@ -66,7 +66,7 @@ def _with_tool(params: dict, name: str, p) -> tuple[dict, dict]:
     return out, tp
 
 
-def contact_stiffness(system, params: dict, tool_name: str, nodes, weights, x_start, x_fixed, p, n, options: newton.NewtonOptions = newton.NewtonOptions()):
+def contact_stiffness(system, params: dict, tool_name: str, nodes, weights, x_start, x_fixed, p, n, options: newton.Newton = newton.Newton()):
     """Quasi-static effective contact stiffness k = −nᵀ(∂F/∂p)n [N/m] of a system with the
     tool ``tool_name`` at reference point p (3,) [m] (n (3,) the unit contact normal, out of
     the tissue), and the force F (3,) [N] on the tool: returns (k, F).  F is the reaction at

@@ -468,7 +468,7 @@ _jit_stable_time_step = jax.jit(dynamic.stable_time_step)
 
 
 @functools.lru_cache(maxsize=32)
-def _solve_fn(options: newton.NewtonOptions) -> Callable:
+def _solve_fn(options: newton.Newton) -> Callable:
     def solve(system, drive, amg, plan, params, x_start, t, s):
         return static.equilibrium(system, drive.params_at(params, t, s), x_start, drive.targets_at(t, s), options=options, amg=amg, plan=plan)
 
@@ -562,7 +562,7 @@ def build(scene: Scene) -> Built:
     return _build_solver(scene, common)
 
 
-def _check_assembled(scene: Scene, system: sysm.System, options: newton.NewtonOptions | None) -> None:
+def _check_assembled(scene: Scene, system: sysm.System, options: newton.Newton | None) -> None:
     if options is not None and options.precond == "lu" and not system.assembled:
         raise SceneError("solver: precond = \"lu\" factors the assembled tangent, but a term has no Hessian hook; use another preconditioner (e.g. \"none\" with operator = \"matrix_free\")")
     if options is not None and options.operator == "assembled" and not system.assembled:

@@ -272,7 +272,7 @@ def _hints(s: SolverSpec, info: newton.NewtonInfo, steps: str) -> str:
             tips.insert(1, "solver.project = false (the PSD-projected tangent converges only linearly)")
     else:
         tips.append("more solver.max_iter")
-    if opts.linear != "direct":
+    if opts.linear.name != "direct":
         tips.append("solver.linear = \"direct\"")
     return "Try " + ", ".join(tips) + ", or check the materials, constraints (a body needs supports or contact) and loads"
 

@@ -33,7 +33,7 @@ from pydantic_core import PydanticCustomError
 from ..errors import SceneError
 from .. import mesh as tmesh
 from ..models import fem as _fem, springs as _springs
-from ..solvers import linear as _linear, newton as _newton
+from ..solvers import newton as _newton, options as _options
 from . import keys
 
 __all__ = [
@@ -709,21 +709,116 @@ SHAPES: dict[str, type[_Tool]] = {"sphere": Sphere, "plane": Plane, "capsule": C
 Tool = tagged_union("shape", SHAPES)
 
 
-_NEWTON_DEFAULTS = {f.name: f.default for f in dataclasses.fields(_newton.NewtonOptions)}
+_NEWTON_DEFAULTS = _newton.FLAT_DEFAULTS
 
 
 def _nd(key: str, what: str) -> Any:
     return Field(None, description=f"{what} (default {_NEWTON_DEFAULTS[key]!r})")
 
 
+class _PrecondTable(Table):
+    """A CG preconditioner without settings of its own."""
+
+
+def _precond_table(name: str, cls: type) -> type[Table]:
+    return type(f"Precond_{name}", (_PrecondTable,), {"__annotations__": {"type": Literal[name]}, "type": name,
+                                                       "__doc__": (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else name,
+                                                       "__module__": __name__})
+
+
+class LaggedFactorTable(Table):
+    """``precond = {type = "lu", ...}``: :class:`tissuejax.solvers.options.LaggedFactor`."""
+
+    type: Literal["lu"] = "lu"
+    refresh_iters: Integer(0) = 20
+    corotate: Bool = True
+
+
+PRECOND_TABLES: dict[str, type[Table]] = {
+    name: (LaggedFactorTable if cls is _options.LaggedFactor else _precond_table(name, cls)) for name, cls in _options.PRECONDITIONERS.items()
+}
+PrecondTable = tagged_union("type", PRECOND_TABLES)
+PrecondName = field(lambda v, p: keys.choice(tuple(_options.PRECONDITIONERS))(v, p), {"type": "string", "enum": list(_options.PRECONDITIONERS)}, str)
+"""A preconditioner name: the registry is read when the value is checked, so a class registered
+later (:func:`tissuejax.solvers.options.register_preconditioner`) is accepted by name."""
+
+
+def _name_or_table(names: tuple[str, ...] | Any, table: Any) -> Any:
+    """A value that is a name (one of ``names``, or the field type ``names``) or a table (``table``)."""
+    name_type = Choice(names) if isinstance(names, tuple) else names
+
+    def tag(v: Any) -> str | None:
+        if isinstance(v, str):
+            return _TAG + "name"
+        return _TAG + "table" if isinstance(v, (dict, BaseModel)) else None
+
+    return Annotated[
+        Union[Annotated[name_type, Tag(_TAG + "name")], Annotated[table, Tag(_TAG + "table")]],
+        Discriminator(tag, custom_error_type="tissuejax_name_or_table", custom_error_message="name or table"),
+    ]
+
+
+class CGTable(Table):
+    """``linear = {type = "cg", ...}``: :class:`tissuejax.solvers.options.CG`."""
+
+    type: Literal["cg"] = "cg"
+    precond: _name_or_table(PrecondName, PrecondTable) = "block_jacobi"
+    rtol: Real("(0, 1)") = 1e-6
+    maxiter: Integer(1) = 1000
+    forcing: Bool = False
+    matrix_free: Bool = False
+
+
+class SORTable(Table):
+    """``linear = {type = "sor", ...}``: :class:`tissuejax.solvers.options.SOR`."""
+
+    type: Literal["sor"] = "sor"
+    omega: Real("(0, 2)") = 1.5
+    rtol: Real("(0, 1)") = 1e-6
+    max_sweeps: Integer(1) = 1000
+    forcing: Bool = False
+
+
+class DirectTable(Table):
+    """``linear = {type = "direct"}``: :class:`tissuejax.solvers.options.Direct`."""
+
+    type: Literal["direct"] = "direct"
+
+
+LINEAR_TABLES: dict[str, type[Table]] = {"cg": CGTable, "sor": SORTable, "direct": DirectTable}
+"""linear solver name → its table; each key of a table is a field of the solver class."""
+LinearTable = tagged_union("type", LINEAR_TABLES)
+
+#: the flat [solver] keys that a ``linear = {...}`` table holds instead
+_LINEAR_FLAT_KEYS = ("precond", "operator", "lin_rtol", "lin_maxiter", "forcing", "sor_omega", "lu_refresh_iters", "lu_corotate")
+
+
+def linear_solver(t: Any) -> _options.LinearSolver:
+    """The :class:`~tissuejax.solvers.options.LinearSolver` of a ``linear = {...}`` table."""
+    if isinstance(t, CGTable):
+        p = t.precond
+        if isinstance(p, str):
+            pc = _options.PRECONDITIONERS[p]()
+        elif isinstance(p, LaggedFactorTable):
+            pc = _options.LaggedFactor(refresh_iters=p.refresh_iters, corotate=p.corotate)
+        else:
+            pc = _options.PRECONDITIONERS[p.type]()
+        return _options.CG(precond=pc, rtol=t.rtol, maxiter=t.maxiter, forcing=t.forcing, matrix_free=t.matrix_free)
+    if isinstance(t, SORTable):
+        return _options.SOR(omega=t.omega, rtol=t.rtol, max_sweeps=t.max_sweeps, forcing=t.forcing)
+    return _options.Direct()
+
+
 class _Newton(Table):
-    """Newton–Raphson settings (:class:`tissuejax.solvers._newton.NewtonOptions`); unset keys keep
-    the solver's defaults."""
+    """Newton–Raphson settings (:class:`tissuejax.solvers.newton.Newton`); unset keys keep the
+    solver's defaults.  ``linear`` is a name with the flat keys beside it (precond, lin_rtol,
+    ...), or a table that holds them: ``linear = {type = "cg", rtol = 1e-6, precond = {type =
+    "lu", corotate = true}}``."""
 
     method: Choice(("newton", "modified")) | None = _nd("method", "full or modified Newton")
     refresh: Integer(1) | None = _nd("refresh", "modified Newton: tangent every N iterations")
-    linear: Choice(("cg", "sor", "direct")) | None = _nd("linear", "inner linear solver")
-    precond: Choice(tuple(_linear.PRECONDITIONERS)) | None = _nd("precond", "CG preconditioner")
+    linear: _name_or_table(tuple(LINEAR_TABLES), LinearTable) | None = _nd("linear", "inner linear solver: a name or a table {type = ...}")
+    precond: PrecondName | None = _nd("precond", "CG preconditioner")
     operator: Choice(("assembled", "matrix_free")) | None = _nd("operator", "tangent operator")
     rtol: Real(_NONNEG) | None = _nd("rtol", "relative residual tolerance")
     atol: Real(_NONNEG) | None = _nd("atol", "absolute residual tolerance [N]")
@@ -739,15 +834,24 @@ class _Newton(Table):
     lu_refresh_iters: Integer(0) | None = _nd("lu_refresh_iters", "precond lu: refactor after a CG solve longer than this")
     lu_corotate: Bool | None = _nd("lu_corotate", "precond lu: corotate the lagged factor")
 
-    def newton_options(self, defaults: Mapping[str, Any] = {}) -> _newton.NewtonOptions:
-        """The :class:`~tissuejax.solvers._newton.NewtonOptions` these keys give (``defaults`` for
-        the keys left unset)."""
+    def newton_options(self, defaults: Mapping[str, Any] = {}) -> _newton.Newton:
+        """The :class:`~tissuejax.solvers.newton.Newton` these keys give (``defaults``: flat
+        keywords for the keys left unset)."""
         kw = dict(defaults)
         kw.update({k: getattr(self, k) for k in keys_of(_Newton) if getattr(self, k) is not None})
+        if isinstance(self.linear, Table):
+            kw.pop("linear")
+            opts = _newton.NewtonOptions(**{k: v for k, v in kw.items() if k not in _LINEAR_FLAT_KEYS})
+            return dataclasses.replace(opts, linear=linear_solver(self.linear))
         return _newton.NewtonOptions(**kw)
 
     @model_validator(mode="after")
     def _newton_consistent(self):
+        if isinstance(self.linear, Table):
+            flat = [k for k in _LINEAR_FLAT_KEYS if getattr(self, k) is not None]
+            if flat:
+                raise refuse(f"{_PATH}.{flat[0]}: with a linear = {{type = ...}} table, give the inner solver's settings inside it "
+                             f"(e.g. linear = {{type = \"cg\", precond = \"lu\", rtol = 1e-6}})")
         try:
             self.newton_options()
         except ValueError as err:
@@ -979,6 +1083,8 @@ def _message(err: Mapping[str, Any], base: str = "") -> str:
         if key not in value:
             return f"{path}.{key} is required: one of {', '.join(repr(c) for c in ctx['choices'])}"
         return keys.choice_message(f"{path}.{key}", value[key], ctx["choices"])
+    if typ == "tissuejax_name_or_table":
+        return f"{path} must be a name or a table {{type = ...}}, got {keys.show(value)}"
     if typ == "tissuejax_selector":
         return f"{path} must be a node-set name (string) or a box {{min = [...], max = [...]}}, got {keys.show(value)}"
     if typ == "missing":

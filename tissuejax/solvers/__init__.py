@@ -3,6 +3,9 @@ mass and constraints — never which model produced the energy.
 
 * :mod:`.sparse` — 3×3 block-sparse tangent matrices assembled from element Hessian blocks.
 * :mod:`.linear` — CG (Jacobi / block-Jacobi / AMG preconditioned), multicolour SOR, direct.
+* :mod:`.options` — the inner solvers and preconditioners as small frozen objects (``CG``,
+  ``SOR``, ``Direct``; ``BlockJacobi``, ``LaggedFactor``, ...), each a class of its own; composed
+  into :class:`~tissuejax.solvers.newton.Newton`.
 * :mod:`.system` — composition of energy terms, Dirichlet constraints, mass.
 * :mod:`.static` — full and modified Newton–Raphson with line search and load stepping.
 * :mod:`.dynamic` — implicit Euler (incremental potential; Baraff–Witkin one-iteration mode),

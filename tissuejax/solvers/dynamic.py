@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from ..errors import TimeStepError
 from . import newton, sparse
 from . import system as sysm
-from .newton import NewtonOptions
+from .newton import Newton
 
 __all__ = [
     "State", "initial_state", "ImplicitOptions", "implicit_step", "explicit_step", "stable_time_step",
@@ -70,14 +70,14 @@ class ImplicitOptions:
     alpha: float = 0.0
     beta: float = 0.0
     baraff_witkin: bool = False
-    newton: NewtonOptions = NewtonOptions(max_iter=10, rtol=1e-6)
+    newton: Newton = Newton(max_iter=10, rtol=1e-6)
 
     def __post_init__(self):
         if self.alpha < 0 or self.beta < 0:
             raise ValueError(f"Rayleigh damping needs alpha >= 0 (1/s) and beta >= 0 (s), got {self.alpha}, {self.beta}")
 
     @property
-    def newton_options(self) -> NewtonOptions:
+    def newton_options(self) -> Newton:
         if self.baraff_witkin:
             return dataclasses.replace(self.newton, max_iter=1, line_search=False, method="newton")
         return self.newton

@@ -45,72 +45,144 @@ import jax
 import jax.numpy as jnp
 
 from .. import trial
-from . import linear, sparse
+from . import linear, options, sparse
 from . import system as sysm
 
-__all__ = ["NewtonOptions", "NewtonInfo", "Quadratic", "minimize", "STATUS"]
+__all__ = ["Newton", "NewtonOptions", "FLAT_DEFAULTS", "NewtonInfo", "Quadratic", "minimize", "STATUS"]
 
 STATUS = {0: "converged", 1: "maximum iterations reached", 2: "non-finite residual (NaN/inf): the state diverged", 3: "line search failed: no decrease of the energy along the Newton direction"}
 
 
 @dataclasses.dataclass(frozen=True)
-class NewtonOptions:
-    """Newton solver settings (static: part of the compiled function's identity).
+class Newton:
+    """Newton solver settings (static: part of the compiled function's identity), composed of
+    small objects (:mod:`tissuejax.solvers.options`)::
 
-    method: ``"newton"`` (tangent every iteration) or ``"modified"`` (tangent every ``refresh``
-    iterations; SPEC default m = 5).  linear: ``"cg"``, ``"sor"`` or ``"direct"``.  precond for CG:
-    ``"block_jacobi"`` (default), ``"jacobi"``, ``"none"``, ``"amg"``.  operator: ``"assembled"``
-    (element Hessian blocks) or ``"matrix_free"`` (``jax.jvp`` products; CG only).
-    Tolerances: converge when ‖R‖ ≤ atol + rtol·f_ref [N]; inner tolerance ``lin_rtol`` (CG relative
-    residual; with ``forcing=True`` the Eisenstat–Walker forcing term
-    η_k = clip(0.9 (‖R_k‖/‖R_{k−1}‖)², lin_rtol, 0.1) is used instead, so early iterations do
-    less inner work).  omega: first trial step (seed's relaxation weight, default 1);
-    omega_min: smallest step of the halving line search (SPEC: 1/16).
-    ``precond="lu"``: a lagged host LU factor of the tangent, refactored when the previous CG
-    solve needed more than ``lu_refresh_iters`` iterations, applied corotated
-    (``lu_corotate``: P⁻¹ = R (LU)⁻¹ Rᵀ with the node rotations from the positions the factor
-    was built at, :func:`~tissuejax.solvers.linear.node_rotations`).  With
-    ``operator="matrix_free"`` CG uses exact Hessian–vector products and the tangent is assembled
-    only when the factor is refreshed (measured at the r2 beam: S1 2.3 → 0.9 s, S2 10 → 3.4 s)."""
+        Newton(linear=CG(precond=LaggedFactor(corotate=True)), rtol=1e-8)
 
+    ``linear``: the inner solver, :class:`~tissuejax.solvers.options.CG` (default, block-Jacobi
+    preconditioned), :class:`~tissuejax.solvers.options.SOR` or
+    :class:`~tissuejax.solvers.options.Direct`.  ``method``: ``"newton"`` (tangent every
+    iteration) or ``"modified"`` (tangent every ``refresh`` iterations; SPEC default m = 5).
+    Converge when ‖R‖ ≤ atol + rtol·f_ref [N], in at most ``max_iter`` iterations.  ``omega``:
+    first trial step (the seed's relaxation weight); ``omega_min``: smallest step of the
+    halving (Armijo ``armijo``) line search (SPEC: 1/16).  ``project``: PSD projection of the
+    element tangents (True, False, or "auto": only where the tangent proves indefinite).
+    ``tangent_rtol``: CG tolerance of the implicit-function-theorem tangent solves.
+
+    With ``CG(precond=LaggedFactor(), matrix_free=True)`` CG uses exact Hessian–vector products
+    and the tangent is assembled only when the factor is refreshed (measured at the r2 beam: S1
+    2.3 → 0.9 s, S2 10 → 3.4 s).  :func:`NewtonOptions` builds the same object from the flat
+    keywords of a scene's ``[solver]`` table; :meth:`flat` gives them back."""
+
+    linear: options.LinearSolver = options.CG()
     method: str = "newton"
     refresh: int = 5
-    linear: str = "cg"
-    precond: str = "block_jacobi"
-    operator: str = "assembled"
     max_iter: int = 20
     rtol: float = 1e-6
     atol: float = 1e-10
-    lin_rtol: float = 1e-6
-    lin_maxiter: int = 1000
-    forcing: bool = False
-    sor_omega: float = 1.5
     omega: float = 1.0
     omega_min: float = 1.0 / 16.0
     line_search: bool = True
     project: bool | str = "auto"
     armijo: float = 1e-4
     tangent_rtol: float = 1e-10
-    lu_refresh_iters: int = 20
-    lu_corotate: bool = True
 
     def __post_init__(self):
         checks = [
+            (isinstance(self.linear, options.LinearSolver), f"linear must be a LinearSolver (CG(), SOR(), Direct()), got {self.linear!r}"),
             (self.method in ("newton", "modified"), f"method must be 'newton' or 'modified', got {self.method!r}"),
-            (self.linear in ("cg", "sor", "direct"), f"linear must be 'cg', 'sor' or 'direct', got {self.linear!r}"),
-            (self.precond in linear.PRECONDITIONERS, f"precond must be one of {list(linear.PRECONDITIONERS)}, got {self.precond!r}"),
-            (self.operator in ("assembled", "matrix_free"), f"operator must be 'assembled' or 'matrix_free', got {self.operator!r}"),
-            (not (self.operator == "matrix_free" and self.linear != "cg"), "operator='matrix_free' works only with linear='cg' (SOR and direct need the assembled matrix)"),
             (self.max_iter >= 1 and self.refresh >= 1, "max_iter and refresh must be >= 1"),
-            (0 < self.sor_omega < 2, f"SOR needs 0 < sor_omega < 2, got {self.sor_omega}"),
             (0 < self.omega_min <= self.omega <= 1, f"need 0 < omega_min <= omega <= 1, got omega={self.omega}, omega_min={self.omega_min}"),
-            (self.rtol >= 0 and self.atol >= 0 and self.lin_rtol > 0, "tolerances must be non-negative (lin_rtol > 0)"),
+            (self.rtol >= 0 and self.atol >= 0, "tolerances must be non-negative"),
             (self.project in (True, False, "auto"), f"project must be True, False or 'auto', got {self.project!r}"),
-            (self.lu_refresh_iters >= 0, f"lu_refresh_iters must be >= 0 (refactor after a CG solve longer than this), got {self.lu_refresh_iters}"),
         ]
         for ok, msg in checks:
             if not ok:
-                raise ValueError(f"NewtonOptions: {msg}")
+                raise ValueError(f"Newton: {msg}")
+
+    # the flat view the solver kernels read (one name per [solver] key)
+    @property
+    def precond(self) -> str:
+        """Name of CG's preconditioner ("none" for SOR and direct)."""
+        return self.linear.precond.name if isinstance(self.linear, options.CG) else "none"
+
+    @property
+    def operator(self) -> str:
+        """"assembled", or "matrix_free" (CG with Hessian–vector products)."""
+        return "assembled" if self.linear.assembled else "matrix_free"
+
+    @property
+    def lin_rtol(self) -> float:
+        return self.linear.rtol
+
+    @property
+    def lin_maxiter(self) -> int:
+        return self.linear.maxiter
+
+    @property
+    def forcing(self) -> bool:
+        return self.linear.forcing
+
+    @property
+    def lagged(self) -> options.LaggedFactor | None:
+        """The lagged-factor preconditioner, when CG uses one."""
+        p = getattr(self.linear, "precond", None)
+        return p if isinstance(p, options.Preconditioner) and p.lagged else None
+
+    def flat(self) -> dict[str, Any]:
+        """The flat keywords of :func:`NewtonOptions` (the scene's ``[solver]`` keys)."""
+        own = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "linear"}
+        return FLAT_DEFAULTS | own | self.linear.flat()
+
+
+FLAT_DEFAULTS: dict[str, Any] = {
+    "method": "newton", "refresh": 5, "linear": "cg", "precond": "block_jacobi", "operator": "assembled", "max_iter": 20,
+    "rtol": 1e-6, "atol": 1e-10, "lin_rtol": 1e-6, "lin_maxiter": 1000, "forcing": False, "sor_omega": 1.5, "omega": 1.0,
+    "omega_min": 1.0 / 16.0, "line_search": True, "project": "auto", "armijo": 1e-4, "tangent_rtol": 1e-10,
+    "lu_refresh_iters": 20, "lu_corotate": True,
+}
+"""The flat keywords of :func:`NewtonOptions` and their defaults."""
+
+
+def NewtonOptions(**flat: Any) -> Newton:
+    """A :class:`Newton` from flat keywords, one per key of a scene's ``[solver]`` table
+    (:data:`FLAT_DEFAULTS`): ``linear`` = "cg" | "sor" | "direct" with ``precond`` ("none",
+    "jacobi", "block_jacobi", "amg", "lu" or a registered name), ``operator`` ("assembled" |
+    "matrix_free"), ``lin_rtol``, ``lin_maxiter``, ``forcing``, ``sor_omega``,
+    ``lu_refresh_iters``, ``lu_corotate``, and the :class:`Newton` fields.  Raises ValueError
+    ("NewtonOptions: ...") naming a bad value."""
+    unknown = [k for k in flat if k not in FLAT_DEFAULTS]
+    if unknown:
+        raise TypeError(f"NewtonOptions got unknown keyword(s) {unknown}; valid: {list(FLAT_DEFAULTS)}")
+    kw = FLAT_DEFAULTS | flat
+    checks = [
+        (kw["linear"] in options.LINEAR_SOLVERS, f"linear must be one of {', '.join(repr(n) for n in options.LINEAR_SOLVERS)}, got {kw['linear']!r}"),
+        (kw["precond"] in options.PRECONDITIONERS, f"precond must be one of {list(options.PRECONDITIONERS)}, got {kw['precond']!r}"),
+        (kw["operator"] in ("assembled", "matrix_free"), f"operator must be 'assembled' or 'matrix_free', got {kw['operator']!r}"),
+        (not (kw["operator"] == "matrix_free" and kw["linear"] != "cg"), "operator='matrix_free' works only with linear='cg' (SOR and direct need the assembled matrix)"),
+        (0 < kw["sor_omega"] < 2, f"SOR needs 0 < sor_omega < 2, got {kw['sor_omega']}"),
+        (kw["lin_rtol"] > 0, "tolerances must be non-negative (lin_rtol > 0)"),
+        (kw["lu_refresh_iters"] >= 0, f"lu_refresh_iters must be >= 0 (refactor after a CG solve longer than this), got {kw['lu_refresh_iters']}"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ValueError(f"NewtonOptions: {msg}")
+    if kw["linear"] == "cg":
+        pc_cls = options.PRECONDITIONERS[kw["precond"]]
+        pc = pc_cls(refresh_iters=kw["lu_refresh_iters"], corotate=kw["lu_corotate"]) if pc_cls is options.LaggedFactor else pc_cls()
+        lin: options.LinearSolver = options.CG(precond=pc, rtol=kw["lin_rtol"], maxiter=kw["lin_maxiter"], forcing=kw["forcing"], matrix_free=kw["operator"] == "matrix_free")
+    elif kw["linear"] == "sor":
+        lin = options.SOR(omega=kw["sor_omega"], rtol=kw["lin_rtol"], max_sweeps=kw["lin_maxiter"], forcing=kw["forcing"])
+    elif kw["linear"] == "direct":
+        lin = options.Direct(rtol=kw["lin_rtol"], forcing=kw["forcing"])
+    else:  # a registered solver class without flat keys of its own
+        lin = options.LINEAR_SOLVERS[kw["linear"]](rtol=kw["lin_rtol"], forcing=kw["forcing"])
+    own = {k: kw[k] for k in ("method", "refresh", "max_iter", "rtol", "atol", "omega", "omega_min", "line_search", "project", "armijo", "tangent_rtol")}
+    try:
+        return Newton(linear=lin, **own)
+    except ValueError as err:
+        raise ValueError(f"NewtonOptions: {str(err).removeprefix('Newton: ')}") from None
 
 
 class NewtonInfo(NamedTuple):
@@ -185,20 +257,7 @@ _lazy_cond = linear.lazy_cond  # (defined with the inner solvers; see its docstr
 
 
 def _inner_solve(opts, system, values, matvec, b, amg, plan, rtol, P=None):
-    if opts.linear == "direct":
-        return linear.direct(system.pattern, values, b)
-    if opts.linear == "sor":
-        return linear.sor(system.pattern, values, plan, b, omega=opts.sor_omega, rtol=rtol, max_sweeps=opts.lin_maxiter)
-    if P is None and isinstance(matvec, sparse.Operator):
-        # assembled CG runs on component-major (3, N) vectors, where the block-DIA product
-        # reads contiguous rows (slab, 405 nodes: 12.6 against 16.3 µs per CG iteration)
-        Pc = linear.make_preconditioner(opts.precond, system.pattern, values, amg, components=True)
-        u, info = linear.cg(matvec.components, b.T, None, Pc, rtol=rtol, maxiter=opts.lin_maxiter)
-        return u.T, info
-    # matrix-free CG has no assembled diagonal: it runs unpreconditioned
-    if P is None and opts.operator == "assembled":
-        P = linear.make_preconditioner(opts.precond, system.pattern, values, amg)
-    return linear.cg(matvec, b, None, P, rtol=rtol, maxiter=opts.lin_maxiter)
+    return opts.linear.solve(system, values, matvec, b, amg, plan, rtol, P)
 
 
 class _State(NamedTuple):
@@ -255,10 +314,11 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         phi=_phi(system, params, load, quad, x),
         x_ref=None,
     )
-    use_lu = opts.linear == "cg" and opts.precond == "lu"
+    lagged = opts.lagged
+    use_lu = lagged is not None
     # matrix-free CG with a lagged LU: the tangent is assembled only when the factor is refreshed
     lu_mf = use_lu and not assembled
-    if use_lu and opts.lu_corotate:  # one host look-up per solve; refreshed factors update it
+    if use_lu and lagged.corotate:  # one host look-up per solve; refreshed factors update it
         st = st._replace(x_ref=x if factor is None else linear.lu_reference(st.factor, x))
 
     def cond(s: _State):
@@ -286,14 +346,14 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         handle = s.factor
         P = None
         if use_lu:  # (re)factor only when there is none or the lagged one needed too many CG iterations
-            need = ((s.factor < 0) | (s.last_inner > opts.lu_refresh_iters)) & ~idle
+            need = ((s.factor < 0) | (s.last_inner > lagged.refresh_iters)) & ~idle
             if lu_mf:
                 factor_fn = lambda: linear.lu_factor(system.pattern, _values(system, params, quad, x, opts.project is True), x)
             else:
                 factor_fn = lambda: linear.lu_factor(system.pattern, values, x)
             handle = _lazy_cond(need, factor_fn, s.factor)
-            x_ref = jnp.where(need, x, s.x_ref) if opts.lu_corotate else None
-            rot = linear.node_rotations(system.pattern, x, x_ref) if opts.lu_corotate else None
+            x_ref = jnp.where(need, x, s.x_ref) if lagged.corotate else None
+            rot = linear.node_rotations(system.pattern, x, x_ref) if lagged.corotate else None
             P = linear.lu_preconditioner(handle, rot)
         else:
             x_ref = s.x_ref
@@ -419,18 +479,18 @@ def _attach_jvp(opts, primals, tangents):
             return free * hv(free * v) + (1.0 - free) * v
 
     def solve(mv, rhs_):
-        if opts.linear == "direct" and values is not None:
+        if isinstance(opts.linear, options.Direct) and values is not None:
             # one host factorisation of the exact tangent shared by every right-hand side (under
             # jacfwd the tangents arrive batched in one callback)
             return linear.direct(system.pattern, values, rhs_)[0]
-        if opts.linear == "cg" and opts.precond == "lu":
+        if opts.lagged is not None:
             # the solve's own lagged factor (corotated to x*) preconditions CG: a few host
             # triangular solves instead of a fresh factorisation per derivative
             sg = jax.lax.stop_gradient
             xs = sg(x)
             # no factor yet (the solve converged before building one): factor the PSD tangent once
             handle = _lazy_cond(factor < 0, lambda: linear.lu_factor(system.pattern, sg(_values(system, params, quad, xs, True)), xs), factor)
-            rot = linear.node_rotations(system.pattern, xs, linear.lu_reference(handle, xs)) if opts.lu_corotate else None
+            rot = linear.node_rotations(system.pattern, xs, linear.lu_reference(handle, xs)) if opts.lagged.corotate else None
             P = linear.lu_preconditioner(handle, rot)
             return linear.cg(mv, rhs_, None, P, rtol=opts.tangent_rtol, maxiter=max(10 * opts.lin_maxiter, 2000))[0]
         if values is not None:  # (matvec is this Operator: CG on component-major vectors, as in the solve)
@@ -453,9 +513,9 @@ def minimize(opts: NewtonOptions, system, params, x_fixed, x_start, load=1.0, qu
     solver data, not differentiated.  ``f_ref`` [N] (default, or where ≤ 0: ‖R(x_start)‖) sets the force
     scale of the relative tolerance: pass ``info.f_ref`` of a cold solve when warm-starting near
     x*, so the warm solve stops at the same residual instead of a tighter one."""
-    if (opts.operator == "assembled" or opts.precond == "lu") and not system.assembled:
+    if (opts.operator == "assembled" or opts.lagged is not None) and not system.assembled:
         raise ValueError("NewtonOptions(operator='assembled') and precond='lu' need Hessian hooks on every non-linear term; use operator='matrix_free' with another preconditioner")
-    if opts.linear == "sor" and plan is None:
+    if isinstance(opts.linear, options.SOR) and plan is None:
         raise ValueError("linear='sor' needs an SOR plan: linear.sor_plan(system.pattern)")
     sg = jax.lax.stop_gradient
     load = jnp.asarray(load, x_start.dtype)

@@ -22,9 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import SolverError
-from . import linear, newton, sparse
+from . import linear, newton
 from . import system as sysm
-from .newton import NewtonOptions
+from .newton import Newton
+from .options import SOR
 
 __all__ = ["SolverError", "equilibrium", "equilibrium_path", "solve_static", "StaticResult", "prepare"]
 
@@ -35,7 +36,7 @@ def _ramp_targets(system, x_rest, x_fixed, s):
     return jnp.where(system.fixed, x_rest + s * (x_fixed - x_rest), x_rest)
 
 
-def equilibrium(system, params, x_start, x_fixed=None, *, options: NewtonOptions = NewtonOptions(), load=1.0, amg=None, plan=None, f_ref=None):
+def equilibrium(system, params, x_start, x_fixed=None, *, options: Newton = Newton(), load=1.0, amg=None, plan=None, f_ref=None):
     """Static equilibrium at load factor ``load`` from ``x_start`` (N,3) [m], with the prescribed
     DOFs at ``x_fixed`` (N,3) (default: where they are in ``x_start``).  ``f_ref`` [N]: the force
     scale of the relative tolerance (default ‖R(x_start)‖; see :func:`newton.minimize`).
@@ -43,7 +44,7 @@ def equilibrium(system, params, x_start, x_fixed=None, *, options: NewtonOptions
     return newton.minimize(options, system, params, x_fixed, x_start, load=load, amg=amg, plan=plan, f_ref=f_ref)
 
 
-def equilibrium_path(system, params, x_rest, x_fixed=None, *, n_steps: int = 4, options: NewtonOptions = NewtonOptions(), amg=None, plan=None):
+def equilibrium_path(system, params, x_rest, x_fixed=None, *, n_steps: int = 4, options: Newton = Newton(), amg=None, plan=None):
     """Load stepping with ``n_steps`` equal increments of the load factor (and of the prescribed
     displacements x_fixed − x_rest); each step starts from the previous equilibrium.  Returns
     (x*, NewtonInfo stacked over steps).  Jittable (``n_steps`` static), differentiable."""
@@ -58,7 +59,7 @@ def equilibrium_path(system, params, x_rest, x_fixed=None, *, n_steps: int = 4, 
 
 
 @functools.lru_cache(maxsize=64)
-def _jitted(options: NewtonOptions):
+def _jitted(options: Newton):
     return jax.jit(functools.partial(_eq_positional, options))
 
 
@@ -66,17 +67,10 @@ def _eq_positional(options, system, params, x_start, x_fixed, load, amg, plan, f
     return newton.minimize(options, system, params, x_fixed, x_start, load=load, amg=amg, plan=plan, factor=factor)
 
 
-def prepare(system, params, x, options: NewtonOptions):
+def prepare(system, params, x, options: Newton):
     """Host-side solver data the options need: an SOR colouring plan (``linear='sor'``) and an
     AMG hierarchy of the tangent at ``x`` (``precond='amg'``).  Returns (amg, plan)."""
-    plan = linear.sor_plan(system.pattern) if options.linear == "sor" else None
-    amg = None
-    if options.linear == "cg" and options.precond == "amg":
-        from . import amg as amg_mod
-
-        values = sparse.apply_dirichlet(system.pattern, sysm.hessian_values(system, params, x, project=True), system.fixed)
-        amg = amg_mod.amg_setup(sparse.to_scipy(system.pattern, values), np.asarray(x), np.asarray(system.fixed))
-    return amg, plan
+    return options.linear.prepare(system, params, x)
 
 
 class StaticResult(NamedTuple):
@@ -103,7 +97,7 @@ def solve_static(
     x0=None,
     x_fixed=None,
     *,
-    options: NewtonOptions = NewtonOptions(),
+    options: Newton = Newton(),
     load_steps: int = 1,
     max_halvings: int = 6,
     amg=None,
@@ -128,7 +122,7 @@ def solve_static(
     if amg is None:
         amg, plan = prepare(system, params, x0, options)
     else:
-        plan = linear.sor_plan(system.pattern) if options.linear == "sor" else None
+        plan = linear.sor_plan(system.pattern) if isinstance(options.linear, SOR) else None
     fn = _jitted(options)
     x_rest = x0
     x = x0

@@ -134,7 +134,7 @@ def _static_fn(opts: NewtonOptions, n_inc: int):
 def _run_static(problem, spec: SolverSpec, tol: float, n_inc: int) -> RunResult:
     b = problem.built
     opts = spec.newton_options(tol)
-    plan = linear.sor_plan(b.system.pattern) if opts.linear == "sor" else None
+    plan = linear.sor_plan(b.system.pattern) if opts.linear.name == "sor" else None
     fn = _static_fn(opts, n_inc)
     (x, (conv, status, its, inner, rel)), c_s, w_s = _timed(fn, b.system, b.drive, plan, b.params, b.x_rest)
     conv, status = np.asarray(conv), np.asarray(status)
