@@ -21,6 +21,9 @@ from scipy.optimize import brentq, minimize_scalar
 from scipy.spatial.transform import Rotation
 
 from tissuejax import mesh as tmesh
+from tissuejax.math import eigh as meigh
+from tissuejax.math import polar as mpolar
+from tissuejax.math import small as msmall
 from tissuejax.models import fem
 
 assert jnp.asarray(1.0).dtype == jnp.float64, "tests/conftest.py must enable jax_enable_x64"
@@ -685,9 +688,9 @@ def test_polar_rotation_matches_svd_reference():
 
 
 def test_signed_polar_formula_covers_inverted_elements_without_reflection():
-    """The signed closed form (:func:`fem._polar_signed`) alone, without the fallback, gives
+    """The signed closed form (:func:`tissuejax.math.polar.polar_signed`) alone, without the fallback, gives
     the rotation variant for both signs of det F wherever the gap (s_mid + sign(J) s_min)/s_max
-    is at least ``_POLAR_GAP``: inverted elements, J → 0 from both sides, repeated stretches,
+    is at least ``POLAR_GAP``: inverted elements, J → 0 from both sides, repeated stretches,
     scaled F.  Its mask marks exactly the elements that need the fallback, and the public
     function agrees with it under ``vmap`` (where the fallback is lazy, not a select)."""
     Fs, gap = _polar_cases()
@@ -696,10 +699,10 @@ def test_signed_polar_formula_covers_inverted_elements_without_reflection():
                            Q @ np.diag([1.4, 0.9, -0.9]), Q @ np.diag([1.4, 0.9, -0.895])])  # gaps 0, 0, 0, 0, 0, 0.0036
     Fs = np.concatenate([Fs, degenerate])
     gap = np.concatenate([gap, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005 / 1.4]])
-    R, ok = jax.jit(lambda F: fem._polar_signed(fem._comp(F)))(jnp.asarray(Fs))
-    R, ok = np.asarray(fem._stack33(R)), np.asarray(ok)
-    clear = np.abs(gap - fem._POLAR_GAP) > 1e-6
-    np.testing.assert_array_equal(ok[clear], (gap >= fem._POLAR_GAP)[clear])
+    R, ok = jax.jit(lambda F: mpolar.polar_signed(msmall.comp(F)))(jnp.asarray(Fs))
+    R, ok = np.asarray(msmall.stack33(R)), np.asarray(ok)
+    clear = np.abs(gap - mpolar.POLAR_GAP) > 1e-6
+    np.testing.assert_array_equal(ok[clear], (gap >= mpolar.POLAR_GAP)[clear])
     assert (np.linalg.det(Fs[ok]) < 0).sum() >= 30 and (~ok).sum() == len(degenerate)
     R_svd = np.stack([_svd_rotation(F) for F in Fs])
     err = np.abs(R - R_svd).reshape(len(Fs), -1).max(axis=1)
@@ -755,12 +758,12 @@ def test_polar_eigen_polynomial():
     largest eigenvalue of C = FᵀF against numpy.linalg.eigvalsh, incl. repeated spectra."""
     s = np.linspace(0.0, 1.0, 20001)
     u = 2.0 * s - 1.0
-    beta = np.polynomial.polynomial.polyval(u, fem._BETA)
+    beta = np.polynomial.polynomial.polyval(u, meigh.BETA)
     assert np.abs(beta - 2.0 * np.cos(2.0 / 3.0 * np.arccos(s))).max() <= 3e-15
     Fs, _ = _polar_cases()
     C = np.einsum("nki,nkj->nij", Fs, Fs)
-    C6 = [jnp.asarray(C[:, i, j]) for i, j in fem._SYM_IJ]
-    l1 = np.asarray(jax.jit(fem._sym_max_eigval)(C6))
+    C6 = [jnp.asarray(C[:, i, j]) for i, j in msmall.SYM_IJ]
+    l1 = np.asarray(jax.jit(meigh.sym_max_eigval)(C6))
     ref = np.linalg.eigvalsh(C)[:, -1]
     np.testing.assert_allclose(l1, ref, rtol=1e-13, atol=1e-300)
 

@@ -12,6 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tissuejax import mesh as tmesh
+from tissuejax.materials import projection as mproj
 from tissuejax.models import fem, springs
 from tissuejax.solvers import sparse
 
@@ -165,8 +166,8 @@ def test_projection_of_inverted_elements(law, beam, fem_setup):
 
 _moduli_j = jax.jit(fem.tangent_moduli, static_argnums=(0,))
 # the analytic projection of isotropic moduli does not depend on the law: one compile for all
-_iso_j = jax.jit(fem._project_isotropic)
-_eigh_j = jax.jit(fem._project_eigh)
+_iso_j = jax.jit(mproj.project_isotropic)
+_eigh_j = jax.jit(mproj.project_eigh)
 
 
 @pytest.mark.slow  # 8 s; run with -m slow

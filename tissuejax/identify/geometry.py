@@ -25,18 +25,21 @@ from ..recording import Probe, RecordingError
 __all__ = ["probe_tool", "thigh_sector", "outer_surface_areas", "cylinder_surface", "cylinder_patch", "angle_weights", "site_angle", "rotation_z"]
 
 
-def probe_tool(probe: Probe, contact_point, direction, axis, depth):
+def probe_tool(probe: Probe, contact_point, direction, axis, depth, *, height=None):
     """The rigid tool of ``probe`` pressed ``depth`` [m] along the unit ``direction`` from the
     pose where it touches ``contact_point`` (jnp arrays; differentiable in all of them).
 
-    sphere: centre c = p + (δ − R) d; flat punch: face centre p + δ d, normal d, height R;
-    echographic: capsule of radius W/2 around the segment c ± ((L − W)/2) a, c = p + (δ − W/2) d;
-    platen: plane through p + δ d with normal d (the specimen lies on the side d points to)."""
+    sphere: centre c = p + (δ − R) d; flat punch: face centre p + δ d, normal d, height
+    ``height`` [m] (default R); echographic: capsule of radius W/2 around the segment
+    c ± ((L − W)/2) a, c = p + (δ − W/2) d; platen: plane through p + δ d with normal d (the
+    specimen lies on the side d points to).  The LEM model's tools
+    (:func:`tissuejax.identify.lem_model.lem_tool`) are these, except the echographic probe."""
     p, d, a = contact_point, direction, axis
     if probe.kind == "sphere":
         return tools.Sphere(p + (depth - probe.radius) * d, jnp.asarray(probe.radius, p.dtype))
     if probe.kind == "flat_punch":
-        return tools.FlatPunch(p + depth * d, d, jnp.asarray(probe.radius, p.dtype), jnp.asarray(probe.radius, p.dtype))
+        h = probe.radius if height is None else height
+        return tools.FlatPunch(p + depth * d, d, jnp.asarray(probe.radius, p.dtype), jnp.asarray(h, p.dtype))
     if probe.kind == "echographic":
         r = 0.5 * probe.width
         h = 0.5 * (probe.length - probe.width)

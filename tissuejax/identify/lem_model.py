@@ -86,26 +86,23 @@ def lem_tool(probe, contact_point, direction, axis, depth, thickness):
     """The LEM contact tool of ``probe`` pressed ``depth`` [m] along the unit ``direction`` from
     the pose where it touches ``contact_point`` (jnp arrays, differentiable).
 
-    sphere: centre p + (δ − R) d, radius R; flat punch: face centre p + δ d, face normal d
-    (the axis the tool moves along), radius R, height ``thickness``; echographic: a box with
+    The tools of :func:`~tissuejax.identify.geometry.probe_tool` (sphere: centre p + (δ − R) d,
+    radius R; flat punch: face centre p + δ d, face normal d, radius R, height ``thickness``;
+    platen: the plane through p + δ d with normal d), except the echographic probe: a box with
     the probe face (width W across, length L along ``axis``) at p + δ d, extending ``thickness``
-    outward (axes rows d, a, d × a; half extents T/2, L/2, W/2); platen: the plane through
-    p + δ d with normal d.  ``thickness`` [m] must exceed the deepest penetration of a free end
-    (an end that passes through a thin tool is missed, :mod:`tissuejax.lem.contact`)."""
+    outward (axes rows d, a, d × a; half extents T/2, L/2, W/2).  ``thickness`` [m] must exceed
+    the deepest penetration of a free end (an end that passes through a thin tool is missed,
+    :mod:`tissuejax.lem.contact`)."""
     p, d, a = contact_point, direction, axis
     dt = p.dtype
-    if probe.kind == "sphere":
-        return tools.Sphere(p + (depth - probe.radius) * d, jnp.asarray(probe.radius, dt))
-    if probe.kind == "flat_punch":
-        return tools.FlatPunch(p + depth * d, d, jnp.asarray(probe.radius, dt), jnp.asarray(thickness, dt))
+    if probe.kind in ("sphere", "flat_punch", "platen"):
+        return G.probe_tool(probe, p, d, a, depth, height=thickness)
     if probe.kind == "echographic":
         a = a - jnp.dot(a, d) * d
         a = a / jnp.linalg.norm(a)
         axes = jnp.stack([d, a, jnp.cross(d, a)])
         half = jnp.stack([jnp.asarray(0.5 * thickness, dt), jnp.asarray(0.5 * probe.length, dt), jnp.asarray(0.5 * probe.width, dt)])
         return tools.BoxPunch(p + depth * d - 0.5 * thickness * d, axes, half)
-    if probe.kind == "platen":
-        return tools.Plane(p + depth * d, d)
     raise ModelError(f"the LEM model has no contact tool for probe kind {probe.kind!r}")
 
 

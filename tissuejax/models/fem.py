@@ -36,16 +36,8 @@ import numpy as np
 
 from ..materials import PROJECTIONS, get_material, names
 from ..materials import projection as _projection
-# the underscored names are the former private definitions, kept as aliases for tests/test_fem.py
-from ..math.eigh import BETA as _BETA  # noqa: F401
-from ..math.eigh import sym_max_eigval as _sym_max_eigval  # noqa: F401
-from ..math.polar import POLAR_GAP as _POLAR_GAP  # noqa: F401
 from ..math.polar import polar_rotation
-from ..math.polar import polar_signed as _polar_signed  # noqa: F401
-from ..math.small import SYM_IJ as _SYM_IJ  # noqa: F401
-from ..math.small import comp as _comp  # noqa: F401
 from ..math.small import keep_l, materialize
-from ..math.small import stack33 as _stack33  # noqa: F401
 from ..mesh import Mesh
 from ._fastpath import with_fast_gradient
 
@@ -71,11 +63,6 @@ __all__ = [
     "element_hessians",
     "PROJECTIONS",
 ]
-
-# the generic projections, under the names tests/test_sparse.py uses
-_project_isotropic = _projection.project_isotropic
-_project_eigh = _projection.project_eigh
-
 
 def __getattr__(name: str):
     # LAWS: the registered law names at the time of access (a law registered later is included)

@@ -53,6 +53,7 @@ __all__ = [
     "SPRING_LAWS",
     "thigh_network",
     "spring_lengths",
+    "rigidity_from_modulus",
 ]
 
 _ETA = 1e-3  # hyperbolic law: linear continuation past (1 − η) Δ_max
@@ -174,6 +175,14 @@ def make_body(
         law=law,
         damping_normalised=damping_normalised,
     )
+
+
+def rigidity_from_modulus(body: SpringBody, E) -> np.ndarray:
+    """The ``relative``-law rigidities k_s = E l⁰_s² [N] of a network standing in for a continuum
+    of Young's modulus ``E`` [Pa] (scalar or per spring): the engineering default of seed eq. (2)
+    (SPEC §2.2) — a spring of cross-section ~ l⁰² carries t = E ε l⁰² at strain ε."""
+    rest = np.asarray(body.rest)
+    return np.asarray(E, dtype=float) * rest**2
 
 
 def make_params(body: SpringBody, k, c=0.0, **law_params) -> dict:

@@ -276,7 +276,7 @@ def _body_term(spec: BodySpec, b: BuiltBody, n_total: int, dtype) -> tuple[terms
                 E = _region_values(mat, "E", mesh)
                 if isinstance(E, dict):
                     raise SceneError(f"{spec.path}.springs.k is required when E varies per region")
-                k = E * np.asarray(sb.rest) ** 2
+                k = springs.rigidity_from_modulus(sb, E)
             params = _cast(springs.make_params(sb, k=k, c=sp.c, **dict(sp.extra)), dtype)
             term = terms.spring_term(spec.name, sb)
     except SceneError:

@@ -206,7 +206,7 @@ def make_problem(scene: str, model: str, res: str | tuple, *, dtype=None) -> Pro
         l0 = np.asarray(body.rest)
         E_edge = edge_moduli(mesh, E_tet)
         if law == "relative":
-            p = springs.make_params(body, k=E_edge * l0**2)  # [N]: t = k ΔL/l0
+            p = springs.make_params(body, k=springs.rigidity_from_modulus(body, E_edge))  # [N]: t = k ΔL/l0
         else:
             p = springs.make_params(body, k=E_edge * l0, dmax=0.5 * l0)  # [N/m], [m]
         params = dict(built.params)
