@@ -290,7 +290,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
     gl = jnp.zeros_like(x)
     for spec, body in zip(system.specs, system.bodies):
         if spec.load:
-            gl = gl + jax.grad(lambda y: spec.energy(y, body, params[spec.name]))(x)
+            gl = gl + jax.grad(lambda y, spec=spec, body=body: spec.energy(y, body, params[spec.name]))(x)
     # (a given f_ref replaces ‖R₀‖: a warm start close to x* keeps the tolerance of the cold solve)
     n0 = jnp.linalg.norm(g0)
     f_ref = jnp.maximum(n0 if f_ref is None else jnp.where(f_ref > 0, f_ref, n0), load * jnp.linalg.norm(free * gl))

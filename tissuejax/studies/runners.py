@@ -161,7 +161,7 @@ def residual_norms(system, params, x, v, alpha):
     ext = jnp.zeros_like(x)
     for spec, body in zip(system.specs, system.bodies):
         if spec.load or (isinstance(body, dict) and "nodes" in body):
-            ext = ext + jax.grad(lambda y: spec.energy(y, body, params[spec.name]))(x)
+            ext = ext + jax.grad(lambda y, spec=spec, body=body: spec.energy(y, body, params[spec.name]))(x)
     return jnp.linalg.norm(g), alpha * jnp.linalg.norm(free * system.mass[:, None] * v), jnp.linalg.norm(free * ext)
 
 
