@@ -41,7 +41,7 @@ import scipy.sparse.linalg as spla  # noqa: E402
 
 import tissuejax as tj  # noqa: E402
 from tissuejax.models import fem  # noqa: E402
-from tissuejax.solvers import amg, linear  # noqa: E402
+from tissuejax.linalg import amg, linear  # noqa: E402
 
 E, NU, RHO, G = 50e3, 0.45, 1000.0, 9.81
 
@@ -84,7 +84,7 @@ def host_timed(f, repeats: int):
 
 
 def make_pcg(tol: float, maxiter: int):
-    """Jitted (AMG, block-Jacobi) PCG solves with :func:`tissuejax.solvers.linear.cg` from a zero
+    """Jitted (AMG, block-Jacobi) PCG solves with :func:`tissuejax.linalg.linear.cg` from a zero
     start to ‖r‖ ≤ tol ‖b‖; each returns (x, iterations, ‖r‖/‖b‖)."""
 
     def pcg(matvec, b, precond):

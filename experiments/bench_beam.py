@@ -29,7 +29,8 @@ import numpy as np
 import tissuejax as tj
 from tissuejax import terms
 from tissuejax.models import fem
-from tissuejax.solvers import dynamic, linear, static
+from tissuejax.linalg import linear
+from tissuejax.solvers import dynamic, static
 from tissuejax.solvers import system as S
 from tissuejax.solvers.newton import NewtonOptions
 

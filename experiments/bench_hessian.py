@@ -36,7 +36,7 @@ import numpy as np
 
 import tissuejax as tj
 from tissuejax.models import fem
-from tissuejax.solvers import sparse
+from tissuejax.linalg import sparse
 
 tj.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
 

@@ -1,10 +1,10 @@
-"""Tests of the smoothed-aggregation AMG preconditioner (tissuejax.solvers.amg).
+"""Tests of the smoothed-aggregation AMG preconditioner (tissuejax.linalg.amg).
 
 Test matrices: the small-strain (linear) P1 stiffness of the benchmark cantilever beam
 (shared/BENCHMARKS.md: 0.10 × 0.02 × 0.02 m, E = 50 kPa, ν = 0.45, clamped at x = 0), assembled
 with SciPy from ``fem.make_body(mesh, "linear")`` gradients and volumes; the element matrices are
 checked against ``jax.hessian`` of ``fem.psi("linear", ...)``.  The PCG used here is the
-project's CG, :func:`tissuejax.solvers.linear.cg`, from a zero start to ‖r‖ ≤ TOL ‖b‖.
+project's CG, :func:`tissuejax.linalg.linear.cg`, from a zero start to ‖r‖ ≤ TOL ‖b‖.
 
 Jitted solvers are module-level and take the hierarchy as an argument, so a refreshed hierarchy
 (same static structure) reuses the compiled code — one of the properties tested.
@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 from tissuejax import mesh as tmesh
 from tissuejax.models import fem
-from tissuejax.solvers import amg, linear
+from tissuejax.linalg import amg, linear
 
 assert jnp.asarray(1.0).dtype == jnp.float64, "tests/conftest.py must enable jax_enable_x64"
 

@@ -1,4 +1,4 @@
-"""Mesh and surface import/export (tissuejax.io) through meshio."""
+"""Mesh and surface import/export (tissuejax.mesh.io) through meshio."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import meshio
 import numpy as np
 import pytest
 
-from tissuejax import io as tio
+from tissuejax import atomic
+from tissuejax.mesh import io as tio
 from tissuejax.mesh import Mesh, MeshError, box, layered_slab, thigh
 
 LAYERS = [("skin", 0.002, 1), ("fat", 0.004, 2), ("muscle", 0.006, 2)]
@@ -413,20 +414,20 @@ def test_failed_write_keeps_target_and_leaves_no_temp(tmp_path, slab, monkeypatc
 
 def test_atomic_path_helper(tmp_path):
     target = tmp_path / "deep" / "er" / "run.h5"
-    with tio.atomic_path(target) as tmp:
+    with atomic.atomic_path(target) as tmp:
         assert tmp.parent == target.parent and tmp.name.startswith(".run.tmp-") and tmp.name.endswith(".h5")
         assert not target.exists()
         tmp.write_text("new")
     assert target.read_text() == "new" and _files(target.parent) == ["run.h5"]
     with pytest.raises(ValueError):
-        with tio.atomic_path(target) as tmp:
+        with atomic.atomic_path(target) as tmp:
             tmp.write_text("half")
             raise ValueError("boom")
     assert target.read_text() == "new" and _files(target.parent) == ["run.h5"]
     with pytest.raises(FileNotFoundError, match="did not create"):
-        with tio.atomic_path(target):
+        with atomic.atomic_path(target):
             pass
-    with tio.atomic_path(tmp_path / "a.vol.gz") as tmp:
+    with atomic.atomic_path(tmp_path / "a.vol.gz") as tmp:
         assert tmp.name.endswith(".vol.gz")
         tmp.write_bytes(b"x")
     assert (tmp_path / "a.vol.gz").read_bytes() == b"x"

@@ -397,7 +397,8 @@ def test_polar_rotation_jvp_matches_central_differences():
 
 
 def test_lazy_cond_lives_in_math_and_is_reexported():
-    from tissuejax.solvers import linear, newton
+    from tissuejax.linalg import linear
+    from tissuejax.solvers import newton
 
     assert linear.lazy_cond is tmath.lazy_cond and newton._lazy_cond is tmath.lazy_cond
     out = jax.jit(jax.vmap(lambda p, v: tmath.lazy_cond(p, lambda: 2.0 * v, v)))(jnp.array([True, False]), jnp.array([1.0, 3.0]))

@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tissuejax import io as tio
+from tissuejax import atomic
 from tissuejax import mesh as tm
 from tissuejax import results
 from tissuejax import scene as sc
@@ -121,7 +121,7 @@ def assert_consistent(d: Path) -> str:
     if sc.FILES["results"] not in present:
         with pytest.raises(FileNotFoundError, match="results file not found") as info:
             read_results(d / sc.FILES["results"])
-        if any(tio.is_temp_of(p.name, sc.FILES["results"]) for p in d.iterdir()):
+        if any(atomic.is_temp_of(p.name, sc.FILES["results"]) for p in d.iterdir()):
             assert "an interrupted run left" in str(info.value) and "run it again" in str(info.value)
         return "refused"
     res = read_results(d / sc.FILES["results"])  # must not raise: the set is one run's
@@ -239,12 +239,12 @@ def test_check_output_paths_and_os_error_messages(tmp_path):
     assert results.check_output_file(tmp_path / "new" / "out.h5") == tmp_path / "new" / "out.h5" and (tmp_path / "new").is_dir()
     assert _leftovers(tmp_path) == []  # the probe file is removed
     # one line: path, errno meaning, fix; HDF5's messages give their errno and file name
-    assert tio.describe_os_error(OSError(errno.EFBIG, "File too large"), path="out/frames.h5") == (
+    assert atomic.describe_os_error(OSError(errno.EFBIG, "File too large"), path="out/frames.h5") == (
         "cannot write out/frames.h5: file too large (a file-size limit such as `ulimit -f`, or the file system's largest file) [EFBIG]; "
         "raise the limit (ulimit -f unlimited) or make the outputs smaller (output.every = N, output.positions = false, output.xdmf = false)")
     h5 = OSError("Unable to synchronously write data (file write failed: time = Mon, filename = 'out/r.h5', file descriptor = 3, errno = 28, error message = 'No space left')")
-    assert tio.describe_os_error(h5).startswith("cannot write out/r.h5: no space left on the device [ENOSPC]; free disk space")
-    assert tio.describe_os_error(PermissionError(errno.EACCES, "Permission denied", "/x")) == (
+    assert atomic.describe_os_error(h5).startswith("cannot write out/r.h5: no space left on the device [ENOSPC]; free disk space")
+    assert atomic.describe_os_error(PermissionError(errno.EACCES, "Permission denied", "/x")) == (
         "cannot write /x: permission denied [EACCES]; choose a folder you can write (--out DIR) or change its permissions (chmod u+w)")
     e = OutputError("msg", code=errno.ENOSPC, filename="p", saved={"state": "p/state.h5"})
     import pickle
@@ -391,7 +391,7 @@ def test_real_run_killed_at_each_phase_then_rerun(tmp_path):
             assert any(n.startswith(".frames.tmp-") for n in _leftovers(d)), (phase, _leftovers(d))  # the frames stream to temporaries
     # killed after frames.h5 and frames.xdmf were published, before results.h5: refused, naming the interrupted write
     assert assert_consistent(out) == "refused" and (out / "frames.xdmf").is_file() and not (out / "state.h5").exists()
-    assert any(tio.is_temp_of(n, "results.h5") for n in os.listdir(out))
+    assert any(atomic.is_temp_of(n, "results.h5") for n in os.listdir(out))
     summary = sc.run_scene(sc.load_scene(BEAM, ["solver.load_steps=3"]), out, progress=False)  # the next run
     assert summary["status"] == "completed" and _leftovers(out) == [] and not (out / "state.h5").exists()
     assert assert_consistent(out) == "completed 4 frames"

@@ -13,13 +13,14 @@ import meshio
 import numpy as np
 import pytest
 
-from tissuejax import io as tio
 from tissuejax import mesh as tm
+from tissuejax.mesh import io as tio
 from tissuejax import results
 from tissuejax import scene as sc
 from tissuejax.cli import DEMO_SMALL, main
 from tissuejax.models import fem
-from tissuejax.solvers import dynamic, sparse
+from tissuejax.linalg import sparse
+from tissuejax.solvers import dynamic
 from tissuejax.solvers import system as sysm
 
 HAS_MPL = importlib.util.find_spec("matplotlib") is not None

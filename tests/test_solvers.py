@@ -17,7 +17,8 @@ import scipy.linalg
 import tissuejax as tj
 from tissuejax import terms
 from tissuejax.models import fem
-from tissuejax.solvers import dynamic, linear, ode, sparse, static
+from tissuejax.linalg import linear, sparse
+from tissuejax.solvers import dynamic, ode, static
 from tissuejax.solvers import system as S
 from tissuejax.solvers.newton import NewtonOptions
 
@@ -514,7 +515,7 @@ def test_lazy_cond_branch_is_not_hoisted_out_of_its_loop():
     loop form and so computed unconditionally under vmap.  In the compiled vmapped function no
     ``sine`` of the branch may run unconditionally (outside a conditional branch or loop body);
     the values stay right."""
-    from tissuejax.solvers.linear import lazy_cond
+    from tissuejax.linalg.linear import lazy_cond
 
     def f(x):
         y = 2.0 * x
@@ -701,7 +702,8 @@ def test_a_new_preconditioner_is_one_registered_class():
 
     import jax.numpy as jnp
 
-    from tissuejax.solvers import linear as lin, options as so
+    from tissuejax.linalg import linear as lin
+    from tissuejax.solvers import options as so
 
     @so.register_preconditioner
     @dc.dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """Element Hessians (FEM, springs), their PSD projection, and the 3×3 block-sparse matrix
-(tissuejax.solvers.sparse): assembled products against jax.jvp(jax.grad(energy)), dense
+(tissuejax.linalg.sparse): assembled products against jax.jvp(jax.grad(energy)), dense
 matrices against jax.hessian, projections against a batched eigh, Dirichlet elimination,
 colouring, float32, jit/vmap.  Small meshes only (the whole file runs in well under 30 s)."""
 
@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from tissuejax import mesh as tmesh
 from tissuejax.models import fem, springs
-from tissuejax.solvers import sparse
+from tissuejax.linalg import sparse
 
 assert jnp.asarray(1.0).dtype == jnp.float64, "tests/conftest.py must enable jax_enable_x64"
 

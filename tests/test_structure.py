@@ -179,7 +179,13 @@ def test_ruff_lint_is_clean():
 
 #: layer -> package parts it must not import (a lower layer never reaches up)
 FORBIDDEN = {
-    "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.solvers", "tissuejax.scene", "tissuejax.results"),
+    "tissuejax.atomic": ("tissuejax",),  # a leaf, like version.py
+    "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene",
+                       "tissuejax.results"),
+    "tissuejax.linalg": ("tissuejax.models", "tissuejax.materials", "tissuejax.mesh", "tissuejax.solvers", "tissuejax.scene",
+                         "tissuejax.results"),
+    "tissuejax.mesh": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene",
+                       "tissuejax.results"),
     "tissuejax.materials": ("tissuejax.models", "tissuejax.solvers", "tissuejax.scene", "tissuejax.results"),
     "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.results", "tissuejax.batch", "tissuejax.haptics"),
     "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.results", "tissuejax.lem", "tissuejax.identify",

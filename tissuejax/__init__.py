@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import importlib as _importlib
 
-from . import errors, io, mesh, tools
+from . import errors, mesh, tools
 from .errors import (
     DeviceError, HapticLoopError, LEMError, MeshError, ModelError, OutputError, PrecisionError, RecordingError,
     ResultsError, SceneError, SolverError, SweepError, TimeStepError, TissuejaxError, ToolError,
 )
 from .mesh import Mesh, SurfaceMesh
+from .mesh import io  # tj.io.read_mesh: the module tissuejax.mesh.io (mesh file import/export)
 from .models import external, fem, springs
 from .precision import enable_x64, x64_enabled
 from .scene import Scene, build, builtin, load_scene, run_scene

@@ -55,20 +55,20 @@ Each scenario is the base scene with the ``set`` overrides and its parameter val
   has converged, converged members are frozen, so their results equal the unbatched solve;
   the per-member iteration counts are kept.  A finished member's inner loops (CG, line
   search) exit at once and the solver's rarely taken branches (PSD re-solve, gradient
-  fallback) run only when some member takes them (:func:`tissuejax.solvers.linear.lazy_cond`,
+  fallback) run only when some member takes them (:func:`tissuejax.linalg.linear.lazy_cond`,
   whose own batching rule makes it one unbatched ``lax.cond``: 256 slab scenarios 0.63 →
   0.23 s each once it stopped being hoisted out of its loop); even so every batched
   iteration computes every member, so on a CPU — where a single solve's array operations are
   already vectorised — the vmapped chunk is slower than the loop (vmap/loop 0.53 since the
-  CG products run in the block-DIA layout, :func:`tissuejax.solvers.sparse.operator`: 0.21
+  CG products run in the block-DIA layout, :func:`tissuejax.linalg.sparse.operator`: 0.21
   against 0.11 s per scenario; it was 1.01 before, ``experiments/bench_batch.py``); it pays
   off where one member's arrays are too small to fill the machine (GPU).  On a CPU use
   ``loop=True`` / ``--loop``.  Without any waiting (a chunk of 8 copies of one scenario) a
   chunk costs 177 ms per member against 154 ms alone, and one block-Jacobi CG iteration 12.9
   against 14.7 µs per member: one member's solve already fills the vector units, so on a
   CPU batching can only save dispatch overhead.  Since the block-DIA product and the tangent
-  assembly carry their own batching rules (:func:`tissuejax.solvers.sparse.assemble`,
-  :func:`tissuejax.solvers.amg.block_matvec`) such a chunk costs 1.03–1.15× a member alone
+  assembly carry their own batching rules (:func:`tissuejax.linalg.sparse.assemble`,
+  :func:`tissuejax.linalg.amg.block_matvec`) such a chunk costs 1.03–1.15× a member alone
   (1.21–1.25× before); a chunk's arrays no longer fit the L2 cache that one member's do.
   The profile below predates these fixes.  Measured on the small slab sweep (chunk of 8, 8 load points): a
   member alone needs 4–6 Newton iterations per point and 70–230 CG iterations per Newton
@@ -185,7 +185,7 @@ from . import interrupts
 from . import scene as sc
 from .scene import keys, schema
 from .precision import enable_x64, x64_enabled
-from .io import atomic_path
+from .atomic import atomic_path
 from .scene import SceneError, SolverError
 from .solvers import static
 

@@ -215,7 +215,7 @@ def _schema(args: argparse.Namespace) -> int:
     """``tissuejax schema [KIND]``: the JSON Schema of a scene (default), haptic, sweep or geometry
     file (for editors: e.g. the Even Better TOML extension's ``#:schema`` directive), to stdout
     or written atomically to ``--out``."""
-    from tissuejax.io import atomic_path
+    from tissuejax.atomic import atomic_path
     from tissuejax.scene import schema
 
     text = json.dumps(schema.json_schema(args.kind), indent=2) + "\n"
@@ -431,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if cli_wants_x64():  # the command computes in float64 unless TISSUEJAX_X64=0 (tissuejax.precision)
         enable_x64()
-    from tissuejax.io import describe_os_error, os_error_text
+    from tissuejax.atomic import describe_os_error, os_error_text
     from tissuejax.mesh import MeshError
     from tissuejax.results import OutputError
 

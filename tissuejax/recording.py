@@ -147,7 +147,7 @@ class Specimen:
 
     def build(self, base_dir: str | Path = "."):
         """The specimen :class:`~tissuejax.mesh.Mesh` (generator call or mesh file read)."""
-        from . import io as _io_mod
+        from .mesh import io as _io_mod
         from . import mesh as _mesh
 
         if self.generator is not None:
@@ -308,7 +308,7 @@ def save(rec: Recording, path: str | Path) -> Path:
     """Write ``rec`` to ``path`` (HDF5, SI units, atomic: temp name then rename)."""
     import h5py
 
-    from .io import atomic_path
+    from .atomic import atomic_path
     from .version import __version__
 
     path = Path(path)

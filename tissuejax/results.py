@@ -21,7 +21,7 @@
 * :class:`Progress`: a dependency-free progress bar.
 
 Atomicity: every writer writes to temporary files in the destination directory and renames
-them into place only once complete (:func:`tissuejax.io.atomic_path`); a failure midway
+them into place only once complete (:func:`tissuejax.atomic.atomic_path`); a failure midway
 leaves neither a partial file nor a temporary file behind.  The XDMF pair is published
 ``.h5`` first, then ``.xdmf``, and the ``.xdmf`` always references the final ``.h5`` name.
 HDF5 files are written through a Python file object, so a failing write (a full disk, a
@@ -115,8 +115,9 @@ from meshio.xdmf import TimeSeriesWriter
 
 from . import interrupts
 from .errors import ResultsError, OutputError
-from .io import atomic_path, describe_os_error, is_temp_of, mesh_to_meshio, temp_path
+from .atomic import atomic_path, describe_os_error, is_temp_of, temp_path
 from .mesh import Mesh, SurfaceMesh
+from .mesh.io import mesh_to_meshio
 
 __all__ = [
     "ResultsError",
@@ -269,7 +270,7 @@ class XdmfSeriesWriter:
     root attribute ``run_id`` of ``NAME.h5`` and as ``<Information Name="run_id">`` in the
     ``.xdmf`` (default: a fresh uuid4 hex, :attr:`run_id`).  ``opener``: the context manager
     that turns each final path into the temporary path written (default
-    :func:`~tissuejax.io.atomic_path`, which publishes on close); pass
+    :func:`~tissuejax.atomic.atomic_path`, which publishes on close); pass
     :meth:`RunFolder.stage_path` to stage both files in a run folder instead, which publishes
     them on :meth:`RunFolder.commit`.
     """
@@ -560,7 +561,7 @@ def _open_checked(path: PathLike, fmt: str, what: str) -> tuple[h5py.File, Path]
 
 
 def _temporaries_of(path: Path) -> list[Path]:
-    """Temporary files of ``path`` (:func:`tissuejax.io.temp_path`) beside it."""
+    """Temporary files of ``path`` (:func:`tissuejax.atomic.temp_path`) beside it."""
     try:
         return sorted(p for p in path.parent.iterdir() if is_temp_of(p.name, path.name))
     except OSError:

@@ -252,7 +252,7 @@ def _plot(run, path: Path) -> Path | None:
         from matplotlib.figure import Figure
     except ImportError:
         return None
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     fig = Figure(figsize=(7.0, 7.5), layout="tight")
     FigureCanvasAgg(fig)

@@ -279,7 +279,7 @@ def write_trajectory(path: str | Path, times: np.ndarray, positions: np.ndarray)
     "tissuejax-haptic-trajectory"``, ``/times`` (T,) [s], ``/positions`` (T,3) [m]."""
     import h5py
 
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     t = np.asarray(times, float)
     p = np.asarray(positions, float)

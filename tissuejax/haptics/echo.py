@@ -141,7 +141,7 @@ def write_atlas(path: str | Path, atlas: EchoAtlas) -> Path:
     """Write an atlas (module docstring) atomically, gzip-compressed."""
     import h5py
 
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -199,7 +199,7 @@ def write_exam_frames(hs: Any, run: Any, out: Path) -> dict[str, str]:
     picks = idx[np.linspace(0, idx.size - 1, int(hs.echo["frames"])).round().astype(int)] if idx.size else []
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     files: dict[str, str] = {}
     try:

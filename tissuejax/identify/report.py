@@ -180,7 +180,7 @@ def json_ready(o):
 
 def write_json(summary: dict, path: str | Path) -> Path:
     """Write ``summary`` as JSON atomically (temp file, then rename); NaN/inf become null."""
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -197,7 +197,7 @@ def plot_fit(res: FitResult, path: str | Path) -> Path:
         import matplotlib.pyplot as plt
     except ImportError as err:  # pragma: no cover
         raise ImportError("plotting the fit needs matplotlib: pip install 'tissuejax[plot]'") from err
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     prob = res.problem
     d = prob.data

@@ -4,7 +4,7 @@ into long elements along 1–3 axis families; unknowns are the elongations ΔL a
 Usage::
 
     from tissuejax import lem, tools
-    surf = lem.liver_surface()                         # or tissuejax.io.read_surface("organ.stl")
+    surf = lem.liver_surface()                         # or tissuejax.mesh.io.read_surface("organ.stl")
     body = lem.build(surf, spacing=0.005, E=5e3, density=1050.0)
     params = lem.make_params(body)                     # {"E": (n,), "tension": (P,), "density": ()}
     factor = lem.factorize(body, params)               # once per material

@@ -149,7 +149,7 @@ def _as_surface(surface: SurfaceMesh | Mesh | str | os.PathLike) -> SurfaceMesh:
     if isinstance(surface, Mesh):
         return surface.surface_mesh()
     if isinstance(surface, (str, os.PathLike)):
-        from .. import io as tio
+        from ..mesh import io as tio
 
         try:
             return tio.read_surface(surface)

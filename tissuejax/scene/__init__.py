@@ -37,7 +37,7 @@ Scene file reference (SI units throughout: m, s, kg, N, Pa)
 
 ``body.mesh``
     ``{generator = NAME, ...its arguments}`` or ``{file = "path", region_names = [...]}``
-    (path relative to the scene file; any volume format :func:`tissuejax.io.read_mesh`
+    (path relative to the scene file; any volume format :func:`tissuejax.mesh.io.read_mesh`
     reads).  Generators: ``beam`` (``res`` = "base" | "r2" | "r4" | [nx, ny, nz], ``size``
     [3] m), ``box`` (``nx``, ``ny``, ``nz`` required, ``size``, ``origin``),
     ``layered_slab`` (``size_xy`` [2] m and ``layers`` = [{name, thickness [m], cells}, ...]
@@ -94,7 +94,7 @@ Ramps (``ramp = ...``, for displacements, gravity and loads)
     ``type`` = ``"static"`` (kinds static and quasistatic) | ``"implicit"`` (default for
     dynamic) | ``"explicit"`` | ``"ode"``.  Newton settings (static, implicit): ``method``
     ("newton" | "modified"), ``refresh``, ``linear`` ("cg" | "sor" | "direct"), ``precond``
-    (one of ``solvers.linear.PRECONDITIONERS``: "block_jacobi", "jacobi", "none", "amg", "lu"), ``operator`` ("assembled" |
+    (one of ``linalg.linear.PRECONDITIONERS``: "block_jacobi", "jacobi", "none", "amg", "lu"), ``operator`` ("assembled" |
     "matrix_free"), ``rtol``, ``atol`` [N], ``max_iter``, ``lin_rtol``, ``lin_maxiter``,
     ``forcing``, ``omega``, ``omega_min``, ``line_search``, ``project`` (PSD-projected
     element Hessians, default true), ``sor_omega`` (see

@@ -15,9 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import SceneError
-from .. import io as tio
+from .. import atomic
 from .. import terms, tools
 from ..mesh import Mesh, MeshError
+from ..mesh import io as tio
 from ..models import fem, springs
 from ..solvers import dynamic, newton, static
 from ..solvers import system as sysm
@@ -132,7 +133,7 @@ def scene_error(path: str, err: Exception) -> SceneError:
     if isinstance(err, KeyError) and err.args:
         msg = str(err.args[0])
     elif isinstance(err, OSError):  # "mesh file not found: P", not "[Errno 2] mesh file not found: P: 'P'"
-        msg = tio.os_error_text(err)
+        msg = atomic.os_error_text(err)
     else:
         msg = str(err)
     return SceneError(f"{path}: {msg}")

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import interrupts
-from .. import io as tio
+from .. import atomic
 from .. import results, tools
 from ..solvers import dynamic, newton
 from ..solvers.static import SolverError
@@ -438,7 +438,7 @@ def _io_status(status: str, message: str, errors: Sequence[tuple[str, OSError]])
     original outcome kept in the message, then what could not be written and why."""
     if not errors:
         return status, message
-    what = "; ".join(f"{w} could not be written: {tio.describe_os_error(e)}" for w, e in errors)
+    what = "; ".join(f"{w} could not be written: {atomic.describe_os_error(e)}" for w, e in errors)
     return "failed", (f"{message}; " if message else "") + what
 
 
@@ -521,8 +521,8 @@ def io_failure(folder: results.RunFolder, errors: Sequence[tuple[str, OSError]],
     saved += [Path(files[k]).name for k in ("xdmf", "xdmf_data", "plot") if k in files]
     tail = f"saved in {folder.path}: {', '.join(saved)}" if saved else f"nothing could be saved in {folder.path}"
     more = f" (and {len(errors) - 1} more failure(s), listed in the results message)" if len(errors) > 1 else ""
-    return results.OutputError(f"{what} could not be written: {tio.describe_os_error(err)}{more}; {tail}",
-                               code=tio.os_errno(err), filename=err.filename, saved=files, summary=summary)
+    return results.OutputError(f"{what} could not be written: {atomic.describe_os_error(err)}{more}; {tail}",
+                               code=atomic.os_errno(err), filename=err.filename, saved=files, summary=summary)
 
 
 def untouched_tools(names: Sequence[str], forces: np.ndarray, X: np.ndarray) -> list[str]:

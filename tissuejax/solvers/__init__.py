@@ -1,8 +1,8 @@
 """Solvers: they see only a total energy (a :class:`~tissuejax.solvers.system.System`), a lumped
-mass and constraints — never which model produced the energy.
+mass and constraints — never which model produced the energy.  The linear algebra they use
+(block-sparse tangents, CG, SOR, preconditioners, host factorisations, AMG) is
+:mod:`tissuejax.linalg`.
 
-* :mod:`.sparse` — 3×3 block-sparse tangent matrices assembled from element Hessian blocks.
-* :mod:`.linear` — CG (Jacobi / block-Jacobi / AMG preconditioned), multicolour SOR, direct.
 * :mod:`.options` — the inner solvers and preconditioners as small frozen objects (``CG``,
   ``SOR``, ``Direct``; ``BlockJacobi``, ``LaggedFactor``, ...), each a class of its own; composed
   into :class:`~tissuejax.solvers.newton.Newton`.

@@ -34,7 +34,8 @@ import jax
 import jax.numpy as jnp
 
 from ..errors import TimeStepError
-from . import newton, sparse
+from ..linalg import sparse
+from . import newton
 from . import system as sysm
 from .newton import Newton
 

@@ -26,7 +26,7 @@ max(t′,0) for springs, curvature term dropped for contact), so the assembled K
 DOFs and CG, SOR and the Cholesky-like LU stay well defined; Newton then converges linearly rather
 than quadratically while elements are compressed past their stability limit.  Matrix-free CG
 (exact Hessian–vector products, no projection possible) relies on CG's negative-curvature
-truncation (:func:`~tissuejax.solvers.linear.cg`).  If the step is not a descent direction the
+truncation (:func:`~tissuejax.linalg.linear.cg`).  If the step is not a descent direction the
 solver falls back to the preconditioned gradient.
 
 Gradients: :func:`minimize` attaches an implicit-function-theorem derivative to the solution —
@@ -45,7 +45,8 @@ import jax
 import jax.numpy as jnp
 
 from .. import trial
-from . import linear, options, sparse
+from ..linalg import linear, sparse
+from . import options
 from . import system as sysm
 
 __all__ = ["Newton", "NewtonOptions", "FLAT_DEFAULTS", "NewtonInfo", "Quadratic", "minimize", "STATUS"]

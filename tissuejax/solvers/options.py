@@ -8,7 +8,7 @@ or :func:`register_preconditioner` under the name the scene files use)::
 
 Linear solvers (``K Δ = −R`` on the free DOFs, ``rtol`` relative residual):
 
-* :class:`CG` — preconditioned conjugate gradients (:func:`~tissuejax.solvers.linear.cg`);
+* :class:`CG` — preconditioned conjugate gradients (:func:`~tissuejax.linalg.linear.cg`);
   ``matrix_free``: exact Hessian–vector products instead of the assembled tangent;
   ``forcing``: the Eisenstat–Walker inner tolerance η_k = clip(0.9 (‖R_k‖/‖R_{k−1}‖)², rtol, 0.1).
 * :class:`SOR` — multicolour block successive over-relaxation with factor ``omega``.
@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, ClassVar
 
-from . import linear, sparse
+from ..linalg import linear, sparse
 
 __all__ = [
     "LinearSolver", "CG", "SOR", "Direct", "Preconditioner", "Identity", "Jacobi", "BlockJacobi", "AMG", "LaggedFactor",
@@ -88,7 +88,7 @@ class BlockJacobi(Preconditioner):
 
 @dataclasses.dataclass(frozen=True)
 class AMG(Preconditioner):
-    """A smoothed-aggregation algebraic multigrid V-cycle (:mod:`tissuejax.solvers.amg`); the
+    """A smoothed-aggregation algebraic multigrid V-cycle (:mod:`tissuejax.linalg.amg`); the
     hierarchy is set up on the host from the tangent at the start positions."""
 
     name: ClassVar[str] = "amg"
@@ -184,7 +184,7 @@ class CG(LinearSolver):
             return None, None
         import numpy as np
 
-        from . import amg as amg_mod
+        from ..linalg import amg as amg_mod
         from . import system as sysm
 
         values = sparse.apply_dirichlet(system.pattern, sysm.hessian_values(system, params, x, project=True), system.fixed)

@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import SolverError
-from . import linear, newton
+from ..linalg import linear
+from . import newton
 from . import system as sysm
 from .newton import Newton
 from .options import SOR

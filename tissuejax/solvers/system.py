@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sparse
+from ..linalg import sparse
 
 __all__ = ["Term", "TermSpec", "System", "make_system", "energy", "gradient", "hvp", "hessian_values", "term_gradient", "apply_fixed", "free_mask"]
 

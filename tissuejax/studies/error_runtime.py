@@ -129,7 +129,7 @@ def sneddon_sphere_force(E: float, nu: float, R: float, d: float) -> float:
 
 
 def _atomic_save_npz(path: Path, **arrays) -> None:
-    from ..io import atomic_path
+    from ..atomic import atomic_path
 
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:

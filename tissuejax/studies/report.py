@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..io import atomic_path
+from ..atomic import atomic_path
 from . import metrics
 
 __all__ = ["write_text", "write_csv", "markdown_table", "write_error_runtime", "write_stability", "read_rows", "regenerate", "pareto_rows", "primary_error", "seed_comparison", "SEED_TABLE"]

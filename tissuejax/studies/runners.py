@@ -38,7 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..solvers import dynamic, linear, newton, sparse
+from ..linalg import linear, sparse
+from ..solvers import dynamic, newton
 from ..solvers import system as sysm
 from ..solvers.newton import NewtonOptions
 

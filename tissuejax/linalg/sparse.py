@@ -53,7 +53,7 @@ class BlockPattern:
     diag (N,) int32 slot of each node's diagonal block (always present); mirror (B,) int32
     slot of the transposed block (col[b], row[b]).  The pattern is structurally symmetric:
     (i, j) is a block iff (j, i) is.  ``layout``: the pattern in the fast product format of
-    the AMG level operators (:class:`tissuejax.solvers.amg.BlockOp`, block-DIA for a banded
+    the AMG level operators (:class:`tissuejax.linalg.amg.BlockOp`, block-DIA for a banded
     node order, sliced block-ELL otherwise) whose ``values`` hold the slot of each stored 3×3
     block (B: zero padding), for :func:`operator`.
     Arrays are PyTree leaves; ``n_nodes`` = N and ``n_blocks`` = B are static.
@@ -119,8 +119,8 @@ def make_pattern(n_nodes: int, conns: Sequence[np.ndarray]) -> tuple[BlockPatter
 
 
 def _layout(N: int, row: np.ndarray, col: np.ndarray):
-    """The :class:`~tissuejax.solvers.amg.BlockOp` layout of the block pattern (row, col),
-    with slot maps as values.  The layout is built by :func:`~tissuejax.solvers.amg.block_operator`
+    """The :class:`~tissuejax.linalg.amg.BlockOp` layout of the block pattern (row, col),
+    with slot maps as values.  The layout is built by :func:`~tissuejax.linalg.amg.block_operator`
     (which picks block-DIA or sliced block-ELL) from a matrix whose scalar entry (b, c, d) holds
     9b + 3c + d + 1, so each stored scalar names its source (0: padding); every stored 3×3
     block must be one whole pattern block or padding, and ``values`` become the slot of each
@@ -343,7 +343,7 @@ def operator(pattern: BlockPattern, values) -> Operator:
     :class:`Operator` (``op(v)`` on (N,3), ``op.components(u)`` on (3,N)).
 
     The blocks are gathered once into ``pattern.layout`` (the AMG operators' product format,
-    :func:`tissuejax.solvers.amg.block_matvec`: block-DIA, a sum of statically shifted slices
+    :func:`tissuejax.linalg.amg.block_matvec`: block-DIA, a sum of statically shifted slices
     with no gather, when the node order is banded; sliced block-ELL otherwise), so no product
     runs the serial scatter of XLA's CPU segment sum (:func:`matvec`).  Measured on the 405-node
     slab (4,797 blocks, block-DIA holding 1.27× the blocks, float64, one core): 13 µs (node-major)

@@ -156,7 +156,7 @@ def make_preconditioner(kind: str, pattern, values, amg=None, *, components: boo
     """P⁻¹ as a function (N,3) → (N,3) from assembled ``values`` on ``pattern``:
     ``"none"``, ``"jacobi"``, ``"block_jacobi"`` or ``"amg"`` (needs an AMG hierarchy ``amg``).
     ``components``: the function acts on component-major (3,N) vectors instead (the layout of
-    :meth:`tissuejax.solvers.sparse.Operator.components`)."""
+    :meth:`tissuejax.linalg.sparse.Operator.components`)."""
     if kind == "none":
         return lambda r: r
     if kind == "lu":
