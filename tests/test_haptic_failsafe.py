@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from tissuejax import results
+from tissuejax import output
 from tissuejax.haptics import config, devices, loop
 from tissuejax.haptics.process import PhysicsRecipe
 
@@ -185,7 +185,7 @@ def _check_outputs(dev, err, out, kind, bound):
     st = json.loads((out / "stats.json").read_text())
     assert st["safety"]["fault"]["kind"] == kind and st["safety"]["fault"]["zero_force_t_s"] is not None
     assert st["haptic"]["ticks"] == err.run.t.size
-    h = results.read_results(out / "haptic.h5")
+    h = output.read_results(out / "haptic.h5")
     assert h["times"].size == err.run.t.size and h["times"][-1] <= dev.t_first_fault + bound + 0.002
     assert np.all(np.isfinite(h["tool_forces"]))
 
@@ -287,5 +287,5 @@ def test_interrupting_a_haptic_session_zeroes_the_force_and_writes_the_recording
     assert "interrupted" in stderr and "stats" in stderr
     st = json.loads((out / "stats.json").read_text())
     assert st["safety"]["interrupted"] is True and st["safety"]["fault"] is None
-    h = results.read_results(out / "haptic.h5")
+    h = output.read_results(out / "haptic.h5")
     assert 0.5 < h["times"][-1] < 5.0 and np.max(np.linalg.norm(h["tool_forces"][:, 0], axis=1)) > 0.5

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from tissuejax import interrupts, results
+from tissuejax import interrupts, output
 
 
 def test_sigterm_raises_keyboard_interrupt_and_the_handlers_are_restored():
@@ -28,7 +28,7 @@ def test_an_interrupt_swallowed_by_a_gc_callback_is_raised_at_the_next_safe_poin
             gc.callbacks.remove(callback)
             interrupts.request()
 
-    bar = results.Progress(None, enabled=False)
+    bar = output.Progress(None, enabled=False)
     with interrupts.handle_signals():
         gc.callbacks.append(callback)
         gc.collect()  # "Exception ignored in: <function callback ...>": the interrupt did not propagate

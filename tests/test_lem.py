@@ -428,11 +428,11 @@ def test_lem_scene_runs(lem_run, ell):
     """An LEM scene runs through ``tissuejax run``: results (standard schema), an XDMF surface
     series, a force that rises with depth and falls back; the shipped lem_liver scene parses;
     LEM-specific key errors."""
-    from tissuejax import results
+    from tissuejax import output
     from tissuejax import scene as sc
 
     path, out = lem_run
-    r = results.read_results(out / "results.h5")
+    r = output.read_results(out / "results.h5")
     F, depth = r["outputs"]["sphere_force"], r["outputs"]["sphere_depth"]
     np.testing.assert_allclose(depth, [0, 0.002, 0.004, 0.006, 0.004, 0.002, 0], atol=1e-12)
     assert np.all(np.diff(F[:4]) > 0) and F[3] > 0.05 and np.allclose(F[:4], F[::-1][:4])
@@ -452,7 +452,7 @@ def test_lem_scene_runs(lem_run, ell):
 
 
 def test_lem_frames_have_the_fem_layout(lem_run, ell, tmp_path):
-    """The LEM run's frames.xdmf is written like a FEM run's (one results.XdmfSeriesWriter, staged
+    """The LEM run's frames.xdmf is written like a FEM run's (one output.XdmfSeriesWriter, staged
     in the run folder): the same grid layout — no static mesh grid beside the time collection,
     frame 0 holds the mesh, the later frames include it —, triangles instead of tetrahedra, the
     run id of results.h5; read back with meshio, its times are the results times and its u the
@@ -462,12 +462,12 @@ def test_lem_frames_have_the_fem_layout(lem_run, ell, tmp_path):
 
     from helpers import xdmf_layout
     from tissuejax import mesh as tm
-    from tissuejax import results
+    from tissuejax import output
 
     _, out = lem_run
-    r = results.read_results(out / "results.h5")
-    folder = results.RunFolder(tmp_path, ("frames.h5", "frames.xdmf"))  # a FEM run's writer, as scene.py calls it
-    with results.XdmfSeriesWriter(folder.path / "frames.xdmf", tm.beam((2, 1, 1)), run_id=folder.run_id, opener=folder.stage_path) as w:
+    r = output.read_results(out / "results.h5")
+    folder = output.RunFolder(tmp_path, ("frames.h5", "frames.xdmf"))  # a FEM run's writer, as scene.py calls it
+    with output.XdmfSeriesWriter(folder.path / "frames.xdmf", tm.beam((2, 1, 1)), run_id=folder.run_id, opener=folder.stage_path) as w:
         for k in range(3):
             w.write(float(k), w.mesh.nodes + 1e-3 * k)
     folder.commit()

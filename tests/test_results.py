@@ -1,4 +1,4 @@
-"""Outputs of a run (tissuejax.results): XDMF series through meshio's reader, the HDF5
+"""Outputs of a run (tissuejax.output): XDMF series through meshio's reader, the HDF5
 results schema and its errors, state checkpoints, PNG plots, the progress bar, and
 atomicity (a failing write leaves neither a final nor a temporary file)."""
 
@@ -14,7 +14,7 @@ import pytest
 
 from helpers import xdmf_layout
 from tissuejax import mesh as tm
-from tissuejax.results import (
+from tissuejax.output import (
     FORMAT_VERSION,
     Progress,
     ResultsError,
@@ -341,12 +341,12 @@ def test_results_read_errors(tmp_path):
 
 def test_results_write_failure_keeps_old_file(tmp_path, monkeypatch):
     p = write_results(tmp_path / "r.h5", times=[0.0], message="old")
-    import tissuejax.results as res
+    import tissuejax.output.results as res
 
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(res, "_write_tree", boom)
+    monkeypatch.setattr(res, "write_tree", boom)
     with pytest.raises(OSError, match="disk full"):
         write_results(p, times=[0.0, 1.0], message="new")
     assert read_results(p)["message"] == "old"

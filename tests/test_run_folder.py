@@ -1,4 +1,4 @@
-"""Run folders that always agree (tissuejax.results.RunFolder) and file-system failures.
+"""Run folders that always agree (tissuejax.output.RunFolder) and file-system failures.
 
 * A run's files are staged and published as a unit: killed (SIGKILL) at every write phase, a
   folder is either the old run (without its entry file, once the commit has begun), part of
@@ -30,10 +30,10 @@ import pytest
 
 from tissuejax import io as tio
 from tissuejax import mesh as tm
-from tissuejax import results
+from tissuejax import output
 from tissuejax import scene as sc
 from tissuejax.cli import EXIT_FILESYSTEM, EXIT_INTERRUPTED, main
-from tissuejax.results import OutputError, ResultsError, RunFolder, read_results
+from tissuejax.output import OutputError, ResultsError, RunFolder, read_results
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -93,19 +93,19 @@ def write_run(folder: Path, hook=None, *, tag: str, state: bool, plot: bool = Tr
     the forked children of the kill driver."""
     f = RunFolder(folder, sc.RUN_FILES, entry=sc.FILES["results"], phase_hook=hook)
     m = tm.beam((2, 1, 1))
-    with results.XdmfSeriesWriter(f.path / sc.FILES["xdmf"], m, run_id=f.run_id, opener=f.stage_path) as w:
+    with output.XdmfSeriesWriter(f.path / sc.FILES["xdmf"], m, run_id=f.run_id, opener=f.stage_path) as w:
         for k in range(3):
             w.write(0.1 * k, m.nodes + 1e-3 * k)
     companions = {"frames": sc.FILES["xdmf_data"], "xdmf": sc.FILES["xdmf"]}
     if state:
         with f.stage(sc.FILES["state"]) as tmp:
-            results.save_state(tmp, t=0.2, x=m.nodes, step=2, reason=tag, run_id=f.run_id)
+            output.save_state(tmp, t=0.2, x=m.nodes, step=2, reason=tag, run_id=f.run_id)
         companions["state"] = sc.FILES["state"]
     if plot:
         with f.stage(sc.FILES["plot"]) as tmp:
             tmp.write_bytes(tag.encode())
     with f.stage(sc.FILES["results"]) as tmp:
-        results.write_results(tmp, times=[0.0, 0.1, 0.2], message=tag, status="interrupted" if state else "completed", run_id=f.run_id, run_files=companions)
+        output.write_results(tmp, times=[0.0, 0.1, 0.2], message=tag, status="interrupted" if state else "completed", run_id=f.run_id, run_files=companions)
     f.commit()
     return f.run_id
 
@@ -149,8 +149,8 @@ def test_run_folder_commit_order_orphans_and_stale_files(tmp_path):
     assert sorted(p.name for p in f.orphans_removed) == sorted(orphans) and phases == ["prepared"]
     assert sorted(p.name for p in d.iterdir() if p.name not in sc.RUN_FILES) == sorted(keep)
     with f.stage("results.h5") as tmp:  # staged under a temporary name, nothing published yet
-        results.write_results(tmp, times=[0.0], message="new", run_id=f.run_id, run_files={"frames": "frames.h5"})
-    with results.XdmfSeriesWriter(d / "frames.xdmf", tm.beam((2, 1, 1)), run_id=f.run_id, opener=f.stage_path) as w:
+        output.write_results(tmp, times=[0.0], message="new", run_id=f.run_id, run_files={"frames": "frames.h5"})
+    with output.XdmfSeriesWriter(d / "frames.xdmf", tm.beam((2, 1, 1)), run_id=f.run_id, opener=f.stage_path) as w:
         w.write(0.0, tm.beam((2, 1, 1)).nodes)
     assert read_results(d / "results.h5")["attrs"]["run_id"] == old and set(f.staged) == {"results.h5", "frames.h5", "frames.xdmf"}
     published = f.commit()
@@ -212,9 +212,9 @@ def test_read_results_refuses_files_of_different_runs(tmp_path):
 
 
 def test_truncated_files_are_results_errors(tmp_path):
-    p = results.write_results(tmp_path / "r.h5", times=np.linspace(0, 1, 5000), outputs={"y": np.arange(5000.0)})
-    s = results.save_state(tmp_path / "s.h5", t=0.0, x=np.zeros((4000, 3)), step=0, reason="x")
-    for path, reader, what in ((p, read_results, "results"), (s, results.load_state, "state")):
+    p = output.write_results(tmp_path / "r.h5", times=np.linspace(0, 1, 5000), outputs={"y": np.arange(5000.0)})
+    s = output.save_state(tmp_path / "s.h5", t=0.0, x=np.zeros((4000, 3)), step=0, reason="x")
+    for path, reader, what in ((p, read_results, "results"), (s, output.load_state, "state")):
         data = path.read_bytes()
         path.write_bytes(data[: len(data) // 2])  # an interrupted copy / a full disk
         with pytest.raises(ResultsError, match=rf"this {what} file cannot be read \(.*truncated.*\); it is truncated or corrupt"):
@@ -229,14 +229,14 @@ def test_check_output_paths_and_os_error_messages(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(OutputError, match=r"output folder .*file is an existing file, not a folder: give a folder path \(--out DIR\)") as info:
-        results.check_output_dir(f)
+        output.check_output_dir(f)
     assert info.value.errno == errno.ENOTDIR and isinstance(info.value, OSError)
     with pytest.raises(OutputError, match=r"cannot create the output folder .*file/sub: a part of the path is a file, not a folder \[ENOTDIR\]"):
-        results.check_output_dir(f / "sub")
+        output.check_output_dir(f / "sub")
     with pytest.raises(OutputError, match=r"is a folder: give a file path") as info:
-        results.check_output_file(tmp_path)
+        output.check_output_file(tmp_path)
     assert info.value.errno == errno.EISDIR
-    assert results.check_output_file(tmp_path / "new" / "out.h5") == tmp_path / "new" / "out.h5" and (tmp_path / "new").is_dir()
+    assert output.check_output_file(tmp_path / "new" / "out.h5") == tmp_path / "new" / "out.h5" and (tmp_path / "new").is_dir()
     assert _leftovers(tmp_path) == []  # the probe file is removed
     # one line: path, errno meaning, fix; HDF5's messages give their errno and file name
     assert tio.describe_os_error(OSError(errno.EFBIG, "File too large"), path="out/frames.h5") == (
@@ -407,14 +407,14 @@ def test_sigterm_stops_a_run_like_sigint(tmp_path, monkeypatch, capsys):
         raise Escaped
 
     pending = []
-    update = results.Progress.update
+    update = output.Progress.update
 
     def signalling_update(self, n=1, **postfix):
         update(self, n, **postfix)
         if pending:  # the signal arrives after the first load step
             os.kill(os.getpid(), pending.pop())
 
-    monkeypatch.setattr(results.Progress, "update", signalling_update)
+    monkeypatch.setattr(output.Progress, "update", signalling_update)
     prev = signal.signal(signal.SIGTERM, fallback)
     try:
         got = {}
@@ -425,7 +425,7 @@ def test_sigterm_stops_a_run_like_sigint(tmp_path, monkeypatch, capsys):
             cap = capsys.readouterr()
             assert signal.getsignal(signal.SIGTERM) is fallback  # restored after the command
             res = read_results(tmp_path / name / "results.h5")
-            state = results.load_state(tmp_path / name / "state.h5")
+            state = output.load_state(tmp_path / name / "state.h5")
             got[name] = (code, "interrupted" in cap.out, res["status"], res["times"].tolist(), state["step"], sorted(os.listdir(tmp_path / name)))
             assert np.allclose(state["x"], res["positions"][-1])
     finally:
@@ -461,7 +461,7 @@ def test_kill_pid_on_tissuejax_run_writes_the_last_state(tmp_path, delay):
     assert p.returncode == EXIT_INTERRUPTED, (p.returncode, stderr[-3000:])
     res = read_results(out / "results.h5")
     assert res["status"] == "interrupted" and res["times"].size < 2001
-    assert results.load_state(out / "state.h5")["step"] >= 0
+    assert output.load_state(out / "state.h5")["step"] >= 0
     assert _leftovers(out) == [] and "interrupted" in stdout
 
 
@@ -515,7 +515,7 @@ def test_file_size_limit_stops_the_run_and_keeps_the_state(tmp_path):
     assert "[EFBIG]; raise the limit (ulimit -f unlimited)" in last and f"saved in {out}: results.h5 (status \"failed\"" in last and "state.h5 (the last good state)" in last
     assert "slab_indentation: failed" in p.stdout and "Traceback" not in p.stderr
     res = read_results(out / "results.h5")
-    state = results.load_state(out / "state.h5")
+    state = output.load_state(out / "state.h5")
     assert res["status"] == "failed" and "the run stopped after" in res["message"] and "file too large" in res["message"]
     assert res["attrs"]["run_id"] == state["attrs"]["run_id"] and res["attrs"]["state_file"] == "state.h5" and "frames_file" not in res["attrs"]
     assert 1 <= res["times"].size < 11 and state["t"] == res["times"][-1] and np.isfinite(state["x"]).all()

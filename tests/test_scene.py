@@ -15,7 +15,7 @@ import pytest
 
 from tissuejax import io as tio
 from tissuejax import mesh as tm
-from tissuejax import results
+from tissuejax import output
 from tissuejax import scene as sc
 from tissuejax.cli import DEMO_SMALL, main
 from tissuejax.models import fem
@@ -311,7 +311,7 @@ def test_quasistatic_indentation_end_to_end(tmp_path):
         frames = [r.read_data(k) for k in range(r.num_steps)]
     assert r.num_steps == 11 and points.shape == (9 * 9 * 5, 3) and cells[0].type == "tetra"
     assert {"u", "contact_force"} <= set(frames[-1][1]) and np.abs(frames[5][1]["u"]).max() > 1e-3
-    res = results.read_results(out / "results.h5")
+    res = output.read_results(out / "results.h5")
     assert res["status"] == "completed" and res["tool_names"] == ["sphere"]
     assert np.allclose(res["times"], np.linspace(0.0, 2.0, 11)) and res["positions"].shape == (11, 405, 3)
     depth, force = res["outputs"]["sphere_depth"], res["outputs"]["sphere_force"]
@@ -332,7 +332,7 @@ def test_quasistatic_indentation_end_to_end(tmp_path):
 
 def test_static_frames_per_load_step(tmp_path):
     summary = sc.run_scene(sc.load_scene(BEAM, ["solver.load_steps=2", "output.xdmf=false"]), tmp_path, progress=False)
-    res = results.read_results(tmp_path / "results.h5")
+    res = output.read_results(tmp_path / "results.h5")
     assert summary["status"] == "completed" and np.allclose(res["times"], [0.0, 0.5, 1.0])
     tip = res["outputs"]["tip_deflection"]
     assert tip[0] == 0.0 and tip[2] < tip[1] < 0.0
@@ -342,9 +342,9 @@ def test_diverging_scene_stops_with_its_last_good_state(tmp_path):
     scene = sc.load_scene(BEAM, DIVERGE + ["solver.load_steps=2"])
     summary = sc.run_scene(scene, tmp_path, progress=False)
     assert summary["status"] == "diverged" and "diverged" in summary["message"]
-    state = results.load_state(tmp_path / "state.h5")
+    state = output.load_state(tmp_path / "state.h5")
     assert state["step"] == 0 and np.allclose(state["x"], tm.beam((4, 2, 2)).nodes)  # the rest state: nothing converged
-    res = results.read_results(tmp_path / "results.h5")
+    res = output.read_results(tmp_path / "results.h5")
     assert res["status"] == "diverged" and res["message"] == summary["message"] and res["times"].tolist() == [0.0]
     assert (tmp_path / "frames.xdmf").exists()  # the frames so far
 
@@ -353,18 +353,18 @@ def test_ctrl_c_stops_with_the_frames_so_far(tmp_path, monkeypatch):
     def interrupt(self, n=1, **postfix):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(results.Progress, "update", interrupt)  # Ctrl-C right after the first load step
+    monkeypatch.setattr(output.Progress, "update", interrupt)  # Ctrl-C right after the first load step
     summary = sc.run_scene(sc.load_scene(BEAM, ["solver.load_steps=2"]), tmp_path, progress=False)
     assert summary["status"] == "interrupted" and summary["frames"] == 2
-    res = results.read_results(tmp_path / "results.h5")
+    res = output.read_results(tmp_path / "results.h5")
     assert res["status"] == "interrupted" and np.allclose(res["times"], [0.0, 0.5])
-    state = results.load_state(tmp_path / "state.h5")
+    state = output.load_state(tmp_path / "state.h5")
     assert state["step"] == 1 and np.allclose(state["x"], res["positions"][-1])
 
 
 def test_implicit_dynamics_runs(tmp_path):
     summary = sc.run_scene(sc.builtin("beam_dynamics", SMALL["beam_dynamics"] + ["output.xdmf=false", "output.plot=false"]), tmp_path, progress=False)
-    res = results.read_results(tmp_path / "results.h5")
+    res = output.read_results(tmp_path / "results.h5")
     assert summary["status"] == "completed" and res["times"].shape == (4,)
     tip = res["outputs"]["tip_deflection"]
     assert tip[0] == 0.0 and np.all(np.diff(tip) < 0)  # falling from rest

@@ -404,10 +404,10 @@ def test_diverging_static_solve_raises_and_saves_last_good_state(tmp_path):
         static.solve_static(system, p, x0, options=opts, load_steps=1, max_halvings=2)
     good = e.value.state  # the solver writes no file: the caller saves the state it carries
     assert np.all(np.isfinite(good["x"])) and 0.0 <= good["t"] < 1.0 and good["step"] == 0
-    from tissuejax import results
+    from tissuejax import output
 
-    assert results.save_failure(path, e.value) == path and e.value.path == path
-    st = results.load_state(path)
+    assert output.save_failure(path, e.value) == path and e.value.path == path
+    st = output.load_state(path)
     np.testing.assert_allclose(st["x"], good["x"])
     assert st["t"] == good["t"] and "static solve failed at load factor" in st["reason"]
 

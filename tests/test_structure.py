@@ -179,10 +179,10 @@ def test_ruff_lint_is_clean():
 
 #: layer -> package parts it must not import (a lower layer never reaches up)
 FORBIDDEN = {
-    "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.solvers", "tissuejax.scene", "tissuejax.results"),
-    "tissuejax.materials": ("tissuejax.models", "tissuejax.solvers", "tissuejax.scene", "tissuejax.results"),
-    "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.results", "tissuejax.batch", "tissuejax.haptics"),
-    "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.results", "tissuejax.lem", "tissuejax.identify",
+    "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
+    "tissuejax.materials": ("tissuejax.models", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
+    "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.output", "tissuejax.batch", "tissuejax.haptics"),
+    "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.output", "tissuejax.lem", "tissuejax.identify",
                           "tissuejax.haptics", "tissuejax.batch", "tissuejax.studies"),
 }
 

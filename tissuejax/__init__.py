@@ -31,12 +31,17 @@ from .version import __version__
 
 #: subpackages imported on first use (``tissuejax.haptics`` etc.), so that ``import tissuejax``
 #: stays light: a user of the FEM energies never loads the haptic loop or the Dask sweep code
-LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "results", "recording")
+LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "output", "recording")
+#: former names of subpackages, still reachable as attributes (``tissuejax.results`` is
+#: :mod:`tissuejax.output`; the module ``tissuejax.results`` itself is gone)
+LAZY_ALIASES = {"results": "output"}
 
 
 def __getattr__(name: str):
     if name in LAZY_SUBPACKAGES:
         return _importlib.import_module(f"{__name__}.{name}")
+    if name in LAZY_ALIASES:
+        return _importlib.import_module(f"{__name__}.{LAZY_ALIASES[name]}")
     raise AttributeError(f"module 'tissuejax' has no attribute {name!r}")
 
 

@@ -180,7 +180,7 @@ import numpy as np
 from pydantic import BeforeValidator, model_validator
 
 from .errors import SweepError
-from . import results, tools
+from . import output, tools
 from . import interrupts
 from . import scene as sc
 from .scene import keys, schema
@@ -911,7 +911,7 @@ def _run_single(built: sc.Built) -> dict:
     rec = sc.Recorder(built, None)
     status, message = "completed", ""
     try:
-        with results.Progress(None, enabled=False) as bar:
+        with output.Progress(None, enabled=False) as bar:
             sc.RUNNERS[built.scene.solver.type](built, rec, bar)
     except SolverError as err:
         status, message = "failed", str(err)
@@ -1020,7 +1020,7 @@ def _create_file(path: Path, sweep: Sweep) -> None:
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "sweep": sweep.name, "scene": sweep.scene_source,
-                            "fingerprint": sweep.fingerprint(), "n_scenarios": n, "mode": sweep.mode, **results.provenance_attrs()})
+                            "fingerprint": sweep.fingerprint(), "n_scenarios": n, "mode": sweep.mode, **output.provenance_attrs()})
             s = h5py.string_dtype()
             f.create_dataset("sweep_text", data=sweep.text, dtype=s)
             f.create_dataset("scene_text", data=sweep.scene_text, dtype=s)
@@ -1121,7 +1121,7 @@ def read_batch(path: str | os.PathLike) -> dict[str, Any]:
     with h5py.File(path, "r") as f:
         if f.attrs.get("format") != FORMAT:
             raise SweepError(f"{path} is not a tissuejax batch results file")
-        out = results.read_tree(f)
+        out = output.read_tree(f)
         out["attrs"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
     return out
 
@@ -1427,7 +1427,7 @@ def run_sweep(
         if on_chunk is not None:
             on_chunk(res["info"]["number"], res["rows"])
 
-    with results.Progress(len(pending), f"batch {sweep.name}", enabled=progress, unit="scenario") as bar:
+    with output.Progress(len(pending), f"batch {sweep.name}", enabled=progress, unit="scenario") as bar:
         try:
             if dask is None and (n_threads == 1 or len(payloads) <= 1):
                 for p in payloads:

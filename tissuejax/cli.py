@@ -222,7 +222,7 @@ def _schema(args: argparse.Namespace) -> int:
     if args.out is None:
         sys.stdout.write(text)
         return EXIT_OK
-    from tissuejax.results import check_output_file
+    from tissuejax.output import check_output_file
 
     out = check_output_file(Path(args.out), "schema file (--out)")
     with atomic_path(out) as tmp:
@@ -257,11 +257,11 @@ def _demo(args: argparse.Namespace) -> int:
 def _batch(args: argparse.Namespace) -> int:
     """``tissuejax batch``: run a parameter sweep into one HDF5 file (tissuejax.batch).  A kill
     (SIGTERM, see :func:`main`) stops it like Ctrl-C: the committed chunks stay."""
-    from tissuejax import batch, results
+    from tissuejax import batch, output
 
     sweep = batch.load_sweep(args.sweep, chunk=args.chunk)
     out = Path(args.out) if args.out else Path("tissuejax-batch") / f"{sweep.name}.h5"
-    results.check_output_file(out, "sweep results file (--out)")  # before any scenario runs
+    output.check_output_file(out, "sweep results file (--out)")  # before any scenario runs
     try:
         summary = batch.run_sweep(sweep, out, resume=args.resume, overwrite=args.overwrite, loop=args.loop,
                                   dask=args.dask, workers=args.workers, threads=args.threads, progress=not args.no_progress)
@@ -304,7 +304,7 @@ def _haptic(args: argparse.Namespace) -> int:
     sets = list(args.set or []) + ([f"loop.physics_backend={args.physics_backend}"] if getattr(args, "physics_backend", None) else [])
     hs = hcfg.load_haptic_scene(args.scene, sets, args.physics_set or [])
     out = Path(args.out) if args.out else Path("tissuejax-out") / f"haptic-{hs.name}"
-    from tissuejax.results import check_output_dir
+    from tissuejax.output import check_output_dir
 
     check_output_dir(out)  # before the physics is built and the device started (exit 5)
     try:
@@ -433,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
         enable_x64()
     from tissuejax.io import describe_os_error, os_error_text
     from tissuejax.mesh import MeshError
-    from tissuejax.results import OutputError
+    from tissuejax.output import OutputError
 
     from tissuejax import interrupts
 

@@ -139,7 +139,7 @@ def _enable_cache() -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .results import check_output_dir
+    from .output import check_output_dir
 
     out = Path(args.out) if args.out else Path("tissuejax-fit") / args.model
     check_output_dir(out)  # before the (long) fit: an unwritable --out or a file there is exit 5

@@ -38,7 +38,7 @@ unknown keys are errors that list the valid ones (and suggest the closest).
 
 Outputs of :func:`run_haptic` (in the output directory): ``stats.json`` (the
 :meth:`~tissuejax.haptics.loop.HapticRun.statistics`), ``haptic.h5`` (the 1 kHz series, a
-:func:`tissuejax.results.write_results` file: times, rendered force as ``/tools/forces``
+:func:`tissuejax.output.write_results` file: times, rendered force as ``/tools/forces``
 (F,1,3), device position, ``/outputs/penetration`` [m], ``stiffness`` [N/m], ``model_age``
 [s], ``latency`` [s], ``work`` [s], ``snapshot``), ``physics.h5`` (per physics step: full-model
 force, local-model prediction, stiffness, solver statistics), ``plot.png`` (force, penetration,
@@ -282,16 +282,16 @@ def _plot(run, path: Path) -> Path | None:
 
 def write_outputs(run, out: Path, *, name: str, text: str = "", params: dict | None = None) -> dict[str, str]:
     """Write stats.json, haptic.h5, physics.h5 and plot.png (module docstring) as one unit
-    (:class:`tissuejax.results.RunFolder`: all staged, then published with ``haptic.h5``
+    (:class:`tissuejax.output.RunFolder`: all staged, then published with ``haptic.h5``
     last; the files of an earlier session that this one does not write, e.g. its
     physics.h5, are removed; temporaries of killed sessions are cleaned up).  Both HDF5
     files carry the session's ``run_id`` and ``haptic.h5`` names ``physics.h5`` as its
-    companion, so :func:`~tissuejax.results.read_results` refuses a mixed pair.  Raises
-    :class:`~tissuejax.results.OutputError` for a folder that cannot be written and
+    companion, so :func:`~tissuejax.output.read_results` refuses a mixed pair.  Raises
+    :class:`~tissuejax.output.OutputError` for a folder that cannot be written and
     ``OSError`` for a failing write (nothing is published then)."""
-    from .. import results
+    from .. import output
 
-    folder = results.RunFolder(out, ("stats.json", "physics.h5", "plot.png", "haptic.h5"), entry="haptic.h5")
+    folder = output.RunFolder(out, ("stats.json", "physics.h5", "plot.png", "haptic.h5"), entry="haptic.h5")
     out = folder.path
     with folder:  # aborts (removes the staged files) when a writer raises
         stats = run.statistics()
@@ -301,14 +301,14 @@ def write_outputs(run, out: Path, *, name: str, text: str = "", params: dict | N
         ph = run.physics
         if len(ph["t_wall"]):
             with folder.stage("physics.h5") as tmp:
-                results.write_results(
+                output.write_results(
                     tmp, times=ph["t_wall"], tool_forces=np.asarray(ph["force"])[:, None, :], tool_positions=np.asarray(ph["x_tool"])[:, None, :], tool_names=["tool"],
                     solver_stats={"iterations": ph["iterations"], "converged": ph["converged"], "step_time": ph["step_time"]},
                     outputs={"t_sim": ph["t_sim"], "force_local": np.asarray(ph["force_local"]), "stiffness": ph["stiffness"]},
                     params=params or {}, scene_text=text, message="physics steps of the haptic loop", run_id=folder.run_id,
                 )
         with folder.stage("haptic.h5") as tmp:
-            results.write_results(
+            output.write_results(
                 tmp, times=run.t, tool_forces=run.force[:, None, :], tool_positions=run.x[:, None, :], tool_names=["device"],
                 outputs={"device_position": run.x, "penetration": np.minimum(run.d, 0.0), "distance": run.d, "stiffness": run.k, "model_age": run.age,
                          "latency": run.latency, "work": run.work, "snapshot": run.seq},

@@ -48,9 +48,10 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 import numpy as np
 
-from .. import results, tools
+from .. import tools
 from .. import interrupts
 from .. import scene as sc
+from ..output import Progress, RunFolder, XdmfSeriesWriter, plot_series
 from . import schema
 from ..solvers.static import SolverError
 from . import geometry as geo
@@ -249,11 +250,11 @@ def _frames(scene: sc.Scene) -> list[tuple[float, float]]:
 def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: bool = True, *, phase_hook=None) -> dict[str, Any]:
     """Run a long-element scene and write its outputs (module docstring); returns the summary
     dict of :func:`tissuejax.scene.run_scene`.  The folder is checked before the build and
-    published as a unit, file-system failures end in :class:`~tissuejax.results.OutputError`
+    published as a unit, file-system failures end in :class:`~tissuejax.output.OutputError`
     after saving what is still possible, and ``phase_hook`` is called at each write phase,
     all as in :func:`tissuejax.scene.run_scene`."""
     t0 = time.perf_counter()
-    folder = results.RunFolder(out_dir, sc.RUN_FILES, entry=sc.FILES["results"], phase_hook=phase_hook)  # before the build
+    folder = RunFolder(out_dir, sc.RUN_FILES, entry=sc.FILES["results"], phase_hook=phase_hook)  # before the build
     built = scene if isinstance(scene, LEMBuilt) else build(scene)
     scene = built.scene
     ls = scene.bodies[0].lem
@@ -268,7 +269,7 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
     points = _frames(scene)
     opts = dict(baseline=ls.baseline, max_contacts=ls.max_contacts, max_iter=ls.max_iter, min_alignment=ls.min_alignment)
     try:
-        with results.Progress(len(points), scene.name, enabled=progress, unit="step") as bar:
+        with Progress(len(points), scene.name, enabled=progress, unit="step") as bar:
             for k, (t, s) in enumerate(points):
                 f = 1.0
                 if scene.gravity is not None:
@@ -326,18 +327,18 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
     def frames() -> bool:
         if not (nf and o.xdmf):
             return False
-        with results.XdmfSeriesWriter(folder.path / sc.FILES["xdmf"], body.surface, run_id=folder.run_id, opener=folder.stage_path) as w:
+        with XdmfSeriesWriter(folder.path / sc.FILES["xdmf"], body.surface, run_id=folder.run_id, opener=folder.stage_path) as w:
             for t, x in zip(rec["t"], rec["x"]):
                 w.write(t, x)
         return True
 
     def plot(tmp: Path) -> None:
         if depth is not None:
-            results.plot_series(tmp, 1e3 * depth, {f"{built.tool_name} force [N]": force}, "indentation depth [mm]",
+            plot_series(tmp, 1e3 * depth, {f"{built.tool_name} force [N]": force}, "indentation depth [mm]",
                                 "tool force along the indentation [N]", scene.name)
         else:
             xs = np.asarray(rec["s"] if scene.kind == "static" else rec["t"])
-            results.plot_series(tmp, xs, {"pressure ΔP [Pa]": outputs["pressure"]},
+            plot_series(tmp, xs, {"pressure ΔP [Pa]": outputs["pressure"]},
                                 "load factor s [-]" if scene.kind == "static" else "time [s]", "fluid pressure [Pa]", scene.name)
 
     kw = None

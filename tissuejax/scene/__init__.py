@@ -121,10 +121,10 @@ Ramps (``ramp = ...``, for displacements, gravity and loads)
 
 Outputs of :func:`run_scene` in its directory: ``frames.xdmf`` + ``frames.h5`` (ParaView;
 displacement ``u`` and, with tools, ``contact_force`` per node), ``results.h5``
-(:func:`tissuejax.results.write_results` schema: positions, tool forces and positions,
+(:func:`tissuejax.output.write_results` schema: positions, tool forces and positions,
 per-frame solver statistics, probes, parameters, the scene text, the status), ``plot.png``
 (tool force against indentation depth, else the first probe against time or load) and, when
-a run diverges or is interrupted, ``state.h5`` (:func:`tissuejax.results.save_state`).
+a run diverges or is interrupted, ``state.h5`` (:func:`tissuejax.output.save_state`).
 """
 
 

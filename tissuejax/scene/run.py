@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import interrupts
 from .. import io as tio
-from .. import results, tools
+from .. import output, tools
 from ..solvers import dynamic, newton
 from ..solvers.static import SolverError
 from .spec import FILES, RUN_FILES, Scene, SolverSpec
@@ -75,7 +75,7 @@ class _Stats:
 class Recorder:
     """Collects frames (and streams them to the XDMF series) during a run."""
 
-    def __init__(self, built: Built, folder: results.RunFolder | None):
+    def __init__(self, built: Built, folder: output.RunFolder | None):
         """``folder`` None: frames are only collected in memory (no XDMF stream; batch)."""
         self.built, self.folder = built, folder
         self.times: list[float] = []
@@ -87,7 +87,7 @@ class Recorder:
         self.stats: dict[str, list[Any]] = {}
         self.last: dict[str, Any] | None = None
         self.xdmf_error: OSError | None = None
-        self.xdmf = (results.XdmfSeriesWriter(folder.path / FILES["xdmf"], built.mesh, run_id=folder.run_id, opener=folder.stage_path)
+        self.xdmf = (output.XdmfSeriesWriter(folder.path / FILES["xdmf"], built.mesh, run_id=folder.run_id, opener=folder.stage_path)
                      if built.scene.output.xdmf and folder is not None else None)
         self.X = np.asarray(built.mesh.nodes)
 
@@ -164,7 +164,7 @@ def _params_tree(params: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _run_static(built: Built, rec: Recorder, bar: results.Progress) -> None:
+def _run_static(built: Built, rec: Recorder, bar: output.Progress) -> None:
     """Static and quasistatic scenes: a path of equilibria (t_k, s_k), each reached from the
     previous one; a failed solve is retried as two half steps (up to solver.halvings levels)."""
     scene, s = built.scene, built.scene.solver
@@ -303,7 +303,7 @@ def _implicit_segment(step: Callable, state: dynamic.State, h: float, levels: in
     return end, i1 + i2
 
 
-def _run_implicit(built: Built, rec: Recorder, bar: results.Progress) -> None:
+def _run_implicit(built: Built, rec: Recorder, bar: output.Progress) -> None:
     scene, s = built.scene, built.scene.solver
     dt = built.x_rest.dtype
     state = built.state0
@@ -333,7 +333,7 @@ def _run_implicit(built: Built, rec: Recorder, bar: results.Progress) -> None:
         bar.update(1, t=float(state.t), iters=infos[-1].iterations)
 
 
-def _run_explicit(built: Built, rec: Recorder, bar: results.Progress) -> None:
+def _run_explicit(built: Built, rec: Recorder, bar: output.Progress) -> None:
     scene = built.scene
     dt = built.x_rest.dtype
     state = built.state0
@@ -354,7 +354,7 @@ def _run_explicit(built: Built, rec: Recorder, bar: results.Progress) -> None:
         bar.update(n, t=float(state.t))
 
 
-def _run_ode(built: Built, rec: Recorder, bar: results.Progress) -> None:
+def _run_ode(built: Built, rec: Recorder, bar: output.Progress) -> None:
     import diffrax
 
     from .solvers import ode
@@ -404,7 +404,7 @@ def _plot(built: Built, rec: Recorder, path: Path) -> Path | None:
     if curves:
         xs = next(iter(curves.values()))[0]
         if len(curves) == 1 or all(np.allclose(c[0], xs) for c in curves.values()):
-            return results.plot_series(path, 1e3 * xs, {f"{k} force [N]": c[1] for k, c in curves.items()},
+            return output.plot_series(path, 1e3 * xs, {f"{k} force [N]": c[1] for k, c in curves.items()},
                                        "indentation depth [mm]", "tool force along the indentation [N]", built.scene.name)
     x = np.asarray(rec.loads if built.scene.kind == "static" else rec.times)
     xlabel = "load factor s [-]" if built.scene.kind == "static" else "time [s]"
@@ -413,12 +413,12 @@ def _plot(built: Built, rec: Recorder, path: Path) -> Path | None:
         y = np.asarray(rec.probes[pr.name])
         unit = {"reaction": "N", "energy": "J"}.get(pr.type, "m")
         ys = {f"{pr.name} {c} [{unit}]": y[:, i] for i, c in enumerate("xyz")} if y.ndim == 2 else {f"{pr.name} [{unit}]": y}
-        return results.plot_series(path, x, ys, xlabel, pr.name, built.scene.name)
+        return output.plot_series(path, x, ys, xlabel, pr.name, built.scene.name)
     if built.tools:
         F = np.linalg.norm(np.asarray(rec.tool_forces), axis=2)
-        return results.plot_series(path, x, {f"|{bt.name} force| [N]": F[:, i] for i, bt in enumerate(built.tools)}, xlabel, "tool force [N]", built.scene.name)
+        return output.plot_series(path, x, {f"|{bt.name} force| [N]": F[:, i] for i, bt in enumerate(built.tools)}, xlabel, "tool force [N]", built.scene.name)
     u = [np.max(np.linalg.norm(p - rec.X, axis=1)) for p in rec.positions]
-    return results.plot_series(path, x, {"max |u| [m]": np.asarray(u)}, xlabel, "largest displacement [m]", built.scene.name)
+    return output.plot_series(path, x, {"max |u| [m]": np.asarray(u)}, xlabel, "largest displacement [m]", built.scene.name)
 
 
 def _stack(values: list, tail: tuple[int, ...] = ()) -> np.ndarray:
@@ -442,17 +442,17 @@ def _io_status(status: str, message: str, errors: Sequence[tuple[str, OSError]])
     return "failed", (f"{message}; " if message else "") + what
 
 
-def publish_run(folder: results.RunFolder, status: str, message: str, *, errors: list[tuple[str, OSError]],
+def publish_run(folder: output.RunFolder, status: str, message: str, *, errors: list[tuple[str, OSError]],
                 frames: Callable[[], bool] | None = None, plot: Callable[[Path], Any] | None = None,
                 good: Mapping[str, Any] | None = None, results_kw: Mapping[str, Any] | None = None,
                 positions: Any = None) -> tuple[dict[str, str], str | None, str, str]:
     """Stage a run's files into ``folder`` and commit them (the commit order of
-    :class:`~tissuejax.results.RunFolder`); shared by the FEM and the long-element runners.
+    :class:`~tissuejax.output.RunFolder`); shared by the FEM and the long-element runners.
 
     ``frames()`` stages the XDMF pair (returns False when there are no frames); ``plot(tmp)``
     writes the PNG to ``tmp`` (may write nothing); ``good`` the last good state (``t`` [s],
     ``x`` (N, 3) [m], optional ``v``, ``step``), saved to ``state.h5`` when the run did not
-    complete; ``results_kw`` the :func:`~tissuejax.results.write_results` arguments except
+    complete; ``results_kw`` the :func:`~tissuejax.output.write_results` arguments except
     ``positions``, status, message and the run id; ``positions`` (F, N, 3) [m] or None.
     Every ``OSError`` of a writer is appended to ``errors`` (what, error) and the run goes on
     with the files still possible: frames first (their temporaries are removed on failure,
@@ -480,7 +480,7 @@ def publish_run(folder: results.RunFolder, status: str, message: str, *, errors:
     if st != "completed" and good:
         try:
             with folder.stage(FILES["state"]) as tmp:
-                results.save_state(tmp, t=good.get("t", 0.0), x=good["x"], v=good.get("v"), step=good.get("step", 0), reason=msg, run_id=folder.run_id)
+                output.save_state(tmp, t=good.get("t", 0.0), x=good["x"], v=good.get("v"), step=good.get("step", 0), reason=msg, run_id=folder.run_id)
             kinds["state"] = FILES["state"]
         except OSError as err:
             errors.append((f"the last good state ({FILES['state']})", _blame(err, folder.final(FILES["state"]))))
@@ -491,7 +491,7 @@ def publish_run(folder: results.RunFolder, status: str, message: str, *, errors:
             st, msg = _io_status(status, message, errors)
             try:
                 with folder.stage(FILES["results"]) as tmp:
-                    results.write_results(tmp, positions=pos, status=st, message=msg, run_id=folder.run_id, run_files=run_files, **results_kw)
+                    output.write_results(tmp, positions=pos, status=st, message=msg, run_id=folder.run_id, run_files=run_files, **results_kw)
                 kinds["results"] = FILES["results"]
                 break
             except OSError as err:
@@ -507,7 +507,7 @@ def publish_run(folder: results.RunFolder, status: str, message: str, *, errors:
     return files, files.get("state"), st, msg
 
 
-def io_failure(folder: results.RunFolder, errors: Sequence[tuple[str, OSError]], summary: dict[str, Any]) -> results.OutputError:
+def io_failure(folder: output.RunFolder, errors: Sequence[tuple[str, OSError]], summary: dict[str, Any]) -> output.OutputError:
     """The error a runner raises after :func:`publish_run` met file-system failures: the first
     failure, then what was saved all the same."""
     what, err = errors[0]
@@ -521,7 +521,7 @@ def io_failure(folder: results.RunFolder, errors: Sequence[tuple[str, OSError]],
     saved += [Path(files[k]).name for k in ("xdmf", "xdmf_data", "plot") if k in files]
     tail = f"saved in {folder.path}: {', '.join(saved)}" if saved else f"nothing could be saved in {folder.path}"
     more = f" (and {len(errors) - 1} more failure(s), listed in the results message)" if len(errors) > 1 else ""
-    return results.OutputError(f"{what} could not be written: {tio.describe_os_error(err)}{more}; {tail}",
+    return output.OutputError(f"{what} could not be written: {tio.describe_os_error(err)}{more}; {tail}",
                                code=tio.os_errno(err), filename=err.filename, saved=files, summary=summary)
 
 
@@ -555,17 +555,17 @@ def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool =
     run with status "diverged", its last good state saved; Ctrl-C (or SIGTERM through the
     CLI) stops it with status "interrupted" and the frames so far.
 
-    The folder is checked before the scene is built (:func:`tissuejax.results.check_output_dir`:
-    :class:`~tissuejax.results.OutputError` for a file in its place or a folder that cannot be
+    The folder is checked before the scene is built (:func:`tissuejax.output.check_output_dir`:
+    :class:`~tissuejax.output.OutputError` for a file in its place or a folder that cannot be
     written) and cleared of the temporaries of killed runs; the outputs are staged and
-    published as a unit (:class:`~tissuejax.results.RunFolder`: results.h5 last, stale files
+    published as a unit (:class:`~tissuejax.output.RunFolder`: results.h5 last, stale files
     of an earlier run such as its state.h5 removed), so a kill at any moment leaves a folder
-    that :func:`~tissuejax.results.read_results` either reads as one run or refuses.  A
+    that :func:`~tissuejax.output.read_results` either reads as one run or refuses.  A
     file-system failure (disk full, a file-size limit) stops the run; the frames' temporaries
     are removed, the state and the results (without positions if need be) are still saved
-    with status "failed", and :class:`~tissuejax.results.OutputError` is raised (its
+    with status "failed", and :class:`~tissuejax.output.OutputError` is raised (its
     ``summary`` and ``saved`` say what was written).  ``phase_hook(name)``: called at each
-    write phase (:class:`~tissuejax.results.RunFolder`, plus ``"frame:<k>"`` after frame k)."""
+    write phase (:class:`~tissuejax.output.RunFolder`, plus ``"frame:<k>"`` after frame k)."""
     t0 = time.perf_counter()
     if not isinstance(scene, Built):
         kind = kind_of_scene(scene) if isinstance(scene, Scene) else kind_of_built(scene)  # e.g. long-element scenes
@@ -573,7 +573,7 @@ def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool =
             return kind.run(scene, out_dir, progress=progress, phase_hook=phase_hook)
         if not isinstance(scene, Scene):
             raise TypeError(f"run_scene takes a Scene or a built scene, got {type(scene).__name__}")
-    folder = results.RunFolder(out_dir, RUN_FILES, entry=FILES["results"], phase_hook=phase_hook)  # before the (costly) build
+    folder = output.RunFolder(out_dir, RUN_FILES, entry=FILES["results"], phase_hook=phase_hook)  # before the (costly) build
     built = scene if isinstance(scene, Built) else build(scene)
     scene = built.scene
     rec = Recorder(built, folder)
@@ -581,7 +581,7 @@ def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool =
     errors: list[tuple[str, OSError]] = []
     try:
         try:
-            with results.Progress(_progress_total(built), scene.name, enabled=progress, unit="step") as bar:
+            with output.Progress(_progress_total(built), scene.name, enabled=progress, unit="step") as bar:
                 RUNNERS[scene.solver.type](built, rec, bar)
             message = f"completed {rec.n_frames} frames"
         except BaseException as err:
@@ -610,7 +610,7 @@ def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool =
     return summary
 
 
-def _write_outputs(built: Built, rec: Recorder, folder: results.RunFolder, status: str, message: str, good: Mapping[str, Any] | None,
+def _write_outputs(built: Built, rec: Recorder, folder: output.RunFolder, status: str, message: str, good: Mapping[str, Any] | None,
                    errors: list[tuple[str, OSError]]) -> tuple[dict[str, str], str | None, str, str]:
     o = built.scene.output
     nt = len(built.tools)

@@ -67,7 +67,7 @@ del _k
 
 #: output file names inside the run directory
 FILES = {"xdmf": "frames.xdmf", "xdmf_data": "frames.h5", "results": "results.h5", "plot": "plot.png", "state": "state.h5"}
-#: the run files in publish order (tissuejax.results.RunFolder): the frames' data before their
+#: the run files in publish order (tissuejax.output.RunFolder): the frames' data before their
 #: index, results.h5 (the entry: present only when the whole set is one run's) last
 RUN_FILES = (FILES["xdmf_data"], FILES["xdmf"], FILES["plot"], FILES["state"], FILES["results"])
 

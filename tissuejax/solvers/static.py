@@ -108,7 +108,7 @@ def solve_static(
     them); ``x_fixed`` prescribed targets (N,3) at full load; ``load_steps`` initial number of
     equal increments; an increment whose Newton solve fails is halved up to ``max_halvings``
     times.  On final failure raises :class:`SolverError` with the last good state
-    (``err.state``; the caller saves it, e.g. :func:`tissuejax.results.save_failure`)."""
+    (``err.state``; the caller saves it, e.g. :func:`tissuejax.output.save_failure`)."""
     if x0 is None:
         raise ValueError("solve_static needs the start positions x0 (N,3), e.g. jnp.asarray(mesh.nodes)")
     x0 = jnp.asarray(x0)

@@ -42,7 +42,7 @@ import numpy as np
 
 from .. import mesh as tmesh
 from ..precision import require_x64
-from .. import results
+from .. import output
 from .. import scene as tscene
 from .. import terms
 from ..models import fem, springs
@@ -161,7 +161,7 @@ def _run_scene(raw: dict) -> tuple[str, str, dict | None, float]:
         res = None
         p = Path(d) / "results.h5"
         if p.is_file():
-            res = results.read_results(p)
+            res = output.read_results(p)
         return summ["status"], summ["message"], res, time.perf_counter() - t0
 
 
