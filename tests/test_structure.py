@@ -181,14 +181,14 @@ def test_ruff_lint_is_clean():
 FORBIDDEN = {
     "tissuejax.atomic": ("tissuejax",),  # a leaf, like version.py
     "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene",
-                       "tissuejax.results"),
+                       "tissuejax.output"),
     "tissuejax.linalg": ("tissuejax.models", "tissuejax.materials", "tissuejax.mesh", "tissuejax.solvers", "tissuejax.scene",
-                         "tissuejax.results"),
+                         "tissuejax.output"),
     "tissuejax.mesh": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene",
-                       "tissuejax.results"),
-    "tissuejax.materials": ("tissuejax.models", "tissuejax.solvers", "tissuejax.scene", "tissuejax.results"),
-    "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.results", "tissuejax.batch", "tissuejax.haptics"),
-    "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.results", "tissuejax.lem", "tissuejax.identify",
+                       "tissuejax.output"),
+    "tissuejax.materials": ("tissuejax.models", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
+    "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.output", "tissuejax.batch", "tissuejax.haptics"),
+    "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.output", "tissuejax.lem", "tissuejax.identify",
                           "tissuejax.haptics", "tissuejax.batch", "tissuejax.studies"),
 }
 
