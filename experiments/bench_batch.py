@@ -36,6 +36,7 @@ import jax  # noqa: E402
 
 import tissuejax  # noqa: E402,F401
 from tissuejax import batch  # noqa: E402
+from tissuejax.batch import execute, plan  # noqa: E402
 
 RES = {
     "small": ["body.0.mesh.n_xy=[8, 8]", "body.0.mesh.layers.0.cells=3"],
@@ -128,7 +129,7 @@ def main() -> None:
     # vmapped chunks: the warm-up runs one chunk's worth of the same sweep (compiles).  Each
     # path runs on one thread and on --threads threads of this process (chunks side by side:
     # a compiled call releases the GIL); the loop on one thread is the baseline.
-    probe_chunk = batch._plan(sw, list(range(sw.n_scenarios)), None if chunk == "auto" else chunk, False, None, args.threads)[1]["chunk"]
+    probe_chunk = plan._plan(sw, list(range(sw.n_scenarios)), None if chunk == "auto" else chunk, False, None, args.threads)[1]["chunk"]
     # (with one scenario no parameter varies, the varying-leaf split would differ and the
     # measured sweep would compile again: the warm-up has a chunk's worth)
     warm = batch.load_sweep(sweep_text(probe_chunk, args.res, str(probe_chunk)))
@@ -184,8 +185,8 @@ def main() -> None:
             # warm-up: one chunk on every worker (each worker process builds and compiles once)
             t0 = time.perf_counter()
             wsw = batch.load_sweep(sweep_text(kw["chunk"], args.res, str(kw["chunk"])))
-            payload = batch._plan(wsw, list(range(wsw.n_scenarios)), kw["chunk"], kw["loop"], None)[0][0]
-            client.gather([client.submit(batch._run_chunk, payload, workers=[a], pure=False) for a in addrs])
+            payload = plan._plan(wsw, list(range(wsw.n_scenarios)), kw["chunk"], kw["loop"], None)[0][0]
+            client.gather([client.submit(execute._run_chunk, payload, workers=[a], pure=False) for a in addrs])
             t_warm = time.perf_counter() - t0
             # the first run of the measured sweep itself is still slower on the workers (measured
             # 8.8 against 4.4 s for 64 loop scenarios): reported, then the sweep runs again
@@ -201,7 +202,7 @@ def main() -> None:
                  per_scenario_ms=round(1e3 * t_d / nd, 2), in_process_threads_per_scenario_ms=round(1e3 * t_local / nd, 2),
                  dask_minus_in_process_per_scenario_ms=round(1e3 * (t_d - t_local) / nd, 2))
         # the pure Dask cost of a chunk task: submit + run + gather of a no-op with the same payload
-        pl = batch._plan(swd, list(range(nd)), probe_chunk, False, None)[0]
+        pl = plan._plan(swd, list(range(nd)), probe_chunk, False, None)[0]
         t0 = time.perf_counter()
         for _ in range(5):
             client.gather([client.submit(_noop, p, pure=False) for p in pl])

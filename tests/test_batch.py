@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tissuejax import batch
+from tissuejax.batch import execute, plan
 from tissuejax import scene as sc
 
 COMMON = '''set = ["body.0.mesh.res=[6, 2, 2]", "solver.linear=\\"cg\\"", "solver.max_iter=12", "solver.halvings=1", "solver.load_steps=2"]'''
@@ -156,14 +157,14 @@ def test_threads_equal_one_thread_and_survive_interrupts(sweep, full, tmp_path):
 
 
 def test_thread_errors_propagate_and_bad_threads(sweep, tmp_path, monkeypatch):
-    real = batch._run_chunk
+    real = execute._run_chunk
 
     def broken(payload):
         if payload["number"] == 1:
             raise RuntimeError("chunk 1 broke")
         return real(payload)
 
-    monkeypatch.setattr(batch, "_run_chunk", broken)
+    monkeypatch.setattr(execute, "_run_chunk", broken)
     with pytest.raises(RuntimeError, match="chunk 1 broke"):
         batch.run_sweep(sweep, tmp_path / "e.h5", progress=False, threads=2)
     with h5py.File(tmp_path / "e.h5", "r") as f:  # what was committed stays, the broken chunk is not marked done
@@ -185,9 +186,9 @@ def test_static_step_calls_no_lapack_kernel():
     assert "lapack" in jax.jit(jax.numpy.linalg.eigh).lower(jax.numpy.eye(3)[None]).as_text()  # the check can see one
     b = sc.build(batch.load_sweep("slab_materials").scene(0))
     assert b.scene.solver.newton.project == "auto" and b.tools  # the PSD re-solve branch and contact are compiled in
-    leaves, treedef = batch._leaves(b)
+    leaves, treedef = plan.solver_leaves(b)
     names = tuple(t.name for t in b.tools)
-    fn = batch._step_fn(b.scene.solver.newton, treedef, (), len(leaves), names, False)
+    fn = execute._step_fn(b.scene.solver.newton, treedef, (), len(leaves), names, False)
     tnodes = tuple(jax.numpy.asarray(t.nodes, jax.numpy.int32) for t in b.tools)
     tweights = tuple(jax.numpy.asarray(t.weights, b.x_rest.dtype) for t in b.tools)
     ab = jax.numpy.asarray([0.0, 0.0], b.x_rest.dtype), jax.numpy.asarray([0.125, 1.0], b.x_rest.dtype)

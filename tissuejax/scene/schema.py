@@ -1163,7 +1163,7 @@ def _adapter(model: Any) -> Any:
 SCHEMAS: dict[str, str] = {
     "scene": "tissuejax.scene.schema:scene_file_types",
     "haptic": "tissuejax.haptics.schema:HapticFile",
-    "sweep": "tissuejax.batch:SweepFile",
+    "sweep": "tissuejax.batch.sweep:SweepFile",
     "geometry": "tissuejax.recording:GeometryFile",
 }
 """file kind → ``module:name`` of its top-level table (or of a function returning the type);
