@@ -874,6 +874,9 @@ def test_lumped_mass(small):
     p = fem.make_params(slab, rho={"a": 900.0, "b": 1100.0})
     ms = fem.lumped_mass(fem.make_body(slab), p.rho)
     assert float(jnp.sum(ms)) == pytest.approx(0.01 * (900.0 * 0.01 + 1100.0 * 0.02), rel=1e-13)
+    # the host lumping of the scene builder (Mesh.lumped) is the same row sum, node by node
+    np.testing.assert_allclose(slab.lumped(np.asarray(p.rho)), np.asarray(ms), rtol=1e-13)
+    np.testing.assert_allclose(mesh.lumped(), m / 1000.0, rtol=1e-13)
 
 
 # ----------------------------------------------------------------------------------------

@@ -289,6 +289,16 @@ class Mesh:
         """Rest volume of each tetrahedron [m³] (all positive)."""
         return tet_signed_volumes(self.nodes, self.tets)
 
+    def lumped(self, per_tet=1.0) -> np.ndarray:
+        """Row-sum lumping of a per-element density onto the nodes, (N,): m_a = Σ_{e ∋ a} w_e V_e / 4
+        (``per_tet`` scalar or (T,); a density ρ [kg/m³] gives the lumped masses [kg], 1 the
+        nodal volumes [m³]).  The differentiable JAX form on a body is
+        :func:`tissuejax.models.fem.lumped_mass`."""
+        w = np.broadcast_to(np.asarray(per_tet, dtype=float), (self.n_tets,))
+        m = np.zeros(self.n_nodes)
+        np.add.at(m, self.tets.ravel(), np.repeat(w * self.volumes() / 4.0, 4))
+        return m
+
     def total_volume(self) -> float:
         return float(self.volumes().sum())
 

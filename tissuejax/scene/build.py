@@ -242,13 +242,6 @@ def _per_tet(value: float | dict[str, float], mesh: Mesh) -> np.ndarray:
     return np.full(mesh.n_tets, float(value))
 
 
-def _lumped_mass(mesh: Mesh, rho: np.ndarray) -> np.ndarray:
-    """m_a = Σ_e ρ_e V_e / 4 [kg] (the same lumping as :func:`fem.lumped_mass`)."""
-    m = np.zeros(mesh.n_nodes)
-    np.add.at(m, mesh.tets.ravel(), np.repeat(rho * mesh.volumes() / 4.0, 4))
-    return m
-
-
 def _cast(tree: Any, dtype) -> Any:
     return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, tree)
 
@@ -259,7 +252,7 @@ def _body_term(spec: BodySpec, b: BuiltBody, n_total: int, dtype) -> tuple[terms
     rho = _region_values(mat, "rho", mesh)
     if rho is None:
         raise SceneError(f"{mat.path}.rho is required (the lumped nodal masses)")
-    mass = _lumped_mass(mesh, _per_tet(rho, mesh))
+    mass = mesh.lumped(_per_tet(rho, mesh))
     try:
         if spec.model == "fem":
             E, nu = _region_values(mat, "E", mesh), _region_values(mat, "nu", mesh)

@@ -178,12 +178,6 @@ class Problem:
         return self.built.params_at(1.0, 1.0)
 
 
-def _lumped_volume(mesh) -> np.ndarray:
-    v = np.zeros(mesh.n_nodes)
-    np.add.at(v, mesh.tets.ravel(), np.repeat(mesh.volumes() / 4.0, 4))
-    return v
-
-
 def make_problem(scene: str, model: str, res: str | tuple, *, dtype=None) -> Problem:
     """Build ``scene`` (:data:`SCENES`) for ``model`` (:data:`MODELS`) at resolution label
     ``res`` (a key of :data:`RESOLUTIONS` [scene]) or explicit mesh parameters."""
@@ -213,7 +207,7 @@ def make_problem(scene: str, model: str, res: str | tuple, *, dtype=None) -> Pro
         params["tissue"] = jax.tree.map(lambda a: jnp.asarray(a, built.x_rest.dtype), p)
         built = dataclasses.replace(built, params=params)
     tool = built.tools[0] if built.tools else None
-    return Problem(scene=scene, model=model, res=label, built=built, volume=_lumped_volume(built.mesh), tool=tool)
+    return Problem(scene=scene, model=model, res=label, built=built, volume=built.mesh.lumped(), tool=tool)
 
 
 def observable(problem: Problem, x) -> float:

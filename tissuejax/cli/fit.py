@@ -1,4 +1,4 @@
-"""``tissuejax fit``: arguments and the command (kept out of :mod:`tissuejax.cli` so that the
+"""``tissuejax fit``: arguments and the command (its own module of :mod:`tissuejax.cli` so that the
 shared CLI module only registers it; nothing heavy is imported until the command runs).
 
     tissuejax fit                                  # the shipped thigh recording, mass-spring model
@@ -23,7 +23,7 @@ __all__ = ["add_arguments", "run", "default_data"]
 
 def default_data() -> Path:
     """The shipped recording: ``data/thigh_indentation.h5`` next to the package (a clone)."""
-    return Path(__file__).resolve().parents[1] / "data" / "thigh_indentation.h5"
+    return Path(__file__).resolve().parents[2] / "data" / "thigh_indentation.h5"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -90,7 +90,7 @@ def _vec(text):
 
 def load_any(args: argparse.Namespace):
     """The recording from ``--data`` (HDF5 or CSV with the geometry options)."""
-    from . import recording as R
+    from .. import recording as R
 
     path = Path(args.data) if args.data else default_data()
     if not path.is_file():
@@ -139,13 +139,13 @@ def _enable_cache() -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .output import check_output_dir
+    from ..output import check_output_dir
 
     out = Path(args.out) if args.out else Path("tissuejax-fit") / args.model
     check_output_dir(out)  # before the (long) fit: an unwritable --out or a file there is exit 5
     _enable_cache()
-    from . import identify
-    from .identify import report
+    from .. import identify
+    from ..identify import report
 
     rec = load_any(args)
     progress = not args.no_progress

@@ -1,0 +1,5 @@
+"""``python -m tissuejax.cli``: the ``tissuejax`` command."""
+
+from . import entry
+
+entry()
