@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 import jax  # noqa: E402
 
 import tissuejax  # noqa: E402
-from tissuejax import recording as R  # noqa: E402
+from tissuejax.identify import recording as R  # noqa: E402
 from tissuejax import identify as I  # noqa: E402
 from tissuejax.identify.fit import levenberg_marquardt  # noqa: E402
 

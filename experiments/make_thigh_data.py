@@ -50,7 +50,8 @@ import jax.numpy as jnp  # noqa: E402
 import tissuejax  # noqa: E402
 
 tissuejax.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
-from tissuejax import recording, terms, tools  # noqa: E402
+from tissuejax import terms, tools  # noqa: E402
+from tissuejax.identify import recording  # noqa: E402
 from tissuejax.identify import geometry as G  # noqa: E402
 from tissuejax.identify import synthetic as SY  # noqa: E402
 from tissuejax.models import fem  # noqa: E402

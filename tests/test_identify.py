@@ -1,4 +1,4 @@
-"""Parameter identification (tissuejax.recording, tissuejax.identify).
+"""Parameter identification (tissuejax.identify, its recording module).
 
 Default run (fast): the recording schema round trip and every validation error, CSV import of
 a real Instron table (Dawood et al. 2026, CC-BY-4.0, data/phantom-compression), the QLV
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import tissuejax as tj
-from tissuejax import recording as R
+from tissuejax.identify import recording as R
 from tissuejax import identify as I
 from tissuejax.identify import geometry as G
 from tissuejax.identify import models as M

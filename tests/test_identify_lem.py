@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tissuejax import recording as R
+from tissuejax.identify import recording as R
 from tissuejax import identify as I
 from tissuejax.identify import lem_model as LM
 from tissuejax.identify import models as M

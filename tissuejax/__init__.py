@@ -32,10 +32,11 @@ from .version import __version__
 
 #: subpackages imported on first use (``tissuejax.haptics`` etc.), so that ``import tissuejax``
 #: stays light: a user of the FEM energies never loads the haptic loop or the Dask sweep code
-LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "output", "recording")
-#: former names of subpackages, still reachable as attributes (``tissuejax.results`` is
-#: :mod:`tissuejax.output`; the module ``tissuejax.results`` itself is gone)
-LAZY_ALIASES = {"results": "output"}
+LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "output")
+#: former names of modules, still reachable as attributes (``tissuejax.results`` is
+#: :mod:`tissuejax.output`, ``tissuejax.recording`` is :mod:`tissuejax.identify.recording`; the
+#: modules ``tissuejax.results`` and ``tissuejax.recording`` themselves are gone)
+LAZY_ALIASES = {"results": "output", "recording": "identify.recording"}
 
 
 def __getattr__(name: str):

@@ -90,7 +90,7 @@ def _vec(text):
 
 def load_any(args: argparse.Namespace):
     """The recording from ``--data`` (HDF5 or CSV with the geometry options)."""
-    from .. import recording as R
+    from ..identify import recording as R
 
     path = Path(args.data) if args.data else default_data()
     if not path.is_file():

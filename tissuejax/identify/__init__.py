@@ -2,7 +2,7 @@
 
 ``fit(recording, model="mass-spring" | "fem" | "lem", method="lm" | "adam-lbfgs")`` fits a
 forward model registered in :mod:`.registry` (interface and shared helpers in :mod:`.base`) to a
-:class:`tissuejax.recording.Recording` with exact derivatives through the equilibrium solves;
+:class:`tissuejax.identify.recording.Recording` with exact derivatives through the equilibrium solves;
 :mod:`.report` writes the JSON report and the PNG.
 """
 

@@ -1,7 +1,7 @@
 r"""The forward-model interface of parameter identification, shared by every model
 (:mod:`.models`: mass-spring thigh and FEM; :mod:`.lem_model`: the LEM) and by :mod:`.fit`.
 
-Every model turns a :class:`~tissuejax.recording.Recording` into
+Every model turns a :class:`~tissuejax.identify.recording.Recording` into
 
 * ``params``: a tuple of :class:`Param` (name, SI unit, start value, bounds, re-parametrisation);
 * ``grid`` (S, n_d): for each site a depth grid 0 = δ_0 < … < δ_{n_d−1} = the deepest recorded
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ModelError
-from ..recording import Recording, RecordingError
+from .recording import Recording, RecordingError
 
 __all__ = ["Param", "Model", "ModelError", "to_physical", "to_unconstrained", "prony_params", "depth_grids", "thigh_args",
            "max_time_span", "site_moduli_dependence"]

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..precision import require_x64
-from ..recording import Recording
+from .recording import Recording
 from .base import Model, to_physical, to_unconstrained
 from .registry import make_model
 from .viscous import qlv

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from .. import tools
 from ..mesh import Mesh, SurfaceMesh, box
-from ..recording import Probe, RecordingError
+from .recording import Probe, RecordingError
 
 __all__ = ["probe_tool", "thigh_sector", "outer_surface_areas", "cylinder_surface", "cylinder_patch", "angle_weights", "site_angle", "rotation_z"]
 

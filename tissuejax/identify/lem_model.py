@@ -72,7 +72,7 @@ import numpy as np
 
 from .. import tools
 from ..lem.contact import ray_interval_jit
-from ..recording import Recording
+from .recording import Recording
 from . import geometry as G
 from .base import Model, ModelError, Param, depth_grids, max_time_span, prony_params, site_moduli_dependence, thigh_args
 

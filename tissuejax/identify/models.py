@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import terms, tools
 from ..models import fem, springs
-from ..recording import Recording
+from .recording import Recording
 from ..solvers import static
 from ..solvers import system as S
 from ..solvers.newton import NewtonOptions
@@ -324,7 +324,7 @@ class FEMModel(Model):
         elif rec.specimen.generator is not None and (mesh_args or (self.mode == "platen" and friction == "frictionless")):
             # frictionless platens deform the specimen homogeneously: a coarse mesh is exact
             extra = dict(mesh_args or ({"n_xy": 4, "n_z": 2} if rec.specimen.generator == "cylinder" else {}))
-            from ..recording import Specimen
+            from .recording import Specimen
 
             self.mesh = Specimen(generator=rec.specimen.generator, args={**dict(rec.specimen.args), **extra}).build(rec.base_dir)
         else:

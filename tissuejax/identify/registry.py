@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from ..recording import Recording
+from .recording import Recording
 from .base import Model, ModelError
 from .models import FEMModel, MassSpringThigh
 

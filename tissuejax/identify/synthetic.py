@@ -10,7 +10,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..recording import Probe, Recording, Site, Specimen, Trial
+from .recording import Probe, Recording, Site, Specimen, Trial
 
 __all__ = ["load_hold_unload", "thigh_sites", "thigh_recording", "with_forces"]
 

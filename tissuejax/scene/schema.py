@@ -1164,7 +1164,7 @@ SCHEMAS: dict[str, str] = {
     "scene": "tissuejax.scene.schema:scene_file_types",
     "haptic": "tissuejax.haptics.schema:HapticFile",
     "sweep": "tissuejax.batch.sweep:SweepFile",
-    "geometry": "tissuejax.recording:GeometryFile",
+    "geometry": "tissuejax.identify.recording:GeometryFile",
 }
 """file kind → ``module:name`` of its top-level table (or of a function returning the type);
 imported on use, so this module imports none of them."""

@@ -53,8 +53,8 @@ from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
 
-from .errors import RecordingError, SceneError
-from .scene import schema as _s
+from ..errors import RecordingError, SceneError
+from ..scene import schema as _s
 
 __all__ = [
     "RecordingError",
@@ -139,7 +139,7 @@ class Specimen:
         if (self.generator is None) == (self.file is None):
             raise RecordingError("specimen: give exactly one of a mesh generator (with its args) or a mesh file")
         if self.generator is not None:
-            from . import mesh as _mesh
+            from .. import mesh as _mesh
 
             fn = getattr(_mesh, self.generator, None)
             if self.generator.startswith("_") or not callable(fn):
@@ -147,8 +147,8 @@ class Specimen:
 
     def build(self, base_dir: str | Path = "."):
         """The specimen :class:`~tissuejax.mesh.Mesh` (generator call or mesh file read)."""
-        from .mesh import io as _io_mod
-        from . import mesh as _mesh
+        from ..mesh import io as _io_mod
+        from .. import mesh as _mesh
 
         if self.generator is not None:
             try:
@@ -308,8 +308,8 @@ def save(rec: Recording, path: str | Path) -> Path:
     """Write ``rec`` to ``path`` (HDF5, SI units, atomic: temp name then rename)."""
     import h5py
 
-    from .atomic import atomic_path
-    from .version import __version__
+    from ..atomic import atomic_path
+    from ..version import __version__
 
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -376,7 +376,7 @@ def load(path: str | Path) -> Recording:
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        raise RecordingError(f"{path}: not an HDF5 file ({err}); CSV tables are imported with tissuejax.recording.read_csv / `tissuejax fit --data FILE.csv`") from None
+        raise RecordingError(f"{path}: not an HDF5 file ({err}); CSV tables are imported with tissuejax.identify.recording.read_csv / `tissuejax fit --data FILE.csv`") from None
     with f:
         fmt = _attr_str(f.attrs.get("format", ""))
         if fmt != FORMAT:
@@ -386,7 +386,7 @@ def load(path: str | Path) -> Recording:
             raise RecordingError(f"{path}: format_version {ver} is newer than this tissuejax reads ({FORMAT_VERSION}); upgrade tissuejax")
         for grp in ("probe", "specimen", "sites"):
             if grp not in f:
-                raise RecordingError(f"/{grp}: missing group; see the recording schema in tissuejax.recording")
+                raise RecordingError(f"/{grp}: missing group; see the recording schema in tissuejax.identify.recording")
         protocol = _attr_str(f.attrs.get("protocol", ""))
         pa = f["probe"].attrs
         if "kind" not in pa:
