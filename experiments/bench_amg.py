@@ -114,8 +114,12 @@ def main() -> None:
     common = {
         "scene": "S1 beam, linear-elastic stiffness K (E=50kPa, nu=0.45, clamp x=0), b = gravity load",
         "model": "fem/linear P1 stiffness (SciPy assembly), Dirichlet applied",
-        "jax_version": jax.__version__, "cpu_count": os.cpu_count(), "machine": platform.machine(),
-        "backend": jax.default_backend(), "dtype": "float64", "pinned_core": args.pin_core,
+        "jax_version": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "backend": jax.default_backend(),
+        "dtype": "float64",
+        "pinned_core": args.pin_core,
     }
     skip_splu = set(filter(None, args.no_splu.split(",")))
     pcg6, bj6 = make_pcg(1e-6, 5000)
@@ -124,8 +128,7 @@ def main() -> None:
         mesh, body, A, fixed, f = problem(res)
         b = jnp.asarray(f)
         reps = args.repeats if mesh.n_nodes < 10_000 else max(3, args.repeats // 4)
-        row = dict(common, res=res, nodes=mesh.n_nodes, dofs=int(A.shape[0]), nnz=int(A.nnz),
-                   loadavg_1min=os.getloadavg()[0])
+        row = dict(common, res=res, nodes=mesh.n_nodes, dofs=int(A.shape[0]), nnz=int(A.nnz), loadavg_1min=os.getloadavg()[0])
 
         # setup / refresh (host), interleaved so that load drift hits all of them alike
         amg.amg_setup(A, mesh.nodes, fixed)  # warm caches / imports
@@ -145,8 +148,7 @@ def main() -> None:
                 t = time.perf_counter()
                 fn()
                 host[k].append(time.perf_counter() - t)
-        (setup_med, setup_min), (ref_med, ref_min), (refc_med, _), (reff_med, reff_min) = (
-            (float(np.median(host[k])), float(np.min(host[k]))) for k in kinds)
+        (setup_med, setup_min), (ref_med, ref_min), (refc_med, _), (reff_med, reff_min) = ((float(np.median(host[k])), float(np.min(host[k]))) for k in kinds)
         h2, h2f = amg.amg_refresh(h, A2), amg.amg_refresh(h, A2, mode="fine")
 
         # device kernels
@@ -163,30 +165,64 @@ def main() -> None:
         _, _, _, (_, k2f, _) = timed(pcg6, h2f, h2.levels[0].A, b, repeats=1)
         _, _, _, (_, k2s, _) = timed(pcg6, h, h2.levels[0].A, b, repeats=1)
         tip = np.asarray(x).reshape(-1, 3)[mesh.node_sets["tip"], 2].mean()
-        print(json.dumps(dict(
-            row, solver="amg-pcg (V(2,2) Chebyshev, block-Jacobi inner; linear.cg)", tol=1e-6,
-            levels=h.sizes(), level_formats=[lv.A.fmt for lv in h.levels],
-            operator_complexity=round(h.operator_complexity(), 3),
-            setup_s=round(setup_med, 4), setup_min_s=round(setup_min, 4),
-            refresh_s=round(ref_med, 4), refresh_min_s=round(ref_min, 4),
-            refresh_coords_s=round(refc_med, 4),
-            refresh_fine_s=round(reff_med, 4), refresh_fine_min_s=round(reff_min, 4),
-            vcycle_s=round(vc_med, 6), vcycle_min_s=round(vc_min, 6), vcycle_compile_s=round(vc_first, 3),
-            matvec_s=round(mv_med, 6), matvec_min_s=round(mv_min, 6),
-            scipy_matvec_s=round(sc_med, 6), scipy_matvec_min_s=round(sc_min, 6),
-            compile_s=round(compile_s, 3), pcg_iterations=int(k), pcg_s=round(pcg_med, 4), pcg_min_s=round(pcg_min, 4),
-            true_rel_residual=rel, pcg_iterations_1e8=int(k8),
-            refreshed_pcg_iterations=int(k2), refreshed_pcg_s=round(pcg2_med, 4),
-            fine_refreshed_pcg_iterations=int(k2f), stale_hierarchy_pcg_iterations=int(k2s),
-            setup_plus_pcg_s=round(setup_med + pcg_med, 4), linear_tip_deflection_m=float(tip),
-        )), flush=True)
+        print(
+            json.dumps(
+                dict(
+                    row,
+                    solver="amg-pcg (V(2,2) Chebyshev, block-Jacobi inner; linear.cg)",
+                    tol=1e-6,
+                    levels=h.sizes(),
+                    level_formats=[lv.A.fmt for lv in h.levels],
+                    operator_complexity=round(h.operator_complexity(), 3),
+                    setup_s=round(setup_med, 4),
+                    setup_min_s=round(setup_min, 4),
+                    refresh_s=round(ref_med, 4),
+                    refresh_min_s=round(ref_min, 4),
+                    refresh_coords_s=round(refc_med, 4),
+                    refresh_fine_s=round(reff_med, 4),
+                    refresh_fine_min_s=round(reff_min, 4),
+                    vcycle_s=round(vc_med, 6),
+                    vcycle_min_s=round(vc_min, 6),
+                    vcycle_compile_s=round(vc_first, 3),
+                    matvec_s=round(mv_med, 6),
+                    matvec_min_s=round(mv_min, 6),
+                    scipy_matvec_s=round(sc_med, 6),
+                    scipy_matvec_min_s=round(sc_min, 6),
+                    compile_s=round(compile_s, 3),
+                    pcg_iterations=int(k),
+                    pcg_s=round(pcg_med, 4),
+                    pcg_min_s=round(pcg_min, 4),
+                    true_rel_residual=rel,
+                    pcg_iterations_1e8=int(k8),
+                    refreshed_pcg_iterations=int(k2),
+                    refreshed_pcg_s=round(pcg2_med, 4),
+                    fine_refreshed_pcg_iterations=int(k2f),
+                    stale_hierarchy_pcg_iterations=int(k2s),
+                    setup_plus_pcg_s=round(setup_med + pcg_med, 4),
+                    linear_tip_deflection_m=float(tip),
+                )
+            ),
+            flush=True,
+        )
 
         # block-Jacobi PCG
         dinv = h.levels[0].dinv
         bj_first, bj_med, bj_min, (xb, kb, rb) = timed(bj6, A0, dinv, b, repeats=max(2, reps // 4))
-        print(json.dumps(dict(row, solver="block-jacobi-pcg (3x3)", tol=1e-6, pcg_iterations=int(kb),
-                              pcg_s=round(bj_med, 4), pcg_min_s=round(bj_min, 4), compile_s=round(bj_first, 3),
-                              ratio_to_amg_pcg=round(bj_med / pcg_med, 2))), flush=True)
+        print(
+            json.dumps(
+                dict(
+                    row,
+                    solver="block-jacobi-pcg (3x3)",
+                    tol=1e-6,
+                    pcg_iterations=int(kb),
+                    pcg_s=round(bj_med, 4),
+                    pcg_min_s=round(bj_min, 4),
+                    compile_s=round(bj_first, 3),
+                    ratio_to_amg_pcg=round(bj_med / pcg_med, 2),
+                )
+            ),
+            flush=True,
+        )
 
         # SciPy SuperLU
         if res not in skip_splu:
@@ -195,12 +231,20 @@ def main() -> None:
             lu = spla.splu(Acsc)
             fact = time.perf_counter() - t
             solve_med, _, xs = host_timed(lambda: lu.solve(f), 3)
-            print(json.dumps(dict(row, solver="scipy.sparse.linalg.splu (SuperLU, COLAMD)", factor_s=round(fact, 4),
-                                  solve_s=round(solve_med, 4), total_s=round(fact + solve_med, 4),
-                                  ratio_to_amg_setup_plus_pcg=round((fact + solve_med) / (setup_med + pcg_med), 2),
-                                  amg_vs_direct_rel_diff=float(np.linalg.norm(np.asarray(x) - xs)
-                                                               / np.linalg.norm(xs)))),
-                  flush=True)
+            print(
+                json.dumps(
+                    dict(
+                        row,
+                        solver="scipy.sparse.linalg.splu (SuperLU, COLAMD)",
+                        factor_s=round(fact, 4),
+                        solve_s=round(solve_med, 4),
+                        total_s=round(fact + solve_med, 4),
+                        ratio_to_amg_setup_plus_pcg=round((fact + solve_med) / (setup_med + pcg_med), 2),
+                        amg_vs_direct_rel_diff=float(np.linalg.norm(np.asarray(x) - xs) / np.linalg.norm(xs)),
+                    )
+                ),
+                flush=True,
+            )
             del lu
 
         # nearly incompressible
@@ -209,9 +253,7 @@ def main() -> None:
             h49 = amg.amg_setup(A49, mesh.nodes, fixed)
             _, t49, _, (_, k49, _) = timed(pcg6, h49, h49.levels[0].A, jnp.asarray(f49), repeats=max(3, reps // 4))
             _, _, _, (_, k49_8, _) = timed(pcg8, h49, h49.levels[0].A, jnp.asarray(f49), repeats=1)
-            print(json.dumps(dict(row, solver="amg-pcg, nu=0.49", tol=1e-6, pcg_iterations=int(k49),
-                                  pcg_s=round(t49, 4),
-                                  pcg_iterations_1e8=int(k49_8), levels=h49.sizes())), flush=True)
+            print(json.dumps(dict(row, solver="amg-pcg, nu=0.49", tol=1e-6, pcg_iterations=int(k49), pcg_s=round(t49, 4), pcg_iterations_1e8=int(k49_8), levels=h49.sizes())), flush=True)
 
 
 if __name__ == "__main__":

@@ -48,8 +48,12 @@ RES = {
 
 def sweep_text(n: int, res: str, chunk: str) -> str:
     sets = RES[res] + [
-        "solver.n_steps=8", "solver.duration=1.0",
-        'solver.linear="cg"', 'solver.precond="block_jacobi"', 'solver.project="auto"', "solver.forcing=true",
+        "solver.n_steps=8",
+        "solver.duration=1.0",
+        'solver.linear="cg"',
+        'solver.precond="block_jacobi"',
+        'solver.project="auto"',
+        "solver.forcing=true",
     ]
     return f"""
 [sweep]
@@ -86,8 +90,15 @@ def machine() -> dict:
         load = os.getloadavg()
     except OSError:
         load = None
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-            "jax": jax.__version__, "backend": jax.default_backend(), "x64": bool(jax.config.jax_enable_x64), "loadavg": load}
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "x64": bool(jax.config.jax_enable_x64),
+        "loadavg": load,
+    }
 
 
 def rss_mb() -> float:
@@ -146,23 +157,46 @@ def main() -> None:
         res[(mode, threads)] = (t, out)
         extra = {}
         if mode == "vmap":
-            extra = dict(chunk=s["chunk"], chunks=s["chunks"], retried_single=int(sum(p == "single" for p in batch.read_batch(out)["path"])),
-                         per_scenario_bytes_estimate=s["per_scenario_bytes"], xla_chunk_bytes=s["xla_bytes"])
-        emit(bench="batch", path=mode, threads=threads, n=sw.n_scenarios, completed=s["completed"], failed=s["failed"], compile_s=round(c, 2),
-             steady_s=round(t, 2), per_scenario_ms=round(1e3 * t / sw.n_scenarios, 2), throughput_per_s=round(sw.n_scenarios / t, 3),
-             peak_rss_mb=round(rss_mb(), 1), rss_before_mb=round(r0, 1), **extra)
+            extra = dict(
+                chunk=s["chunk"],
+                chunks=s["chunks"],
+                retried_single=int(sum(p == "single" for p in batch.read_batch(out)["path"])),
+                per_scenario_bytes_estimate=s["per_scenario_bytes"],
+                xla_chunk_bytes=s["xla_bytes"],
+            )
+        emit(
+            bench="batch",
+            path=mode,
+            threads=threads,
+            n=sw.n_scenarios,
+            completed=s["completed"],
+            failed=s["failed"],
+            compile_s=round(c, 2),
+            steady_s=round(t, 2),
+            per_scenario_ms=round(1e3 * t / sw.n_scenarios, 2),
+            throughput_per_s=round(sw.n_scenarios / t, 3),
+            peak_rss_mb=round(rss_mb(), 1),
+            rss_before_mb=round(r0, 1),
+            **extra,
+        )
     if not args.no_loop:
         T = args.threads
         base, base_out = res[("loop", 1)]
         fb = batch.read_batch(base_out)["tools"]["sphere"]["peak_force"]
         fa = batch.read_batch(res[("vmap", T)][1])["tools"]["sphere"]["peak_force"]
-        emit(bench="batch", what="vmap_vs_loop", target=4.0, chunk=probe_chunk, threads=T,
-             throughput_ratio=round(base / res[("vmap", T)][0], 3),
-             note=f"the issue's ratio: vmapped chunks on {T} threads against the Python loop (one thread)",
-             vmap_one_thread_ratio=round(base / res[("vmap", 1)][0], 3),
-             loop_threads_ratio=round(base / res[("loop", T)][0], 3),
-             vmap_threads_vs_loop_threads=round(res[("loop", T)][0] / res[("vmap", T)][0], 3),
-             max_rel_diff_peak_force=float(abs(fa - fb).max() / abs(fb).max()))
+        emit(
+            bench="batch",
+            what="vmap_vs_loop",
+            target=4.0,
+            chunk=probe_chunk,
+            threads=T,
+            throughput_ratio=round(base / res[("vmap", T)][0], 3),
+            note=f"the issue's ratio: vmapped chunks on {T} threads against the Python loop (one thread)",
+            vmap_one_thread_ratio=round(base / res[("vmap", 1)][0], 3),
+            loop_threads_ratio=round(base / res[("loop", T)][0], 3),
+            vmap_threads_vs_loop_threads=round(res[("loop", T)][0] / res[("vmap", T)][0], 3),
+            max_rel_diff_peak_force=float(abs(fa - fb).max() / abs(fb).max()),
+        )
     if not args.no_dask:
         try:
             import distributed
@@ -172,8 +206,9 @@ def main() -> None:
         nd = min(args.n_dask, args.n)
         swd = batch.load_sweep(sweep_text(nd, args.res, str(probe_chunk)))
         t0 = time.perf_counter()
-        cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                           env={"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"})
+        cluster = distributed.LocalCluster(
+            n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None, env={"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
+        )
         client = distributed.Client(cluster)
         client.wait_for_workers(args.workers)
         t_start = time.perf_counter() - t0
@@ -198,19 +233,29 @@ def main() -> None:
             t0 = time.perf_counter()
             s = batch.run_sweep(swd, tmp / f"dask_{mode}.h5", overwrite=True, progress=False, dask=client, **kw)
             t_d = time.perf_counter() - t0
-            emit(bench="batch", path=f"dask_local_{mode}", workers=args.workers, threads_per_worker=1, n=nd, chunk=kw["chunk"],
-                 completed=s["completed"], cluster_start_s=round(t_start, 2), warmup_compile_s=round(t_warm, 2),
-                 first_run_s=round(t_first, 2), steady_s=round(t_d, 2),
-                 per_scenario_ms=round(1e3 * t_d / nd, 2), in_process_threads_per_scenario_ms=round(1e3 * t_local / nd, 2),
-                 dask_minus_in_process_per_scenario_ms=round(1e3 * (t_d - t_local) / nd, 2))
+            emit(
+                bench="batch",
+                path=f"dask_local_{mode}",
+                workers=args.workers,
+                threads_per_worker=1,
+                n=nd,
+                chunk=kw["chunk"],
+                completed=s["completed"],
+                cluster_start_s=round(t_start, 2),
+                warmup_compile_s=round(t_warm, 2),
+                first_run_s=round(t_first, 2),
+                steady_s=round(t_d, 2),
+                per_scenario_ms=round(1e3 * t_d / nd, 2),
+                in_process_threads_per_scenario_ms=round(1e3 * t_local / nd, 2),
+                dask_minus_in_process_per_scenario_ms=round(1e3 * (t_d - t_local) / nd, 2),
+            )
         # the pure Dask cost of a chunk task: submit + run + gather of a no-op with the same payload
         pl = plan._plan(swd, list(range(nd)), probe_chunk, False, None)[0]
         t0 = time.perf_counter()
         for _ in range(5):
             client.gather([client.submit(_noop, p, pure=False) for p in pl])
         t_rt = (time.perf_counter() - t0) / (5 * len(pl))
-        emit(bench="batch", what="dask_task_overhead", per_task_ms=round(1e3 * t_rt, 2), chunk=probe_chunk,
-             per_scenario_ms=round(1e3 * t_rt / probe_chunk, 3), payload_bytes=len(json.dumps(pl[0])))
+        emit(bench="batch", what="dask_task_overhead", per_task_ms=round(1e3 * t_rt, 2), chunk=probe_chunk, per_scenario_ms=round(1e3 * t_rt / probe_chunk, 3), payload_bytes=len(json.dumps(pl[0])))
         client.close()
         cluster.close()
 

@@ -57,7 +57,14 @@ def tip(mesh, x):
 
 
 def base_record(**kw):
-    rec = {"jax_version": jax.__version__, "cpu_count": os.cpu_count(), "cpus_used": len(os.sched_getaffinity(0)), "machine": platform.machine(), "platform": platform.platform(), "backend": jax.default_backend()}
+    rec = {
+        "jax_version": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "cpus_used": len(os.sched_getaffinity(0)),
+        "machine": platform.machine(),
+        "platform": platform.platform(),
+        "backend": jax.default_backend(),
+    }
     rec["loadavg_1min"] = round(os.getloadavg()[0], 2)
     rec["host_factor"] = "superlu" if linear.BAND_MAX_FLOPS <= 0 else f"banded_cholesky_if_n_b2<={linear.BAND_MAX_FLOPS:g}"
     rec.update(kw)
@@ -71,9 +78,18 @@ def _walls(walls: list[float]) -> dict:
 
 def options_from(args) -> NewtonOptions:
     return NewtonOptions(
-        method=args.method, linear=args.linear, precond=args.precond, operator=args.operator, rtol=args.rtol, atol=0.0,
-        lin_rtol=args.lin_rtol, forcing=args.forcing, max_iter=args.max_iter, lin_maxiter=args.lin_maxiter,
-        lu_refresh_iters=args.lu_refresh, lu_corotate=not args.no_corotate,
+        method=args.method,
+        linear=args.linear,
+        precond=args.precond,
+        operator=args.operator,
+        rtol=args.rtol,
+        atol=0.0,
+        lin_rtol=args.lin_rtol,
+        forcing=args.forcing,
+        max_iter=args.max_iter,
+        lin_maxiter=args.lin_maxiter,
+        lu_refresh_iters=args.lu_refresh,
+        lu_corotate=not args.no_corotate,
     )
 
 
@@ -94,10 +110,19 @@ def s1(res: str, law: str, args) -> dict:
     d = tip(mesh, out.x)
     ref = REF["S1"].get(res)
     return base_record(
-        scene="S1", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", solver=opts.flat() | {"load_steps": args.load_steps},
-        compile_s=round(compile_s, 4), **_walls(walls), tip_deflection_m=d,
-        reference_m=ref, rel_error=None if ref is None else abs(d - ref) / abs(ref),
-        newton_iterations=out.newton_iterations, inner_iterations=out.inner_iterations,
+        scene="S1",
+        res=res,
+        nodes=mesh.n_nodes,
+        tets=mesh.n_tets,
+        model=f"fem/{law}",
+        solver=opts.flat() | {"load_steps": args.load_steps},
+        compile_s=round(compile_s, 4),
+        **_walls(walls),
+        tip_deflection_m=d,
+        reference_m=ref,
+        rel_error=None if ref is None else abs(d - ref) / abs(ref),
+        newton_iterations=out.newton_iterations,
+        inner_iterations=out.inner_iterations,
     )
 
 
@@ -133,11 +158,23 @@ def s2(res: str, law: str, dt: float, args) -> dict:
     d = tip(mesh, s.x)
     ref = REF["S2"].get(res)
     return base_record(
-        scene="S2", res=res, nodes=mesh.n_nodes, tets=mesh.n_tets, model=f"fem/{law}", dt=dt, steps=n,
+        scene="S2",
+        res=res,
+        nodes=mesh.n_nodes,
+        tets=mesh.n_tets,
+        model=f"fem/{law}",
+        dt=dt,
+        steps=n,
         solver={"implicit_euler": "baraff_witkin" if args.bw else "newton"} | iopts.newton_options.flat() | {"alpha": 6.0},
-        compile_s=round(compile_s, 4), **_walls(walls), wall_per_sim_s=round(wall / (n * dt), 4),
-        tip_deflection_m=d, reference_m=ref, rel_error=None if ref is None else abs(d - ref) / abs(ref),
-        newton_iterations=its, inner_iterations=inner, all_converged=ok,
+        compile_s=round(compile_s, 4),
+        **_walls(walls),
+        wall_per_sim_s=round(wall / (n * dt), 4),
+        tip_deflection_m=d,
+        reference_m=ref,
+        rel_error=None if ref is None else abs(d - ref) / abs(ref),
+        newton_iterations=its,
+        inner_iterations=inner,
+        all_converged=ok,
     )
 
 
@@ -150,7 +187,12 @@ def main(argv=None):
     ap.add_argument("--method", default="newton")
     ap.add_argument("--linear", default="cg")
     ap.add_argument("--precond", default="block_jacobi")
-    ap.add_argument("--operator", default="assembled", choices=["assembled", "matrix_free"], help="CG operator: assembled tangent blocks, or Hessian-vector products (with --precond lu the tangent is assembled only when the lagged factor is refreshed)")
+    ap.add_argument(
+        "--operator",
+        default="assembled",
+        choices=["assembled", "matrix_free"],
+        help="CG operator: assembled tangent blocks, or Hessian-vector products (with --precond lu the tangent is assembled only when the lagged factor is refreshed)",
+    )
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--lin-rtol", type=float, default=1e-3)
     ap.add_argument("--forcing", action="store_true")

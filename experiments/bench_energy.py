@@ -68,9 +68,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--models", default="all")
-    ap.add_argument("--pin-core", type=int, default=None,
-                    help="pin the process to one CPU core (os.sched_setaffinity); on the 2-core machine "
-                         "XLA's two-thread execution of these ms-sized kernels is slower than one core")
+    ap.add_argument(
+        "--pin-core",
+        type=int,
+        default=None,
+        help="pin the process to one CPU core (os.sched_setaffinity); on the 2-core machine XLA's two-thread execution of these ms-sized kernels is slower than one core",
+    )
     args = ap.parse_args()
     if args.pin_core is not None:
         os.sched_setaffinity(0, {args.pin_core})
@@ -81,9 +84,15 @@ def main() -> None:
     x = jnp.asarray(mesh.nodes + 0.02 * h * rng.standard_normal(mesh.nodes.shape), dtype)
     v = jnp.asarray(rng.standard_normal(mesh.nodes.shape), dtype)
     base = {
-        "res": args.res, "nodes": mesh.n_nodes, "tets": mesh.n_tets, "dtype": args.dtype,
-        "jax_version": jax.__version__, "cpu_count": os.cpu_count(), "machine": platform.machine(),
-        "processor": platform.processor() or platform.machine(), "backend": jax.default_backend(),
+        "res": args.res,
+        "nodes": mesh.n_nodes,
+        "tets": mesh.n_tets,
+        "dtype": args.dtype,
+        "jax_version": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "backend": jax.default_backend(),
         "pinned_core": args.pin_core,
     }
     p = fem.make_params(mesh, 50e3, 0.45, 1000.0)
@@ -110,11 +119,25 @@ def main() -> None:
             hk = jax.jit(functools.partial(_hvp_loop, efn, K))
             loop_t[K] = _time(hk, x, v, body, params, repeats=max(args.repeats // 4, 10))[1]
         th_loop = (loop_t[25] - loop_t[5]) / 20.0
-        print(json.dumps({**base, "model": model, "compile_s": {"energy": ce, "grad": cg, "hvp": ch},
-                          "energy_ms": 1e3 * te, "grad_ms": 1e3 * tg, "grad_p10_ms": 1e3 * tg10,
-                          "hvp_ms": 1e3 * th, "hvp_p10_ms": 1e3 * th10, "hvp_in_loop_ms": 1e3 * th_loop,
-                          "grad_cpu_ms": 1e3 * tgc, "hvp_cpu_ms": 1e3 * thc,
-                          "loadavg_1min": os.getloadavg()[0]}), flush=True)
+        print(
+            json.dumps(
+                {
+                    **base,
+                    "model": model,
+                    "compile_s": {"energy": ce, "grad": cg, "hvp": ch},
+                    "energy_ms": 1e3 * te,
+                    "grad_ms": 1e3 * tg,
+                    "grad_p10_ms": 1e3 * tg10,
+                    "hvp_ms": 1e3 * th,
+                    "hvp_p10_ms": 1e3 * th10,
+                    "hvp_in_loop_ms": 1e3 * th_loop,
+                    "grad_cpu_ms": 1e3 * tgc,
+                    "hvp_cpu_ms": 1e3 * thc,
+                    "loadavg_1min": os.getloadavg()[0],
+                }
+            ),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

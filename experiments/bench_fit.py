@@ -71,12 +71,30 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter, scipy_budget_s=No
     calls = dict(prob.calls)
     r_cold = prob.residual(z)  # the final point re-evaluated by cold solves, as scipy's residual is
     r = info["r"][: prob.n_data] * float(prob.data.sigma[0])
-    out = {"case": name, "model": model_name, "method": "tissuejax LM (jacfwd through the solves" + (", parameter groups, warm-started equilibria)" if prob.warm_capable else (", trial points with their Jacobian)" if info.get("joint_trials") else ")")),
-           "jacobian_directions": prob.jacobian_directions, "params": len(z0), "samples": prob.n_data,
-           "wall_s": round(wall, 3), "compile_s": round(compile_j, 3), "simulator_calls": calls["jacobian"] + calls["residual"],
-           "jacobian_calls": calls["jacobian"], "forward_calls": calls["residual"], "rejected_trials": info.get("rejected_trials"), "joint_trials": info.get("joint_trials"), "iterations": info["iterations"],
-           "final_cost": info["cost"], "final_cost_cold": 0.5 * float(r_cold @ r_cold), "rms_N": float(np.sqrt(np.mean(r**2))), "status": info["status"],
-           "cost_history": info["history"], "elapsed_s": [round(t, 3) for t in info["elapsed"]], "machine": machine()}
+    out = {
+        "case": name,
+        "model": model_name,
+        "method": "tissuejax LM (jacfwd through the solves"
+        + (", parameter groups, warm-started equilibria)" if prob.warm_capable else (", trial points with their Jacobian)" if info.get("joint_trials") else ")")),
+        "jacobian_directions": prob.jacobian_directions,
+        "params": len(z0),
+        "samples": prob.n_data,
+        "wall_s": round(wall, 3),
+        "compile_s": round(compile_j, 3),
+        "simulator_calls": calls["jacobian"] + calls["residual"],
+        "jacobian_calls": calls["jacobian"],
+        "forward_calls": calls["residual"],
+        "rejected_trials": info.get("rejected_trials"),
+        "joint_trials": info.get("joint_trials"),
+        "iterations": info["iterations"],
+        "final_cost": info["cost"],
+        "final_cost_cold": 0.5 * float(r_cold @ r_cold),
+        "rms_N": float(np.sqrt(np.mean(r**2))),
+        "status": info["status"],
+        "cost_history": info["history"],
+        "elapsed_s": [round(t, 3) for t in info["elapsed"]],
+        "machine": machine(),
+    }
     print(json.dumps(out), flush=True)
     if not scipy_too:
         return
@@ -112,21 +130,45 @@ def run_case(name, rec, model_name, opts, scipy_too, max_iter, scipy_budget_s=No
         x_s, cost_s, njev, msg = None, trace[i_best][1], None, f"stopped after the {scipy_budget_s:.0f} s budget"
     wall_s = time.perf_counter() - t0
     rs = (prob.residual(x_s) if x_s is not None else np.full(prob.n_data, np.sqrt(2 * cost_s / prob.n_data)))[: prob.n_data] * float(prob.data.sigma[0])
-    ref = {"case": name, "model": model_name, "method": "scipy least_squares trf, 2-point FD Jacobian", "params": len(z0), "samples": prob.n_data,
-           "wall_s": round(wall_s, 3), "compile_s": round(compile_r, 3), "simulator_calls": len(trace), "iterations": njev,
-           "final_cost": cost_s, "rms_N": float(np.sqrt(np.mean(rs**2))), "status": msg, "stopped_at_budget": stopped,
-           "scipy_s_to_reach_our_final_cost": next((round(t, 3) for t, c in trace if c <= our_cost * (1 + COST_RTOL)), None), "machine": machine()}
+    ref = {
+        "case": name,
+        "model": model_name,
+        "method": "scipy least_squares trf, 2-point FD Jacobian",
+        "params": len(z0),
+        "samples": prob.n_data,
+        "wall_s": round(wall_s, 3),
+        "compile_s": round(compile_r, 3),
+        "simulator_calls": len(trace),
+        "iterations": njev,
+        "final_cost": cost_s,
+        "rms_N": float(np.sqrt(np.mean(rs**2))),
+        "status": msg,
+        "stopped_at_budget": stopped,
+        "scipy_s_to_reach_our_final_cost": next((round(t, 3) for t, c in trace if c <= our_cost * (1 + COST_RTOL)), None),
+        "machine": machine(),
+    }
     print(json.dumps(ref), flush=True)
     # when did our LM first reach scipy's final cost (the "same or lower residual")?
     reach = [t for c, t in zip(info["history"], info["elapsed"]) if c <= cost_s * (1 + COST_RTOL)]
     t_reach = reach[0] if reach else None
     t_sc = ref["scipy_s_to_reach_our_final_cost"]
-    print(json.dumps({"case": name, "speedup_vs_scipy_fd": round(wall_s / wall, 2), "speedup_is_lower_bound": stopped,
-                      "cost_ratio_ours_over_scipy": info["cost"] / max(cost_s, 1e-300), "same_cost_rtol": COST_RTOL,
-                      "cost_ratio_both_cold": 0.5 * float(r_cold @ r_cold) / max(cost_s, 1e-300),
-                      "ours_s_to_reach_scipy_final_cost": None if t_reach is None else round(t_reach, 3),
-                      "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2),
-                      "speedup_to_our_final_cost": None if t_sc is None else round(t_sc / wall, 2), "target": 10.0}), flush=True)
+    print(
+        json.dumps(
+            {
+                "case": name,
+                "speedup_vs_scipy_fd": round(wall_s / wall, 2),
+                "speedup_is_lower_bound": stopped,
+                "cost_ratio_ours_over_scipy": info["cost"] / max(cost_s, 1e-300),
+                "same_cost_rtol": COST_RTOL,
+                "cost_ratio_both_cold": 0.5 * float(r_cold @ r_cold) / max(cost_s, 1e-300),
+                "ours_s_to_reach_scipy_final_cost": None if t_reach is None else round(t_reach, 3),
+                "speedup_to_same_cost": None if not t_reach else round(wall_s / t_reach, 2),
+                "speedup_to_our_final_cost": None if t_sc is None else round(t_sc / wall, 2),
+                "target": 10.0,
+            }
+        ),
+        flush=True,
+    )
 
 
 def main(argv=None):
@@ -134,9 +176,12 @@ def main(argv=None):
     ap.add_argument("--models", default="mass-spring,fem-platen")
     ap.add_argument("--no-scipy", action="store_true")
     ap.add_argument("--max-iter", type=int, default=100)
-    ap.add_argument("--scipy-budget", type=float, default=None,
-                    help="stop scipy after this many seconds (the speed-up is then a lower bound if scipy "
-                         "had not reached our final cost); e.g. the FEM thigh fits, where scipy needs hours")
+    ap.add_argument(
+        "--scipy-budget",
+        type=float,
+        default=None,
+        help="stop scipy after this many seconds (the speed-up is then a lower bound if scipy had not reached our final cost); e.g. the FEM thigh fits, where scipy needs hours",
+    )
     args = ap.parse_args(argv)
     thigh = R.load(ROOT / "data" / "thigh_indentation.h5")
     for m in args.models.split(","):
@@ -149,8 +194,7 @@ def main(argv=None):
             # FEM sector per site (stable neo-Hookean tissue and skin, QLV Prony layer): E
             # homogeneous ("fem-thigh", 6 parameters) or per site ("fem-thigh-sites", 13; scipy's
             # finite differences then need > 1 h on the 2-core machine)
-            run_case("thigh_indentation.h5", thigh, "fem", {"E_mode": "sites"} if m.endswith("sites") else {}, not args.no_scipy, args.max_iter,
-                     args.scipy_budget)
+            run_case("thigh_indentation.h5", thigh, "fem", {"E_mode": "sites"} if m.endswith("sites") else {}, not args.no_scipy, args.max_iter, args.scipy_budget)
         elif m in ("lem", "lem-sites"):
             # LEM sector per site (anchored columns on the femur, box punch for the probe face,
             # QLV Prony layer): E homogeneous ("lem") or per site ("lem-sites"), tension k_T

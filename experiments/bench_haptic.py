@@ -68,8 +68,7 @@ def cpu_times() -> dict[int, tuple[int, int]]:
 def cpu_time_delta(before: dict, after: dict) -> dict:
     """{"cpuN": {"steal_ms": …, "irq_ms": …}} between two :func:`cpu_times` readings."""
     hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    return {f"cpu{c}": {"steal_ms": round(1e3 * (after[c][0] - b[0]) / hz, 1), "irq_ms": round(1e3 * (after[c][1] - b[1]) / hz, 1)}
-            for c, b in before.items() if c in after}
+    return {f"cpu{c}": {"steal_ms": round(1e3 * (after[c][0] - b[0]) / hz, 1), "irq_ms": round(1e3 * (after[c][1] - b[1]) / hz, 1)} for c, b in before.items() if c in after}
 
 
 def scheduler_probe(seconds: float, rate: float = 1000.0, loaded: bool = False) -> dict:
@@ -109,9 +108,17 @@ def scheduler_probe(seconds: float, rate: float = 1000.0, loaded: bool = False) 
             ts = t0 + i * T
             wait_until(ts, 0.6 * T, False)
             lat[i] = time.perf_counter() - ts
-        out.update({"probe_s": seconds, "cpus": sorted(cpus) if cpus else None, "late_fraction": float(np.mean(lat > T)),
-                    "deadlines_met_percent": round(100 * float(np.mean(lat <= T)), 3), "wake_latency_ms_p99": round(float(np.percentile(lat, 99)) * 1e3, 4),
-                    "wake_latency_ms_max": round(float(lat.max()) * 1e3, 3), "load_avg_1min": round(os.getloadavg()[0], 2)})
+        out.update(
+            {
+                "probe_s": seconds,
+                "cpus": sorted(cpus) if cpus else None,
+                "late_fraction": float(np.mean(lat > T)),
+                "deadlines_met_percent": round(100 * float(np.mean(lat <= T)), 3),
+                "wake_latency_ms_p99": round(float(np.percentile(lat, 99)) * 1e3, 4),
+                "wake_latency_ms_max": round(float(lat.max()) * 1e3, 3),
+                "load_avg_1min": round(os.getloadavg()[0], 2),
+            }
+        )
 
     th = threading.Thread(target=body)
     c0 = cpu_times()
@@ -134,11 +141,15 @@ def main() -> None:
     ap.add_argument("--no-xla-single-thread", action="store_true", help="process backend: leave XLA's intra-op threading as it is")
     ap.add_argument("--spin", type=float, default=None, help="scheduler spin window [s] (default: the loop's)")
     ap.add_argument("--probe", type=float, default=10.0, help="seconds of the zero-work scheduler probe (0: none)")
-    ap.add_argument("--no-loaded-probe", action="store_true",
-                    help="skip the second probe, run while a process keeps the physics cores busy with dense products")
+    ap.add_argument("--no-loaded-probe", action="store_true", help="skip the second probe, run while a process keeps the physics cores busy with dense products")
     a = ap.parse_args()
-    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
-               "load_avg_1min_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+    machine = {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "load_avg_1min_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
     if a.probe > 0:
         machine["scheduler_probe"] = scheduler_probe(a.probe)
         print(json.dumps({"bench": "haptic_scheduler_probe", **machine["scheduler_probe"]}), flush=True)
@@ -178,28 +189,48 @@ def main() -> None:
             h, ph, lm = st["haptic"], st["physics"], st["local_model"]
             if a.backend == "process":
                 compile_s = ph["compile_s"]
-            print(json.dumps({
-                "bench": "haptic_loop", "scene": name, "model": hs.model, "physics_rate_target_hz": rate, "duration_s": a.duration,
-                "physics_backend": a.backend, "cpu_affinity": opts.cpu_affinity, "haptic_cpus": h["cpus"], "physics_cpus": ph.get("cpus"),
-                "xla_flags": ph.get("xla_flags"), "spin_ms": None if opts.spin is None else opts.spin * 1e3,
-                "load_avg_1min_before_run": round(load0, 2), "load_avg_1min_after_run": round(os.getloadavg()[0], 2),
-                "compile_s": round(compile_s, 2),
-                "haptic_rate_hz": round(h["achieved_rate_hz"], 2),
-                "tick_latency_ms": {k: round(v, 4) for k, v in h["latency_ms"].items()},
-                "tick_work_ms_p50": round(h["work_ms"]["p50"], 4), "tick_work_ms_p99": round(h["work_ms"]["p99"], 4),
-                "snapshot_retries": h["snapshot_retries"],
-                "deadlines_met_percent": round(100 * h["deadlines_met_fraction"], 3),
-                "missed_deadlines": h["missed_deadlines"],
-                "max_force_step_N": round(h["max_force_step_N"], 4), "device_max_force_step_N": hs.limits.max_force_step,
-                "max_force_N": round(h["max_force_N"], 3), "device_max_force_N": hs.limits.max_force,
-                "thread_priority": h["thread_priority"],
-                "physics_rate_hz": round(ph["achieved_rate_hz"], 2), "physics_step_ms": {k: round(v, 2) for k, v in ph["step_ms"].items()},
-                "model_age_ms": {k: round(v, 2) for k, v in h["model_age_ms"].items()},
-                "local_model_rms_error_percent_of_peak": round(lm["rms_error_percent_of_peak"], 3),
-                "local_model_rms_error_N": round(lm["rms_error_N"], 5), "peak_force_N": round(lm["peak_force_N"], 4), "contact_updates": lm["contact_steps"],
-                "cpu_time_during_run": cpu_dt,
-                "machine": machine,
-            }), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "bench": "haptic_loop",
+                        "scene": name,
+                        "model": hs.model,
+                        "physics_rate_target_hz": rate,
+                        "duration_s": a.duration,
+                        "physics_backend": a.backend,
+                        "cpu_affinity": opts.cpu_affinity,
+                        "haptic_cpus": h["cpus"],
+                        "physics_cpus": ph.get("cpus"),
+                        "xla_flags": ph.get("xla_flags"),
+                        "spin_ms": None if opts.spin is None else opts.spin * 1e3,
+                        "load_avg_1min_before_run": round(load0, 2),
+                        "load_avg_1min_after_run": round(os.getloadavg()[0], 2),
+                        "compile_s": round(compile_s, 2),
+                        "haptic_rate_hz": round(h["achieved_rate_hz"], 2),
+                        "tick_latency_ms": {k: round(v, 4) for k, v in h["latency_ms"].items()},
+                        "tick_work_ms_p50": round(h["work_ms"]["p50"], 4),
+                        "tick_work_ms_p99": round(h["work_ms"]["p99"], 4),
+                        "snapshot_retries": h["snapshot_retries"],
+                        "deadlines_met_percent": round(100 * h["deadlines_met_fraction"], 3),
+                        "missed_deadlines": h["missed_deadlines"],
+                        "max_force_step_N": round(h["max_force_step_N"], 4),
+                        "device_max_force_step_N": hs.limits.max_force_step,
+                        "max_force_N": round(h["max_force_N"], 3),
+                        "device_max_force_N": hs.limits.max_force,
+                        "thread_priority": h["thread_priority"],
+                        "physics_rate_hz": round(ph["achieved_rate_hz"], 2),
+                        "physics_step_ms": {k: round(v, 2) for k, v in ph["step_ms"].items()},
+                        "model_age_ms": {k: round(v, 2) for k, v in h["model_age_ms"].items()},
+                        "local_model_rms_error_percent_of_peak": round(lm["rms_error_percent_of_peak"], 3),
+                        "local_model_rms_error_N": round(lm["rms_error_N"], 5),
+                        "peak_force_N": round(lm["peak_force_N"], 4),
+                        "contact_updates": lm["contact_steps"],
+                        "cpu_time_during_run": cpu_dt,
+                        "machine": machine,
+                    }
+                ),
+                flush=True,
+            )
 
 
 if __name__ == "__main__":  # required: the physics process is spawned and re-imports this file

@@ -68,9 +68,15 @@ def main() -> None:
         os.sched_setaffinity(0, {args.pin_core})
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     base = {
-        "scene": "beam", "dtype": args.dtype, "jax_version": jax.__version__, "cpu_count": os.cpu_count(),
-        "machine": platform.machine(), "processor": platform.processor() or platform.machine(),
-        "backend": jax.default_backend(), "pinned_core": args.pin_core, "repeats": args.repeats,
+        "scene": "beam",
+        "dtype": args.dtype,
+        "jax_version": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "backend": jax.default_backend(),
+        "pinned_core": args.pin_core,
+        "repeats": args.repeats,
     }
     rng = np.random.default_rng(0)
     for res in args.res.split(","):
@@ -83,8 +89,7 @@ def main() -> None:
         info = {**base, "res": res, "nodes": mesh.n_nodes, "tets": mesh.n_tets, "blocks": pattern.n_blocks}
 
         def emit(law, op, c, w, p10, cpu):
-            print(json.dumps({**info, "law": law, "model": f"fem/{law}", "op": op, "compile_s": c, "wall_s": w, "p10_s": p10,
-                              "cpu_s": cpu, "loadavg_1min": os.getloadavg()[0]}), flush=True)
+            print(json.dumps({**info, "law": law, "model": f"fem/{law}", "op": op, "compile_s": c, "wall_s": w, "p10_s": p10, "cpu_s": cpu, "loadavg_1min": os.getloadavg()[0]}), flush=True)
 
         for law in args.laws.split(","):
             body = fem.make_body(mesh, law, dtype=dtype)
@@ -101,8 +106,7 @@ def main() -> None:
             emit(law, "assemble", *_time(asm, slots, H, repeats=args.repeats))
             for project in (False, True):
                 both = jax.jit(lambda x, b, p, s: sparse.assemble(pattern, [s], [fem.element_hessians(x, b, p, project=project)]))
-                emit(law, "hessians_project+assemble" if project else "hessians+assemble",
-                     *_time(both, x, body, params, slots, repeats=args.repeats))
+                emit(law, "hessians_project+assemble" if project else "hessians+assemble", *_time(both, x, body, params, slots, repeats=args.repeats))
             values = jax.block_until_ready(asm(slots, H))
             mv = jax.jit(lambda vals, v: sparse.matvec(pattern, vals, v))
             emit(law, "matvec", *_time(mv, values, v, repeats=max(args.repeats, 200)))

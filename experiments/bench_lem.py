@@ -36,9 +36,14 @@ R_TOOL, DEPTH, X_TOOL = 0.01, 0.005, -0.02
 
 
 def machine() -> dict:
-    return {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-            "device": str(jax.devices()[0]), "x64": bool(jax.config.jax_enable_x64),
-            "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+    return {
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "device": str(jax.devices()[0]),
+        "x64": bool(jax.config.jax_enable_x64),
+        "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
 
 
 def timed(fn, *args, **kw):
@@ -84,14 +89,27 @@ def bench_lem(surf, spacing: float, n_updates: int) -> dict:
     _, t_fresh = timed(lambda c: lem.solve(body, params, tools.Sphere(c, jnp.asarray(R_TOOL))), centre(0))
     _, t_fresh = timed(lambda c: lem.solve(body, params, tools.Sphere(c, jnp.asarray(R_TOOL))), centre(0))
     return {
-        "bench": "lem", "spacing_m": spacing, "elements": body.n, "tension_springs": body.n_pairs, "blocks": body.n_groups,
-        "largest_block": body.nmax, "surface_vertices": int(body.surface_nodes.shape[0]),
-        "build_s": round(t_build, 4), "factorize_first_s": round(t_fac_first, 3), "factorize_s": round(t_fac, 4),
-        "first_solve_s": round(t_first, 3), "first_haptic_s": round(t_hfirst, 3),
-        "update_full_median_ms": round(1e3 * float(np.median(tu)), 4), "update_full_p90_ms": round(1e3 * float(np.percentile(tu, 90)), 4),
-        "update_force_median_ms": round(1e3 * float(np.median(th)), 4), "update_force_p90_ms": round(1e3 * float(np.percentile(th, 90)), 4),
-        "fresh_solve_with_factorisation_s": round(t_fresh, 4), "tool_force_N": np.asarray(sol.tool_force).round(5).tolist(),
-        "contacts": int(sol.n_contacts), "updates": n_updates, **machine(),
+        "bench": "lem",
+        "spacing_m": spacing,
+        "elements": body.n,
+        "tension_springs": body.n_pairs,
+        "blocks": body.n_groups,
+        "largest_block": body.nmax,
+        "surface_vertices": int(body.surface_nodes.shape[0]),
+        "build_s": round(t_build, 4),
+        "factorize_first_s": round(t_fac_first, 3),
+        "factorize_s": round(t_fac, 4),
+        "first_solve_s": round(t_first, 3),
+        "first_haptic_s": round(t_hfirst, 3),
+        "update_full_median_ms": round(1e3 * float(np.median(tu)), 4),
+        "update_full_p90_ms": round(1e3 * float(np.percentile(tu, 90)), 4),
+        "update_force_median_ms": round(1e3 * float(np.median(th)), 4),
+        "update_force_p90_ms": round(1e3 * float(np.percentile(th, 90)), 4),
+        "fresh_solve_with_factorisation_s": round(t_fresh, 4),
+        "tool_force_N": np.asarray(sol.tool_force).round(5).tolist(),
+        "contacts": int(sol.n_contacts),
+        "updates": n_updates,
+        **machine(),
     }
 
 
@@ -116,7 +134,7 @@ def bench_fem(n: int) -> dict:
         under = sn[(r2 < R_TOOL**2) & (X[sn, 2] > zs)]
         fixed[under, 2] = True
         xf = X.copy()
-        xf[under, 2] = (c[2] - np.sqrt(R_TOOL**2 - r2[np.isin(sn, under)]))
+        xf[under, 2] = c[2] - np.sqrt(R_TOOL**2 - r2[np.isin(sn, under)])
         system = S.make_system([terms.fem_term("liver", body)], np.ones(mesh.n_nodes), fixed)
         return system, jnp.asarray(xf), under
 
@@ -135,10 +153,21 @@ def bench_fem(n: int) -> dict:
     out2, F2, _ = run(c2, out.x)
     t_upd = time.perf_counter() - t0
     return {
-        "bench": "fem_static", "n": n, "nodes": mesh.n_nodes, "tets": mesh.n_tets, "surface_nodes": int(sn.size), "dofs": 3 * mesh.n_nodes,
-        "law": "linear", "solver": "Newton + direct LU, imposed contact displacement", "first_solve_s": round(t_first, 3),
-        "update_solve_s": round(t_upd, 3), "newton_iterations_first": int(out.newton_iterations), "newton_iterations_update": int(out2.newton_iterations),
-        "tool_force_N": round(F1, 5), "contact_nodes": nc, **machine(),
+        "bench": "fem_static",
+        "n": n,
+        "nodes": mesh.n_nodes,
+        "tets": mesh.n_tets,
+        "surface_nodes": int(sn.size),
+        "dofs": 3 * mesh.n_nodes,
+        "law": "linear",
+        "solver": "Newton + direct LU, imposed contact displacement",
+        "first_solve_s": round(t_first, 3),
+        "update_solve_s": round(t_upd, 3),
+        "newton_iterations_first": int(out.newton_iterations),
+        "newton_iterations_update": int(out2.newton_iterations),
+        "tool_force_N": round(F1, 5),
+        "contact_nodes": nc,
+        **machine(),
     }
 
 

@@ -34,9 +34,20 @@ def main(argv=None) -> int:
     cfg = error_runtime.QUICK if a.quick else error_runtime.FULL
     out = os.path.join(a.out, "error_vs_runtime") if not a.quick else os.path.join(a.out, "error_vs_runtime_quick")
     res = error_runtime.run_study(cfg, out)
-    print(json.dumps({"study": "error_vs_runtime", "config": cfg.name, "machine": platform.platform(), "cpu_count": os.cpu_count(),
-                      "jax_version": jax.__version__, "rows": len(res["rows"]), "total_s": res["meta"]["total_s"],
-                      "outputs": {k: str(v) for k, v in res["paths"].items()}}))
+    print(
+        json.dumps(
+            {
+                "study": "error_vs_runtime",
+                "config": cfg.name,
+                "machine": platform.platform(),
+                "cpu_count": os.cpu_count(),
+                "jax_version": jax.__version__,
+                "rows": len(res["rows"]),
+                "total_s": res["meta"]["total_s"],
+                "outputs": {k: str(v) for k, v in res["paths"].items()},
+            }
+        )
+    )
     return 0
 
 

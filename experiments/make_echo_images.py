@@ -21,6 +21,7 @@ from tissuejax.haptics import echo  # noqa: E402
 
 tissuejax.enable_x64()  # float64 (tissuejax changes no JAX setting when imported)
 
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "echo_synthetic.h5"))
@@ -30,9 +31,20 @@ def main() -> None:
     atlas = echo.synthetic_atlas(a.size, a.size, seed=a.seed)
     path = echo.write_atlas(a.out, atlas)
     site = next(iter(atlas.sites.values()))
-    print(json.dumps({"file": str(path), "bytes": os.path.getsize(path), "synthetic": True, "sites": list(atlas.sites),
-                      "pressures_Pa": site.pressures.tolist(), "image_shape": list(site.images.shape[1:]), "seed": a.seed,
-                      "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}}))
+    print(
+        json.dumps(
+            {
+                "file": str(path),
+                "bytes": os.path.getsize(path),
+                "synthetic": True,
+                "sites": list(atlas.sites),
+                "pressures_Pa": site.pressures.tolist(),
+                "image_shape": list(site.images.shape[1:]),
+                "seed": a.seed,
+                "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -33,13 +33,25 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="tissuejax-studies", help="output directory (default ./tissuejax-studies/)")
     a = ap.parse_args(argv)
     cfg = "quick" if a.quick else "full"
-    res = stability.run_stability(cfg, os.path.join(a.out, "stability" if cfg == "full" else "stability_quick"),
-                                  log=lambda s: print(s, file=sys.stderr, flush=True))
+    res = stability.run_stability(cfg, os.path.join(a.out, "stability" if cfg == "full" else "stability_quick"), log=lambda s: print(s, file=sys.stderr, flush=True))
     for r in res["records"]:
         print(json.dumps(dataclasses.asdict(r), default=str))
     bugs = [r for r in res["records"] if r.outcome in ("SILENT NaN", "silently wrong")]
-    print(json.dumps({"study": "stability", "config": cfg, "machine": platform.platform(), "cpu_count": os.cpu_count(), "jax_version": jax.__version__,
-                      "cases": len(res["records"]), "bugs": len(bugs), "total_s": res["total_s"], "outputs": {k: str(v) for k, v in res["paths"].items()}}))
+    print(
+        json.dumps(
+            {
+                "study": "stability",
+                "config": cfg,
+                "machine": platform.platform(),
+                "cpu_count": os.cpu_count(),
+                "jax_version": jax.__version__,
+                "cases": len(res["records"]),
+                "bugs": len(bugs),
+                "total_s": res["total_s"],
+                "outputs": {k: str(v) for k, v in res["paths"].items()},
+            }
+        )
+    )
     return 1 if bugs else 0
 
 

@@ -128,7 +128,7 @@ def test_amg_beats_block_jacobi(base):
     assert float(res) <= TOL
     z = np.asarray(amg.block_jacobi(A)(b))  # the public closure: r ↦ D⁻¹r with D the 3×3 block diagonal
     nodes = np.arange(1, 6)  # free nodes (x > 0)
-    blocks = np.stack([A[3 * i:3 * i + 3, 3 * i:3 * i + 3].toarray() for i in nodes])
+    blocks = np.stack([A[3 * i : 3 * i + 3, 3 * i : 3 * i + 3].toarray() for i in nodes])
     bb = np.asarray(b).reshape(-1, 3)[nodes]
     np.testing.assert_allclose(z.reshape(-1, 3)[nodes], np.linalg.solve(blocks, bb[..., None])[..., 0], rtol=1e-10)
     print(f"base iterations to 1e-8: AMG {int(k_amg)}, block-Jacobi {int(k_bj)}")
@@ -166,8 +166,7 @@ def test_vcycle_jittable_and_dtype(base):
     assert z.dtype == jnp.float64 and z.shape == r.shape
     z2 = vcycle_j(h, 2.0 * r - r)
     np.testing.assert_allclose(np.asarray(z2), np.asarray(z), rtol=0, atol=1e-12 * float(jnp.abs(z).max()))
-    np.testing.assert_allclose(np.asarray(vcycle_j(h, 3.0 * r)), 3.0 * np.asarray(z), rtol=1e-12,
-                               atol=1e-12 * float(jnp.abs(z).max()))
+    np.testing.assert_allclose(np.asarray(vcycle_j(h, 3.0 * r)), 3.0 * np.asarray(z), rtol=1e-12, atol=1e-12 * float(jnp.abs(z).max()))
     assert float(jnp.abs(z[jnp.asarray(fixed.reshape(-1))]).max()) == 0.0  # zero residual on fixed DOFs stays zero
     # the component-major (3, N) input (Newton's CG layout) gives the same cycle, transposed
     zc = jax.jit(amg.vcycle)(h, r.reshape(-1, 3).T)
@@ -211,8 +210,7 @@ def test_refresh_perturbed_matrix_reuses_compiled_code(base):
     x, k_fine, res = pcg_amg(h_fine, b)
     assert _TRACES["amg"] == traces and float(res) <= TOL
     _check_solution(A2, b, x, TOL)
-    print(f"E varying ±40 %: {int(k_ref)} iterations after a full refresh, {int(k_fine)} after a fine-level "
-          f"refresh ({int(k0)} for the uniform beam)")
+    print(f"E varying ±40 %: {int(k_ref)} iterations after a full refresh, {int(k_fine)} after a fine-level refresh ({int(k0)} for the uniform beam)")
     assert int(k_ref) <= int(k0) + 3 and int(k_fine) <= int(k0) + 10
     with pytest.raises(ValueError, match="mode"):
         amg.amg_refresh(h, A2, mode="partial")
@@ -268,8 +266,7 @@ def test_floating_body_float32_jacobi_and_single_level():
     mesh = tmesh.beam("base")
     body = fem.make_body(mesh, "linear")
     mu, lam = (float(v) for v in fem.lame(E_BEAM, NU_BEAM))
-    A = amg.assemble_block_csr(mesh.tets, amg._linear_elastic_element_stiffness(body.grad_n, body.vol, mu, lam),
-                               mesh.n_nodes)
+    A = amg.assemble_block_csr(mesh.tets, amg._linear_elastic_element_stiffness(body.grad_n, body.vol, mu, lam), mesh.n_nodes)
     h32 = amg.amg_setup(A, mesh.nodes, smoother="jacobi", degree=1, dtype=jnp.float32)
     assert not np.any(np.asarray(h32.levels[0].fixed))
     assert h32.coarse_inv.dtype == jnp.float32 and h32.levels[0].A.values[0].dtype == jnp.float32
@@ -283,8 +280,7 @@ def test_floating_body_float32_jacobi_and_single_level():
 
     small = tmesh.box(4, 1, 1, size=(0.04, 0.01, 0.01))
     sb = fem.make_body(small, "linear")
-    As = amg.assemble_block_csr(small.tets, amg._linear_elastic_element_stiffness(sb.grad_n, sb.vol, mu, lam),
-                                small.n_nodes, small.node_sets["xmin"])
+    As = amg.assemble_block_csr(small.tets, amg._linear_elastic_element_stiffness(sb.grad_n, sb.vol, mu, lam), small.n_nodes, small.node_sets["xmin"])
     hs = amg.amg_setup(As, small.nodes)
     assert hs.sizes() == [As.shape[0]] and hs.n_levels == 1
     r = np.random.default_rng(1).standard_normal(As.shape[0])

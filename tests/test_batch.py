@@ -19,7 +19,7 @@ from tissuejax import batch
 from tissuejax.batch import execute, plan
 from tissuejax import scene as sc
 
-COMMON = '''set = ["body.0.mesh.res=[6, 2, 2]", "solver.linear=\\"cg\\"", "solver.max_iter=12", "solver.halvings=1", "solver.load_steps=2"]'''
+COMMON = """set = ["body.0.mesh.res=[6, 2, 2]", "solver.linear=\\"cg\\"", "solver.max_iter=12", "solver.halvings=1", "solver.load_steps=2"]"""
 
 SWEEP = f"""
 [sweep]
@@ -204,14 +204,14 @@ def test_similar_order_makes_chunks_of_neighbours():
     values = [v for pair in zip(a, b) for v in pair]
     order = batch.similar_order(values, [0, 1], 4)
     assert sorted(order) == list(range(24))  # a permutation: nothing lost or repeated
-    chunks = [order[k:k + 4] for k in range(0, 24, 4)]
+    chunks = [order[k : k + 4] for k in range(0, 24, 4)]
     assert all(len({i % 2 for i in c}) == 1 for c in chunks)  # every chunk from one cluster
     # on uniform random points the chunks are compact: their mean extent (sum of the
     # coordinate ranges) is about half that of index-order chunks (2 x 2 x 2 boxes of 8 points)
     pts = [tuple(map(float, p)) for p in rng.uniform(0.0, 1.0, (64, 3))]
     extent = lambda chs: np.mean([np.ptp(np.asarray([pts[i] for i in c]), axis=0).sum() for c in chs])  # noqa: E731
     o = batch.similar_order(pts, [0, 1, 2], 8)
-    assert extent([o[k:k + 8] for k in range(0, 64, 8)]) < 0.6 * extent([list(range(k, k + 8)) for k in range(0, 64, 8)])
+    assert extent([o[k : k + 8] for k in range(0, 64, 8)]) < 0.6 * extent([list(range(k, k + 8)) for k in range(0, 64, 8)])
     # chunk-aligned splits: 20 scenarios in chunks of 8 give 8 + 8 + 4
     o = batch.similar_order([(float(k),) for k in range(20)], [0], 8)
     assert o == list(range(20))
@@ -259,10 +259,10 @@ def test_sweep_parsing(tmp_path):
     assert sw.scene(5).bodies[0].material.E == 80e3
     grid = batch.load_sweep(f'[sweep]\nscene = "beam_sag"\n{COMMON}\n[[parameter]]\nkey = "body.0.material.E"\nstart = 1e3\nstop = 1e5\nnum = 3\nspacing = "log"\n')
     np.testing.assert_allclose([v[0] for v in grid.values], [1e3, 1e4, 1e5])
-    rnd = f'''[sweep]\nscene = "beam_sag"\n{COMMON}\nmode = "random"\nsamples = 50\nseed = 7
+    rnd = f"""[sweep]\nscene = "beam_sag"\n{COMMON}\nmode = "random"\nsamples = 50\nseed = 7
 [[parameter]]\nkey = "body.0.material.E"\ndistribution = "log_uniform"\nlow = 1e3\nhigh = 1e5
 [[parameter]]\nkey = "body.0.material.nu"\ndistribution = "uniform"\nlow = 0.3\nhigh = 0.45
-[[parameter]]\nkey = "solver.load_steps"\nvalues = [1, 2]\n'''
+[[parameter]]\nkey = "solver.load_steps"\nvalues = [1, 2]\n"""
     r1, r2 = batch.load_sweep(rnd), batch.load_sweep(rnd)
     assert r1.values == r2.values and r1.n_scenarios == 50
     E = np.array([v[0] for v in r1.values])
@@ -291,7 +291,7 @@ def test_sweep_parsing(tmp_path):
         (('scene = "beam_sag"', 'scene = "beam_sagg"'), "did you mean 'beam_sag'"),
         (("chunk = 4", "chunk = 0"), "sweep.chunk must be >= 1"),
         (("chunk = 4", 'mode = "random"'), "sweep.samples is required"),
-        (("chunk = 4", "seed = 3"), "mode = \"random\" only"),
+        (("chunk = 4", "seed = 3"), 'mode = "random" only'),
         (("values = [30e3, 50e3, 80e3]", "values = [30e3]\nlow = 1.0"), "belong to sweep.mode = 'random'"),
         (("values = [30e3, 50e3, 80e3]", "start = 1e3"), "stop is required"),
         (("values = [30e3, 50e3, 80e3]", "values = []"), "must not be empty"),

@@ -4,7 +4,7 @@ import json
 
 from tissuejax import cli
 
-BOX = '''[scene]
+BOX = """[scene]
 name = "tiny"
 [[body]]
 name = "b"
@@ -13,7 +13,7 @@ material = { E = 1e3, nu = 0.3, rho = 1000.0 }
 [[constraint]]
 type = "fixed"
 nodes = "NODES"
-'''
+"""
 
 
 def _check(capsys, *argv):

@@ -135,7 +135,10 @@ def test_hanging_mass_equilibrium_scipy():
     E = jax.jit(lambda q: springs.energy(q.reshape(1, 3), body, params) + external.gravity_energy(q.reshape(1, 3), mass))
     G = jax.jit(jax.grad(E))
     res = scipy_opt.minimize(
-        lambda q: float(E(jnp.asarray(q))), np.array([0.0, 0.0, -l0]), jac=lambda q: np.asarray(G(jnp.asarray(q))),
-        method="BFGS", options={"gtol": 1e-12},
+        lambda q: float(E(jnp.asarray(q))),
+        np.array([0.0, 0.0, -l0]),
+        jac=lambda q: np.asarray(G(jnp.asarray(q))),
+        method="BFGS",
+        options={"gtol": 1e-12},
     )
     assert -res.x[2] - l0 == pytest.approx(m * 9.81 / k, rel=1e-6)

@@ -385,8 +385,7 @@ def test_patch_test_irregular_mesh(law, patch):
     assert np.abs(g - _consistent_traction(mesh, P)).max() <= 1e-10 * f_scale
     # face resultants: Σ_face g = P N area.  (Edge nodes also carry load from the two
     # neighbouring faces, but on a box those strips come in opposite pairs and cancel.)
-    for name, N in [("xmin", (-1, 0, 0)), ("xmax", (1, 0, 0)), ("ymin", (0, -1, 0)),
-                    ("ymax", (0, 1, 0)), ("zmin", (0, 0, -1)), ("zmax", (0, 0, 1))]:
+    for name, N in [("xmin", (-1, 0, 0)), ("xmax", (1, 0, 0)), ("ymin", (0, -1, 0)), ("ymax", (0, 1, 0)), ("zmin", (0, 0, -1)), ("zmax", (0, 0, 1))]:
         R = g[mesh.node_sets[name]].sum(axis=0)
         assert np.abs(R - P @ np.asarray(N, float) * 1.0).max() <= 1e-10 * np.linalg.norm(P), (name, R)
     assert np.abs(g.sum(axis=0)).max() <= 1e-10 * np.linalg.norm(P)
@@ -695,8 +694,9 @@ def test_signed_polar_formula_covers_inverted_elements_without_reflection():
     function agrees with it under ``vmap`` (where the fallback is lazy, not a select)."""
     Fs, gap = _polar_cases()
     Q = Rotation.random(random_state=37).as_matrix()
-    degenerate = np.stack([np.zeros((3, 3)), np.outer([1.0, 2, 3], [0.5, -1, 2]), np.diag([1.0, 1, -1]), -np.eye(3),
-                           Q @ np.diag([1.4, 0.9, -0.9]), Q @ np.diag([1.4, 0.9, -0.895])])  # gaps 0, 0, 0, 0, 0, 0.0036
+    degenerate = np.stack(
+        [np.zeros((3, 3)), np.outer([1.0, 2, 3], [0.5, -1, 2]), np.diag([1.0, 1, -1]), -np.eye(3), Q @ np.diag([1.4, 0.9, -0.9]), Q @ np.diag([1.4, 0.9, -0.895])]
+    )  # gaps 0, 0, 0, 0, 0, 0.0036
     Fs = np.concatenate([Fs, degenerate])
     gap = np.concatenate([gap, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005 / 1.4]])
     R, ok = jax.jit(lambda F: mpolar.polar_signed(msmall.comp(F)))(jnp.asarray(Fs))
@@ -717,9 +717,18 @@ def test_polar_rotation_degenerate_inputs_stay_finite():
     """F = 0, rank-1 F, reflections and the non-unique strongly inverted states
     (s_mid + s_min = 0, e.g. F = diag(1,1,−1) or the pushed-through tet's I − 1 1ᵀ): R stays a
     proper rotation (no NaN); where F has rank ≥ 2 it maximises tr(RᵀF)."""
-    Fs = np.stack([np.zeros((3, 3)), np.outer([1.0, 2, 3], [0.5, -1, 2]), np.diag([1.0, 1e-9, 0.0]),
-                   np.diag([1.0, 1, -1]), np.diag([2.0, 1, -1]), np.eye(3) - np.ones((3, 3)), -np.eye(3),
-                   Rotation.random(random_state=35).as_matrix() @ np.diag([1.4, 0.9, -0.9])])
+    Fs = np.stack(
+        [
+            np.zeros((3, 3)),
+            np.outer([1.0, 2, 3], [0.5, -1, 2]),
+            np.diag([1.0, 1e-9, 0.0]),
+            np.diag([1.0, 1, -1]),
+            np.diag([2.0, 1, -1]),
+            np.eye(3) - np.ones((3, 3)),
+            -np.eye(3),
+            Rotation.random(random_state=35).as_matrix() @ np.diag([1.4, 0.9, -0.9]),
+        ]
+    )
     R = np.asarray(polar_j(jnp.asarray(Fs)))
     assert np.all(np.isfinite(R))
     assert np.abs(np.einsum("nki,nkj->nij", R, R) - np.eye(3)).max() <= 1e-12

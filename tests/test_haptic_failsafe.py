@@ -222,7 +222,7 @@ def test_every_fault_in_both_scenes(name, mode, tmp_path):
 
 # ------------------------------------------------------------------------------------------
 # Ctrl-C and SIGTERM on `tissuejax haptic`: zero force first, the recording so far written, exit 130
-_CHILD = r'''
+_CHILD = r"""
 import json, sys
 sys.path.insert(0, {tests!r})
 from helpers import HalfSpace
@@ -249,7 +249,7 @@ config.make_physics = lambda hs: Announced()
 rc = cli.main(["haptic", {scene!r}, "--physics-backend", "thread", "--duration", "30", "--out", {out!r}])
 print(json.dumps({{"rc": rc, "force": made["d"].force.tolist(), "t": made["d"].t}}), flush=True)
 sys.exit(rc)
-'''
+"""
 
 _HAPTIC_TOML = """
 [haptic]

@@ -200,8 +200,11 @@ def _snaps():
     n = np.array([0.1, 0.2, 0.97]) / np.linalg.norm([0.1, 0.2, 0.97])
     base = dict(seq=7, t_phys=0.25, t_wall=123.5, k=432.1, x_ref=np.array([0.01, 0.02, 0.03]), f_ref=np.array([0.1, 0.2, 1.5]), rate=60.0)
     N = np.random.default_rng(1).normal(size=(5, 3))
-    return [local.PlaneModel(**base, n=n, a=-0.004), local.SphereModel(**base, o=np.array([0.0, 0.1, -0.2]), r=0.11),
-            local.TopologicalModel(**base, normals=N, d=np.arange(5.0) * 1e-3, facets=np.array([4, 9, 11, 2, 300]))]
+    return [
+        local.PlaneModel(**base, n=n, a=-0.004),
+        local.SphereModel(**base, o=np.array([0.0, 0.1, -0.2]), r=0.11),
+        local.TopologicalModel(**base, normals=N, d=np.arange(5.0) * 1e-3, facets=np.array([4, 9, 11, 2, 300])),
+    ]
 
 
 def test_snapshot_layout_round_trip():

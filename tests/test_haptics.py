@@ -49,9 +49,14 @@ def test_proxy_matches_a_general_qp_and_multipliers_are_nonnegative():
         x_h = np.array([0.0, 0.0, -0.05]) + rng.normal(0, 0.01, 3)
         xp, act, mu = god_object(N, d, x_h, np.array([0.0, 0.0, 1.0]))
         assert np.all(mu >= 0) and np.all(N @ xp - d >= -1e-12)
-        res = scipy_opt.minimize(lambda x: 0.5 * np.sum((x - x_h) ** 2), np.array([0.0, 0.0, 0.5]), jac=lambda x: x - x_h,
-                                 constraints=[{"type": "ineq", "fun": lambda x, i=i: N[i] @ x - d[i], "jac": lambda x, i=i: N[i]} for i in range(3)],
-                                 method="SLSQP", options={"ftol": 1e-14, "maxiter": 200})
+        res = scipy_opt.minimize(
+            lambda x: 0.5 * np.sum((x - x_h) ** 2),
+            np.array([0.0, 0.0, 0.5]),
+            jac=lambda x: x - x_h,
+            constraints=[{"type": "ineq", "fun": lambda x, i=i: N[i] @ x - d[i], "jac": lambda x, i=i: N[i]} for i in range(3)],
+            method="SLSQP",
+            options={"ftol": 1e-14, "maxiter": 200},
+        )
         np.testing.assert_allclose(xp, res.x, atol=1e-7)
 
 
@@ -69,8 +74,7 @@ def test_pulling_plane_is_dropped():
 
 def test_sliding_along_a_plane_keeps_the_force_normal():
     n = np.array([0.0, 0.6, 0.8])
-    snap = local.TopologicalModel(seq=1, t_phys=0.0, t_wall=0.0, k=400.0, x_ref=np.zeros(3), f_ref=n.copy(), rate=60.0,
-                                  normals=n[None], d=np.array([0.0]), facets=np.array([0]))
+    snap = local.TopologicalModel(seq=1, t_phys=0.0, t_wall=0.0, k=400.0, x_ref=np.zeros(3), f_ref=n.copy(), rate=60.0, normals=n[None], d=np.array([0.0]), facets=np.array([0]))
     t1 = np.cross(n, [1.0, 0.0, 0.0])
     t1 /= np.linalg.norm(t1)
     proxy = np.array([0.0, 0.0, 0.1])
@@ -399,7 +403,7 @@ def test_a_long_element_scene_drives_tissuejax_haptic(tmp_path):
     start, depth = np.array([-0.02, 0.0, 0.0400]), 0.008
     (tmp_path / "h.toml").write_text(f'''[haptic]
 name = "lem_press"
-physics = "{sc.builtin_path('lem_liver').as_posix()}"
+physics = "{sc.builtin_path("lem_liver").as_posix()}"
 tool = "sphere"
 model = "sphere"
 duration = 1.5

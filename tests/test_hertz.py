@@ -55,9 +55,7 @@ def bonded_layer_factor(chi, nu=NU):
     """Dimitriadis et al. (2002) finite-thickness correction of a bonded layer, χ = a/h."""
     a0 = -(1.2876 - 1.4678 * nu + 1.3442 * nu**2) / (1 - nu)
     b0 = (0.6387 - 1.0277 * nu + 1.5164 * nu**2) / (1 - nu)
-    return (1 - 2 * a0 / np.pi * chi + 4 * a0**2 / np.pi**2 * chi**2
-            - 8 / np.pi**3 * (a0**3 + 4 * np.pi**2 * b0 / 15) * chi**3
-            + 16 * a0 / np.pi**4 * (a0**3 + 3 * np.pi**2 * b0 / 5) * chi**4)
+    return 1 - 2 * a0 / np.pi * chi + 4 * a0**2 / np.pi**2 * chi**2 - 8 / np.pi**3 * (a0**3 + 4 * np.pi**2 * b0 / 15) * chi**3 + 16 * a0 / np.pi**4 * (a0**3 + 3 * np.pi**2 * b0 / 5) * chi**4
 
 
 A = np.sqrt(R * 0.1e-3)  # contact radius at the deeper indentation [m]
@@ -114,8 +112,7 @@ def test_linear_contact_kinematics_term_is_consistent():
     cn = mesh.node_sets["top"]
     tt = terms.tool_term("s", cn, mesh.n_nodes, np.full(cn.size, 1e-7), reference=X)
     n = jnp.array([0.0, 0.6, -0.8])
-    p = {"tool": tools.Sphere(center=jnp.array([0.0, 0.0, R - 2e-4]), radius=jnp.asarray(R)), "stiffness": jnp.asarray(1e8),
-         "eps": jnp.asarray(1e-7), "axis": n}
+    p = {"tool": tools.Sphere(center=jnp.array([0.0, 0.0, R - 2e-4]), radius=jnp.asarray(R)), "stiffness": jnp.asarray(1e8), "eps": jnp.asarray(1e-7), "axis": n}
     x = jnp.asarray(X + 1e-5 * np.random.default_rng(0).standard_normal(X.shape))
     en = lambda y: tt.energy(y, tt.body, p)  # noqa: E731
     g = jax.grad(en)(x)
@@ -127,7 +124,7 @@ def test_linear_contact_kinematics_term_is_consistent():
     for proj in (False, True):
         blocks = tt.hessian(x, tt.body, p, proj)
         for c, i in enumerate(np.asarray(cn)):
-            ref = H[3 * i:3 * i + 3, 3 * i:3 * i + 3]
+            ref = H[3 * i : 3 * i + 3, 3 * i : 3 * i + 3]
             if proj:  # rank-one blocks h n nᵀ: the projection keeps h ≥ 0
                 ref = max(float(n @ ref @ n), 0.0) * jnp.outer(n, n)
             np.testing.assert_allclose(np.asarray(blocks[c]), np.asarray(ref), atol=1e-12 * float(jnp.max(jnp.abs(H))))

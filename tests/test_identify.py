@@ -38,8 +38,9 @@ def small_recording() -> R.Recording:
     t = np.linspace(0.0, 1.0, 11)
     tr = R.Trial("trial0", t, 1e-3 * t, 2.0 * t, label="slow", speed=1e-3)
     site = R.Site("s0", np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]), (tr,))
-    return R.Recording("indentation", R.Probe("sphere", radius=0.005), R.Specimen(generator="box", args={"nx": 2, "ny": 2, "nz": 2}), (site,),
-                       description="test", force_std=0.01, provenance={"source": "unit test"})
+    return R.Recording(
+        "indentation", R.Probe("sphere", radius=0.005), R.Specimen(generator="box", args={"nx": 2, "ny": 2, "nz": 2}), (site,), description="test", force_std=0.01, provenance={"source": "unit test"}
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -118,8 +119,9 @@ def test_csv_errors_name_the_problem(tmp_path):
     p = tmp_path / "a.csv"
     p.write_text("depth,force\n0.0,0.0\n0.1,1.0\n")
     with pytest.raises(R.RecordingError, match="unit of the displacement column"):
-        R.read_csv(p, protocol="indentation", probe=R.Probe("sphere", radius=0.005), specimen=R.Specimen(generator="box", args={"nx": 2, "ny": 2, "nz": 2}),
-                   contact_point=(0, 0, 1), direction=(0, 0, -1))
+        R.read_csv(
+            p, protocol="indentation", probe=R.Probe("sphere", radius=0.005), specimen=R.Specimen(generator="box", args={"nx": 2, "ny": 2, "nz": 2}), contact_point=(0, 0, 1), direction=(0, 0, -1)
+        )
     p.write_text("Time (s),Load (N)\n0.0,0.0\n0.1,1.0\n")
     with pytest.raises(R.RecordingError, match=r"missing column\(s\) \['displacement'\]"):
         R.read_csv(p, protocol="indentation")
@@ -128,14 +130,16 @@ def test_csv_errors_name_the_problem(tmp_path):
         R.read_csv(p, protocol="indentation")
     p.write_text("Time (s),Depth (mm),Load (N)\n0.0,0.0,0.0\n0.0,0.1,1.0\n")
     with pytest.raises(R.RecordingError, match="time: not strictly increasing"):
-        R.read_csv(p, protocol="indentation", probe=R.Probe("sphere", radius=0.005), specimen=R.Specimen(generator="box", args={"nx": 2, "ny": 2, "nz": 2}),
-                   contact_point=(0, 0, 1), direction=(0, 0, -1))
+        R.read_csv(
+            p, protocol="indentation", probe=R.Probe("sphere", radius=0.005), specimen=R.Specimen(generator="box", args={"nx": 2, "ny": 2, "nz": 2}), contact_point=(0, 0, 1), direction=(0, 0, -1)
+        )
 
 
 def test_two_column_csv_with_geometry_toml(tmp_path):
     (tmp_path / "g.toml").write_text(
         'protocol = "indentation"\n[probe]\nkind = "sphere"\nradius = 0.005\n[specimen]\ngenerator = "box"\nnx = 2\nny = 2\nnz = 2\n'
-        '[site]\ncontact_point = [0.5, 0.5, 1.0]\ndirection = [0, 0, -1]\n[units]\ndisplacement = "mm"\nforce = "mN"\n')
+        '[site]\ncontact_point = [0.5, 0.5, 1.0]\ndirection = [0, 0, -1]\n[units]\ndisplacement = "mm"\nforce = "mN"\n'
+    )
     (tmp_path / "d.csv").write_text("0.0,0.0\n0.5,10\n1.0,30\n")
     rec = R.read_csv(tmp_path / "d.csv", **R.geometry_from_toml(tmp_path / "g.toml"))
     tr = rec.sites[0].trials[0]
@@ -195,8 +199,7 @@ def platen_recording(E=30e3, nu=0.45, n=8, noise=0.0, seed=0, depth=0.006):
     d = depth * t / t[-1]
     tr = R.Trial("trial0", t, d, np.zeros_like(t), label="ramp")
     site = R.Site("site0", np.array([0.0, 0.0, 0.03]), np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]), (tr,))
-    rec = R.Recording("platen_compression", R.Probe("platen"), R.Specimen(generator="cylinder", args={"radius": 0.025, "height": 0.03}), (site,),
-                      synthetic=True)
+    rec = R.Recording("platen_compression", R.Probe("platen"), R.Specimen(generator="cylinder", args={"radius": 0.025, "height": 0.03}), (site,), synthetic=True)
     model = M.FEMModel(rec, nu=nu, fit_nu=True, n_depths=n, mesh_args={"n_xy": 2, "n_z": 1})
     prob = I.Problem(model, I.pack(rec, sigma=1.0))
     z = M.to_unconstrained(model.params, {"E_default": E, "nu": nu})
@@ -303,8 +306,7 @@ def test_fem_and_lem_site_moduli_grouped_jacobian_equals_dense():
     cases = [fem_m]
     ok, _ = I.lem_available()
     if ok:
-        cases.append(I.make_model("lem", rec, E_mode="sites", spacing=0.005, n_depths=3, E_init=10e3, tension=20.0,
-                                  sector={"half_angle_deg": 20.0, "half_length": 0.02}))
+        cases.append(I.make_model("lem", rec, E_mode="sites", spacing=0.005, n_depths=3, E_init=10e3, tension=20.0, sector={"half_angle_deg": 20.0, "half_length": 0.02}))
     for m in cases:
         prob = I.Problem(m, I.pack(rec))
         assert prob.jacobian_directions < len(m.params), m.name
@@ -314,7 +316,7 @@ def test_fem_and_lem_site_moduli_grouped_jacobian_equals_dense():
         else:
             r, J = prob.residual_and_jacobian(z)
         Jd = np.asarray(jax.jit(jax.jacfwd(prob._fns["residual"]))(jnp.asarray(z), prob._D))
-        Jd = np.concatenate([Jd[: prob._n_rows][prob._mask_idx], Jd[prob._n_rows:]])
+        Jd = np.concatenate([Jd[: prob._n_rows][prob._mask_idx], Jd[prob._n_rows :]])
         assert np.abs(J - Jd).max() <= 1e-7 * np.abs(Jd).max(), m.name
 
 
@@ -389,8 +391,7 @@ class _LinearProblem(_DuckProblem):
     a > 0 ("log") and g ∈ (0, 0.45) ("bounded"), against data y(t)."""
 
     def __init__(self, y, t, h, init=(1.0, 1.0, 0.1)):
-        self.params = (M.Param("a", "N/m", init[0]), M.Param("b", "N", init[1]),
-                       M.Param("g", "1", init[2], lower=0.0, upper=0.45, transform="bounded"))
+        self.params = (M.Param("a", "N/m", init[0]), M.Param("b", "N", init[1]), M.Param("g", "1", init[2], lower=0.0, upper=0.45, transform="bounded"))
         self.y, self.t, self.h = y, t, h
 
         def res(z):
@@ -436,7 +437,9 @@ def test_lm_pins_parameters_whose_optimum_lies_at_a_bound():
     runs = {}
     for pin in (True, False):
         prob = _LinearProblem(y, t, h)
-        z, info = levenberg_marquardt(prob, prob.z0(), max_iter=200, progress=False, warm=False, ftol=1e-15, xtol=1e-15, pin_bounds=pin)  # (LM stops once its model promises < 0.1 ftol of the cost: parameters exact to ~sqrt(ftol))
+        z, info = levenberg_marquardt(
+            prob, prob.z0(), max_iter=200, progress=False, warm=False, ftol=1e-15, xtol=1e-15, pin_bounds=pin
+        )  # (LM stops once its model promises < 0.1 ftol of the cost: parameters exact to ~sqrt(ftol))
         runs[pin] = (z, info, sum(prob.calls.values()), M.to_physical(prob.params, z))
     z, info, calls, p = runs[True]
     assert sorted(info["pinned"]) == [("b", -1), ("g", 1)]
@@ -708,9 +711,22 @@ def test_E_from_the_analytic_sphere_indentation_curve():
     site = R.Site("site0", np.zeros(3), np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]), (tr,))
     rec = R.Recording("indentation", R.Probe("sphere", radius=Rs), R.Specimen(generator="box", args={"nx": 1, "ny": 1, "nz": 1}), (site,), synthetic=True)
     p0 = (2 / np.pi) * Es * np.sqrt(dmax / Rs)
-    model = M.FEMModel(rec, law="linear", nu=nu, prony=0, n_depths=11, mesh=mesh, fixed_mask=fixed, contact_nodes=cand, contact_weights=w[cand],
-                       force_scale=4.0, contact_stiffness=p0 / (1e-3 * dmax), contact_eps=1e-3 * dmax, E_init=5e3,
-                       contact_kinematics="linear")
+    model = M.FEMModel(
+        rec,
+        law="linear",
+        nu=nu,
+        prony=0,
+        n_depths=11,
+        mesh=mesh,
+        fixed_mask=fixed,
+        contact_nodes=cand,
+        contact_weights=w[cand],
+        force_scale=4.0,
+        contact_stiffness=p0 / (1e-3 * dmax),
+        contact_eps=1e-3 * dmax,
+        E_init=5e3,
+        contact_kinematics="linear",
+    )
     res = I.fit(rec, model, progress=False)
     assert res.values["E_default"] == pytest.approx(E, rel=0.03)  # the issue's requirement (measured 9,794 Pa: −2.1 %)
     assert res.values["E_default"] == pytest.approx(0.978 * E, rel=0.01)  # and the stated biases explain it

@@ -30,8 +30,7 @@ from tissuejax.identify import synthetic as SY
 
 def thigh_skeleton(n_sites=2, probe=None, depth=0.005):
     """A 2-site thigh recording (zero forces), one loading speed (static LEM, no Prony terms)."""
-    return SY.thigh_recording(n_sites, depth=depth, speeds=(("slow", 0.005),), hold=0.2, rate_hz=10,
-                              probe=probe or R.Probe("sphere", radius=0.010))
+    return SY.thigh_recording(n_sites, depth=depth, speeds=(("slow", 0.005),), hold=0.2, rate_hz=10, probe=probe or R.Probe("sphere", radius=0.010))
 
 
 def same_model_data(model, rec, truth):
@@ -45,8 +44,7 @@ def same_model_data(model, rec, truth):
 @pytest.fixture(scope="module")
 def thigh():
     rec = thigh_skeleton()
-    model = I.make_model("lem", rec, E_mode="sites", spacing=0.0025, n_depths=8, E_init=10e3, tension=20.0,
-                         sector={"half_angle_deg": 20.0, "half_length": 0.02})
+    model = I.make_model("lem", rec, E_mode="sites", spacing=0.0025, n_depths=8, E_init=10e3, tension=20.0, sector={"half_angle_deg": 20.0, "half_length": 0.02})
     truth = {"E_tissue[site00]": 18e3, "E_tissue[site01]": 11e3, "tension": 25.0}
     data, prob = same_model_data(model, rec, truth)
     return model, data, truth, prob
@@ -232,10 +230,33 @@ def test_cli_fit_lem_on_a_csv(tmp_path):
 
     out = tmp_path / "out"
     geom = tmp_path / "geom.toml"
-    geom.write_text('protocol = "indentation"\n[probe]\nkind = "sphere"\nradius = 0.008\n[specimen]\ngenerator = "box"\nnx = 2\nny = 2\nnz = 2\n'
-                    'size = [0.04, 0.04, 0.02]\n[site]\ncontact_point = [0.02, 0.02, 0.02]\ndirection = [0, 0, -1]\n')
-    rc = cli.main(["fit", "--model", "lem", "--data", str(csv), "--geometry", str(geom), "--set", "spacing=0.002", "--set", "n_depths=8", "--init", "E=8000", "--init", "tension=20", "--out", str(out),
-                   "--no-progress", "--no-plot"])
+    geom.write_text(
+        'protocol = "indentation"\n[probe]\nkind = "sphere"\nradius = 0.008\n[specimen]\ngenerator = "box"\nnx = 2\nny = 2\nnz = 2\n'
+        "size = [0.04, 0.04, 0.02]\n[site]\ncontact_point = [0.02, 0.02, 0.02]\ndirection = [0, 0, -1]\n"
+    )
+    rc = cli.main(
+        [
+            "fit",
+            "--model",
+            "lem",
+            "--data",
+            str(csv),
+            "--geometry",
+            str(geom),
+            "--set",
+            "spacing=0.002",
+            "--set",
+            "n_depths=8",
+            "--init",
+            "E=8000",
+            "--init",
+            "tension=20",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--no-plot",
+        ]
+    )
     assert rc == 0
     rep = json.loads((out / "fit.json").read_text())
     vals = {p["name"]: p["value"] for p in rep["parameters"]}

@@ -71,7 +71,7 @@ def test_gmsh22_file_is_ascii_with_physical_groups(tmp_path, slab):
     p = tio.write_mesh(tmp_path / "a.msh", slab)
     text = p.read_text()
     assert text.startswith("$MeshFormat\n2.2 0 8")
-    assert '$PhysicalNames' in text and '3 1 "skin"' in text and '3 3 "muscle"' in text
+    assert "$PhysicalNames" in text and '3 1 "skin"' in text and '3 3 "muscle"' in text
     m = meshio.read(p)
     assert np.array_equal(m.cell_data["gmsh:physical"][0], slab.regions + 1)
     # region_key picks another tag array: the geometrical tags are the same here
@@ -128,8 +128,7 @@ def test_abaqus_node_sets_and_gmsh_surface_groups(tmp_path, slab):
     mm = meshio.Mesh(
         slab.nodes,
         [("tetra", slab.tets), ("triangle", top), ("vertex", np.array([[0]]))],
-        cell_data={"gmsh:physical": [slab.regions + 11, np.full(len(top), 5), np.array([9])],
-                   "gmsh:geometrical": [slab.regions + 1, np.full(len(top), 1), np.array([1])]},
+        cell_data={"gmsh:physical": [slab.regions + 11, np.full(len(top), 5), np.array([9])], "gmsh:geometrical": [slab.regions + 1, np.full(len(top), 1), np.array([1])]},
         field_data={"tissue": np.array([11, 3]), "lid": np.array([5, 2]), "corner": np.array([9, 0])},
     )
     meshio.write(tmp_path / "g.msh", mm, file_format="gmsh22", binary=False)
@@ -196,8 +195,7 @@ def _hex_grid(nx, ny, nz, xs=None):
 
     I, J, K = (a.ravel() for a in np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"))
     hexes = np.stack(
-        [nid(I, J, K), nid(I + 1, J, K), nid(I + 1, J + 1, K), nid(I, J + 1, K),
-         nid(I, J, K + 1), nid(I + 1, J, K + 1), nid(I + 1, J + 1, K + 1), nid(I, J + 1, K + 1)],
+        [nid(I, J, K), nid(I + 1, J, K), nid(I + 1, J + 1, K), nid(I, J + 1, K), nid(I, J, K + 1), nid(I + 1, J, K + 1), nid(I + 1, J + 1, K + 1), nid(I, J + 1, K + 1)],
         axis=1,
     )  # VTK order
     return b, nodes, hexes

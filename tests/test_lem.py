@@ -300,14 +300,13 @@ def test_gradients_taylor(ell):
     theta0 = jnp.concatenate([p["E"], p["tension"], p["density"][None], tool.center])
 
     def f(th):  # not jitted itself: lem.solve's compiled executable is reused
-        q = {"E": th[:n], "tension": th[n:n + P], "density": th[n + P]}
-        sol = lem.solve(body, q, tool.with_position(th[n + P + 1:]))
+        q = {"E": th[:n], "tension": th[n : n + P], "density": th[n + P]}
+        sol = lem.solve(body, q, tool.with_position(th[n + P + 1 :]))
         return sol.tool_force[2] + 50.0 * jnp.sum(wv * sol.surface_displacement)
 
     grad = jax.grad(f)(theta0)
     f0 = f(theta0)
-    blocks = {"E": (slice(0, n), 50.0, 1.0), "tension": (slice(n, n + P), 1.0, 1.0), "density": (slice(n + P, n + P + 1), 1.0, 40.0),
-              "tool": (slice(n + P + 1, n + P + 4), 1.0, 4e-4)}
+    blocks = {"E": (slice(0, n), 50.0, 1.0), "tension": (slice(n, n + P), 1.0, 1.0), "density": (slice(n + P, n + P + 1), 1.0, 40.0), "tool": (slice(n + P + 1, n + P + 4), 1.0, 4e-4)}
     for name, (sl, scale, h0) in blocks.items():
         v = jnp.zeros_like(theta0).at[sl].set(scale * jnp.asarray(rng.normal(size=sl.stop - sl.start)))
         df = float(jnp.dot(grad, v))

@@ -31,12 +31,14 @@ def test_enable_x64_and_the_environment_switch_float64_on():
 
 
 def test_float64_code_says_so_when_float64_is_off():
-    code = ("import tissuejax as tj\n"
-            "try:\n    tj.build(tj.builtin('beam_sag', ['body.0.mesh.res=base']))\nexcept tj.SceneError as e:\n    print('SCENE', e)\n"
-            "from tissuejax.studies import stability\n"
-            "try:\n    stability.run_stability('quick', '/nonexistent')\nexcept tj.PrecisionError as e:\n    print('STUDY', e)\n"
-            "from tissuejax import identify\n"
-            "try:\n    identify.fit(None)\nexcept tj.PrecisionError as e:\n    print('FIT', e)\n")
+    code = (
+        "import tissuejax as tj\n"
+        "try:\n    tj.build(tj.builtin('beam_sag', ['body.0.mesh.res=base']))\nexcept tj.SceneError as e:\n    print('SCENE', e)\n"
+        "from tissuejax.studies import stability\n"
+        "try:\n    stability.run_stability('quick', '/nonexistent')\nexcept tj.PrecisionError as e:\n    print('STUDY', e)\n"
+        "from tissuejax import identify\n"
+        "try:\n    identify.fit(None)\nexcept tj.PrecisionError as e:\n    print('FIT', e)\n"
+    )
     out = _python(code)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()

@@ -139,8 +139,7 @@ def test_run_folder_commit_order_orphans_and_stale_files(tmp_path):
     old = write_run(d, tag="old", state=True)
     assert sorted(p.name for p in d.iterdir()) == sorted(sc.RUN_FILES) and _leftovers(d) == []
     # temporaries of killed runs (nested ones too) and files that are not the run's
-    orphans = [".frames.tmp-0badc0de.h5", ".frames.tmp-0badc0de.xdmf", ".results.tmp-12345678.h5", ".state.tmp-1a2b3c4d.h5",
-               "..plot.tmp-1a2b3c4d.tmp-5e6f7a8b.png", ".tissuejax-probe.tmp-00000000"]
+    orphans = [".frames.tmp-0badc0de.h5", ".frames.tmp-0badc0de.xdmf", ".results.tmp-12345678.h5", ".state.tmp-1a2b3c4d.h5", "..plot.tmp-1a2b3c4d.tmp-5e6f7a8b.png", ".tissuejax-probe.tmp-00000000"]
     keep = [".other.tmp-12345678.h5", "notes.txt", ".results.h5.bak"]
     for n in orphans + keep:
         (d / n).write_bytes(b"x" * 100)
@@ -155,9 +154,23 @@ def test_run_folder_commit_order_orphans_and_stale_files(tmp_path):
     assert read_results(d / "results.h5")["attrs"]["run_id"] == old and set(f.staged) == {"results.h5", "frames.h5", "frames.xdmf"}
     published = f.commit()
     assert list(published) == ["frames.h5", "frames.xdmf", "results.h5"]  # publish order, the entry last
-    assert phases == ["prepared", "staged:results.h5", "staged:frames.h5", "staged:frames.xdmf", "staged",
-                      "removed:results.h5", "removed:state.h5", "removed:plot.png", "removed:frames.xdmf", "removed:frames.h5", "removed-old",
-                      "published:frames.h5", "published:frames.xdmf", "published:results.h5", "committed"]
+    assert phases == [
+        "prepared",
+        "staged:results.h5",
+        "staged:frames.h5",
+        "staged:frames.xdmf",
+        "staged",
+        "removed:results.h5",
+        "removed:state.h5",
+        "removed:plot.png",
+        "removed:frames.xdmf",
+        "removed:frames.h5",
+        "removed-old",
+        "published:frames.h5",
+        "published:frames.xdmf",
+        "published:results.h5",
+        "committed",
+    ]
     # the stale state.h5 and plot.png of the interrupted old run are gone; the new set agrees
     assert sorted(p.name for p in d.iterdir()) == sorted(["frames.h5", "frames.xdmf", "results.h5"] + keep)
     res = read_results(d / "results.h5")
@@ -241,11 +254,13 @@ def test_check_output_paths_and_os_error_messages(tmp_path):
     # one line: path, errno meaning, fix; HDF5's messages give their errno and file name
     assert atomic.describe_os_error(OSError(errno.EFBIG, "File too large"), path="out/frames.h5") == (
         "cannot write out/frames.h5: file too large (a file-size limit such as `ulimit -f`, or the file system's largest file) [EFBIG]; "
-        "raise the limit (ulimit -f unlimited) or make the outputs smaller (output.every = N, output.positions = false, output.xdmf = false)")
+        "raise the limit (ulimit -f unlimited) or make the outputs smaller (output.every = N, output.positions = false, output.xdmf = false)"
+    )
     h5 = OSError("Unable to synchronously write data (file write failed: time = Mon, filename = 'out/r.h5', file descriptor = 3, errno = 28, error message = 'No space left')")
     assert atomic.describe_os_error(h5).startswith("cannot write out/r.h5: no space left on the device [ENOSPC]; free disk space")
     assert atomic.describe_os_error(PermissionError(errno.EACCES, "Permission denied", "/x")) == (
-        "cannot write /x: permission denied [EACCES]; choose a folder you can write (--out DIR) or change its permissions (chmod u+w)")
+        "cannot write /x: permission denied [EACCES]; choose a folder you can write (--out DIR) or change its permissions (chmod u+w)"
+    )
     e = OutputError("msg", code=errno.ENOSPC, filename="p", saved={"state": "p/state.h5"})
     import pickle
 
@@ -304,8 +319,7 @@ def test_sigkill_at_every_commit_phase_leaves_a_consistent_folder(tmp_path):
     write_run(probe, phases.append, tag="new", state=False, plot=False)  # the phases of a new (completed) run
     assert "removed:state.h5" in phases and phases[-2:] == ["published:results.h5", "committed"]
     kill = phases[:-1]
-    out = subprocess.run([sys.executable, "-c", _KILL_DRIVER, str(base), str(tmp_path), json.dumps(kill)], capture_output=True, text=True,
-                         env=_env(), timeout=300)
+    out = subprocess.run([sys.executable, "-c", _KILL_DRIVER, str(base), str(tmp_path), json.dumps(kill)], capture_output=True, text=True, env=_env(), timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     killed = [json.loads(line) for line in out.stdout.splitlines()]
     assert [k[0] for k in killed] == kill and all(k[1] for k in killed), killed
@@ -420,8 +434,7 @@ def test_sigterm_stops_a_run_like_sigint(tmp_path, monkeypatch, capsys):
         got = {}
         for name, sig in (("term", signal.SIGTERM), ("int", signal.SIGINT)):
             pending.append(sig)
-            code = main(["run", "beam_sag", "--out", str(tmp_path / name), "--no-progress",
-                         "--set", "body.0.mesh.res=[4, 2, 2]", "--set", "solver.load_steps=3"])
+            code = main(["run", "beam_sag", "--out", str(tmp_path / name), "--no-progress", "--set", "body.0.mesh.res=[4, 2, 2]", "--set", "solver.load_steps=3"])
             cap = capsys.readouterr()
             assert signal.getsignal(signal.SIGTERM) is fallback  # restored after the command
             res = read_results(tmp_path / name / "results.h5")
@@ -443,9 +456,28 @@ def test_kill_pid_on_tissuejax_run_writes_the_last_state(tmp_path, delay):
     ``cli.entry``); later, while the frames stream.  Either way: exit 130, no crash, an
     "interrupted" results.h5, the last good state, no temporaries."""
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "tissuejax.cli", "run", "slab_indentation", "--out", str(out), "--no-progress",
-                          "--set", "body.0.mesh.n_xy=[6, 6]", "--set", "body.0.mesh.layers.0.cells=2", "--set", "solver.n_steps=2000"],
-                         env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tissuejax.cli",
+            "run",
+            "slab_indentation",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--set",
+            "body.0.mesh.n_xy=[6, 6]",
+            "--set",
+            "body.0.mesh.layers.0.cells=2",
+            "--set",
+            "solver.n_steps=2000",
+        ],
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         import time
 
@@ -512,7 +544,7 @@ def test_file_size_limit_stops_the_run_and_keeps_the_state(tmp_path):
     assert p.returncode == EXIT_FILESYSTEM, (p.stdout[-2000:], p.stderr[-3000:])
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith(f"tissuejax: error: the frames (frames.xdmf + frames.h5) could not be written: cannot write {out / 'frames.h5'}: file too large")
-    assert "[EFBIG]; raise the limit (ulimit -f unlimited)" in last and f"saved in {out}: results.h5 (status \"failed\"" in last and "state.h5 (the last good state)" in last
+    assert "[EFBIG]; raise the limit (ulimit -f unlimited)" in last and f'saved in {out}: results.h5 (status "failed"' in last and "state.h5 (the last good state)" in last
     assert "slab_indentation: failed" in p.stdout and "Traceback" not in p.stderr
     res = read_results(out / "results.h5")
     state = output.load_state(out / "state.h5")

@@ -181,7 +181,7 @@ def test_unknown_nested_tool_keys():
         ("solver.max_iter=0", "solver.max_iter must be >= 1"),
         ("solver.linear=lu", "solver.linear must be one of 'cg', 'sor', 'direct'"),
         ("solver.type=implicit", "does not fit scene.kind = 'static'"),
-        ("constraint.0.components=xw", "constraint[0].components must be a non-empty subset of \"xyz\""),
+        ("constraint.0.components=xw", 'constraint[0].components must be a non-empty subset of "xyz"'),
         ("output.every=0", "output.every must be >= 1"),
         ("output.xdmf=1", "output.xdmf must be true or false"),
     ],
@@ -212,7 +212,9 @@ def test_overrides():
 # ----------------------------------------------------------------------------------------
 # building blocks: loads, displacements, several bodies, mesh files
 def test_loads_and_displacement_ramps():
-    text = BEAM + """
+    text = (
+        BEAM
+        + """
 [[load]]
 name = "push"
 type = "force"
@@ -233,6 +235,7 @@ nodes = "tip"
 components = "x"
 value = [0.002, 0.0, 0.0]
 """
+    )
     built = sc.build(sc.load_scene(text))
     assert built.system.names == ("beam", "gravity", "push", "suction")
     f = np.asarray(built.params["push"]["forces"])

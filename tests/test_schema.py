@@ -58,8 +58,13 @@ def test_haptic_sweep_and_geometry_files_meet_their_json_schemas(tmp_path):
         raw = tomllib.loads(batch.builtin_sweep_path(name).read_text())
         assert not list(sweep.iter_errors(raw)), name
         assert list(sweep.iter_errors(sc.apply_overrides(raw, ["sweep.mode=grdi"])))
-    geom = {"protocol": "indentation", "probe": {"kind": "sphere", "radius": 0.005}, "specimen": {"generator": "box", "nx": 2, "ny": 2, "nz": 2},
-            "site": {"contact_point": [0.5, 0.5, 1.0], "direction": [0, 0, -1]}, "units": {"displacement": "mm", "force": "mN"}}
+    geom = {
+        "protocol": "indentation",
+        "probe": {"kind": "sphere", "radius": 0.005},
+        "specimen": {"generator": "box", "nx": 2, "ny": 2, "nz": 2},
+        "site": {"contact_point": [0.5, 0.5, 1.0], "direction": [0, 0, -1]},
+        "units": {"displacement": "mm", "force": "mN"},
+    }
     assert not list(geometry.iter_errors(geom))
     assert list(geometry.iter_errors(geom | {"units": {"force": "Newton"}}))
     (tmp_path / "g.toml").write_text(s.to_toml(geom | {"units": {"force": "Newton"}}))
@@ -104,10 +109,12 @@ def test_python_builder_gives_the_shipped_beam_scene():
         constraint=[s.Fixed(nodes="clamp")],
         gravity=s.Gravity(g=(0.0, 0.0, -9.81)),
         solver=s.Static(linear="direct", project=False, rtol=1e-8, max_iter=30),
-        output=s.Output(probes=[
-            s.MeanDisplacement(name="tip_deflection", nodes="tip", component="z"),
-            s.Reaction(name="clamp_reaction", nodes="clamp", component="z"),
-        ]),
+        output=s.Output(
+            probes=[
+                s.MeanDisplacement(name="tip_deflection", nodes="tip", component="z"),
+                s.Reaction(name="clamp_reaction", nodes="clamp", component="z"),
+            ]
+        ),
     )
     assert _same(sc.load_scene(built), sc.builtin("beam_sag"))
     again = sc.load_scene(built.to_toml())  # the TOML it writes reads back to the same scene
@@ -186,8 +193,7 @@ def test_solver_tables_map_one_to_one_onto_the_option_classes():
         assert set(s.keys_of(table)) - {"type"} == fields - ({"rtol", "forcing"} if name == "direct" else set()), name
     assert set(s.keys_of(s.LaggedFactorTable)) - {"type"} == {f.name for f in dc.fields(so.LaggedFactor)}
     nested = sc.builtin("beam_sag", ['solver.linear={type = "cg", rtol = 1e-5, maxiter = 200, precond = {type = "lu", refresh_iters = 12, corotate = false}}'])
-    flat = sc.builtin("beam_sag", ['solver.linear="cg"', "solver.lin_rtol=1e-5", "solver.lin_maxiter=200", 'solver.precond="lu"',
-                                   "solver.lu_refresh_iters=12", "solver.lu_corotate=false"])
+    flat = sc.builtin("beam_sag", ['solver.linear="cg"', "solver.lin_rtol=1e-5", "solver.lin_maxiter=200", 'solver.precond="lu"', "solver.lu_refresh_iters=12", "solver.lu_corotate=false"])
     assert nested.solver.newton == flat.solver.newton
     assert nested.solver.newton.linear == so.CG(precond=so.LaggedFactor(refresh_iters=12, corotate=False), rtol=1e-5, maxiter=200)
     with pytest.raises(sc.SceneError, match=r"solver.lin_rtol: with a linear = \{type = ...\} table"):

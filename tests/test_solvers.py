@@ -78,7 +78,7 @@ def test_modified_newton_converges_linearly_and_to_the_same_answer():
     mod = static.solve_static(system, params, full.x * 0 + x0, options=mod_opts, load_steps=2)
     np.testing.assert_allclose(np.asarray(mod.x), np.asarray(full.x), atol=1e-8)
     r = _orders(mod.infos[-1].residuals)
-    ratios = (r[1:] / r[:-1])[len(r) // 2:]
+    ratios = (r[1:] / r[:-1])[len(r) // 2 :]
     # linear: asymptotically a constant contraction factor below 1 that does not collapse to 0
     assert np.all(ratios < 0.95), ratios
     assert ratios.min() > 1e-2 and np.median(ratios) < 0.8, ratios
@@ -496,7 +496,10 @@ def _hlo_ops_run_unconditionally(hlo: str, op: str) -> int:
         elif name is not None:
             comps[name].append(line)
     ref = r"%?([\w.\-]+)"
-    calls = {c: set(re.findall(r"(?:calls|to_apply|body|condition)=" + ref, "\n".join(b))) | {x.strip(" %") for g in re.findall(r"branch_computations=\{([^}]*)\}", "\n".join(b)) for x in g.split(",")} for c, b in comps.items()}
+    calls = {
+        c: set(re.findall(r"(?:calls|to_apply|body|condition)=" + ref, "\n".join(b))) | {x.strip(" %") for g in re.findall(r"branch_computations=\{([^}]*)\}", "\n".join(b)) for x in g.split(",")}
+        for c, b in comps.items()
+    }
     text = "\n".join(line for b in comps.values() for line in b)
     guarded = set(re.findall(r"body=" + ref, text)) | {x.strip(" %") for g in re.findall(r"branch_computations=\{([^}]*)\}", text) for x in g.split(",")}
     inside, todo = set(), list(guarded)

@@ -176,9 +176,19 @@ def test_projected_moduli_all_isotropic_laws_and_degenerate_states():
     rotations: analytic == eigh clamp, PSD, no NaN, for every isotropic law; float32 for the
     default law."""
     Rs = Rotation.random(4, random_state=1).as_matrix()
-    special = np.array([np.eye(3), Rs[0], Rs[1] @ np.diag([2, 2, 2.0]) @ Rs[2].T, Rs[3] @ np.diag([1, 0.3, 0.0]) @ Rs[0].T,
-                        Rs[0] @ np.diag([1, 0, 0.0]), np.zeros((3, 3)), Rs[0] @ np.diag([1, 1, -1.0]),
-                        Rs[2] @ np.diag([0.2, 0.2, -0.1]) @ Rs[3].T, Rs[1] @ np.diag([1, 1 + 1e-9, 0.7]) @ Rs[2].T])
+    special = np.array(
+        [
+            np.eye(3),
+            Rs[0],
+            Rs[1] @ np.diag([2, 2, 2.0]) @ Rs[2].T,
+            Rs[3] @ np.diag([1, 0.3, 0.0]) @ Rs[0].T,
+            Rs[0] @ np.diag([1, 0, 0.0]),
+            np.zeros((3, 3)),
+            Rs[0] @ np.diag([1, 1, -1.0]),
+            Rs[2] @ np.diag([0.2, 0.2, -0.1]) @ Rs[3].T,
+            Rs[1] @ np.diag([1, 1 + 1e-9, 0.7]) @ Rs[2].T,
+        ]
+    )
     rng = np.random.default_rng(7)
     rand = np.eye(3) + 0.5 * rng.standard_normal((60, 3, 3))
     rand[:8, :, 0] *= -1.0
@@ -572,7 +582,7 @@ def test_batched_assembly_equals_per_member_assembly_and_differentiates():
             for a, i in enumerate(nodes):
                 for b, j in enumerate(nodes):
                     if i >= 0 and j >= 0:
-                        K[3 * i:3 * i + 3, 3 * j:3 * j + 3] += np.asarray(H[e, 3 * a:3 * a + 3, 3 * b:3 * b + 3])
+                        K[3 * i : 3 * i + 3, 3 * j : 3 * j + 3] += np.asarray(H[e, 3 * a : 3 * a + 3, 3 * b : 3 * b + 3])
     K += np.diag(np.asarray(D[1]).reshape(-1))
     np.testing.assert_allclose(sparse.to_scipy(pattern, out[1]).toarray(), K, **tol)
     # derivatives under vmap: the sum is linear, so d/dH of Σ W ⊙ K(H) is W gathered back

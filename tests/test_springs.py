@@ -244,8 +244,13 @@ def test_two_mass_oscillation_period():
     crossing.direction = 1.0
     T = 2 * np.pi / omega
     sol = scipy.integrate.solve_ivp(
-        rhs, (0.0, 3.6 * T), np.concatenate([x0.ravel(), np.zeros(6)]), method="DOP853",
-        rtol=1e-10, atol=1e-14, events=crossing,
+        rhs,
+        (0.0, 3.6 * T),
+        np.concatenate([x0.ravel(), np.zeros(6)]),
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-14,
+        events=crossing,
     )
     assert sol.success
     te = sol.t_events[0]
@@ -272,9 +277,7 @@ def test_hyperbolic_closed_form():
     np.testing.assert_allclose(t, g, rtol=1e-10, atol=1e-12)
     # also just below the clamp point (1 − 1e-3) Δmax
     dls = np.array([-1, 1]) * (1 - 1.0001e-3) * DMAX
-    np.testing.assert_allclose(
-        _tension_curve("hyperbolic", L0, dls, K_V, dmax=DMAX), K_V * dls / (1 - np.abs(dls) / DMAX), rtol=1e-8
-    )
+    np.testing.assert_allclose(_tension_curve("hyperbolic", L0, dls, K_V, dmax=DMAX), K_V * dls / (1 - np.abs(dls) / DMAX), rtol=1e-8)
 
 
 def test_exponential_closed_form():

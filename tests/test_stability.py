@@ -18,12 +18,12 @@ from tissuejax.solvers import system as S
 from tissuejax.studies import stability
 
 EXPECTED = {
-    ("time_step", "ms_linear", "explicit", 0.05): "clear error",            # dt above 2/omega_max is refused
+    ("time_step", "ms_linear", "explicit", 0.05): "clear error",  # dt above 2/omega_max is refused
     ("time_step", "ms_linear", "explicit_forward", 1e-4): "divergence detected",  # forward Euler blows up, detected
-    ("inversion", "fem_neohookean", "prescribed path", None): "clear error",           # J <= 0: equinox error, not NaN
-    ("inversion", "fem_stable_neohookean", "prescribed path", None): "converged",      # finite and restoring
+    ("inversion", "fem_neohookean", "prescribed path", None): "clear error",  # J <= 0: equinox error, not NaN
+    ("inversion", "fem_stable_neohookean", "prescribed path", None): "converged",  # finite and restoring
     ("inversion", "fem_corotational", "prescribed path", None): "converged",
-    ("masses", "ms_linear", "explicit", 0.0): "clear error",                             # was silently frozen (fixed)
+    ("masses", "ms_linear", "explicit", 0.0): "clear error",  # was silently frozen (fixed)
     ("masses", "ms_linear", "explicit", 1e-12): "bounded",
 }
 

@@ -11,7 +11,6 @@ imports: they depend on the registry, not the registry on them.
 from __future__ import annotations
 
 import ast
-import shutil
 import subprocess
 import sys
 from collections import defaultdict
@@ -79,8 +78,7 @@ def _analyse() -> tuple[dict[str, set[str]], list[tuple[str, str, str]]]:
                     if a.name.startswith("_") and not a.name.startswith("__"):
                         private.append((mod, base, a.name))
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
-                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases and node.attr.startswith("_") and not node.attr.startswith("__"):
                 private.append((mod, aliases[node.value.id], node.attr))
     return edges, private
 
@@ -135,16 +133,14 @@ def test_the_analysis_sees_cycles_and_private_names():
     edges, _ = _analyse()
     assert "tissuejax.scene" in edges["tissuejax.lem.scene"]  # lem.scene registers a body kind into scene
     assert "tissuejax.lem.scene" not in edges["tissuejax.scene.run"]  # ... and scene finds it by name only
-    assert _private_modules({"tissuejax.solvers.newton": {"tissuejax.models._guard"}}) == [
-        ("tissuejax.solvers.newton", "tissuejax.models._guard", "_guard")]
+    assert _private_modules({"tissuejax.solvers.newton": {"tissuejax.models._guard"}}) == [("tissuejax.solvers.newton", "tissuejax.models._guard", "_guard")]
     assert _private_modules({"tissuejax.models.fem": {"tissuejax.models._guard"}}) == []  # within its subpackage
 
 
 def test_no_import_cycles_between_files():
     edges, _ = _analyse()
     cycles = _cycles(edges)
-    assert not cycles, "import cycles (break them with a registry, a shared lower module, or by moving code): " + "; ".join(
-        " <-> ".join(c) for c in cycles)
+    assert not cycles, "import cycles (break them with a registry, a shared lower module, or by moving code): " + "; ".join(" <-> ".join(c) for c in cycles)
 
 
 def _private_modules(edges: dict[str, set[str]]) -> list[tuple[str, str, str]]:
@@ -164,38 +160,49 @@ def test_no_private_names_of_another_subpackage():
     edges, private = _analyse()
     private = private + _private_modules(edges)
     cross = sorted({(m, o, n) for m, o, n in private if _subpackage(m) != _subpackage(o)})
-    assert not cross, "private names used across subpackages (make them public, with a docstring, or move the code): " + "; ".join(
-        f"{m} uses {o}.{n}" for m, o, n in cross)
+    assert not cross, "private names used across subpackages (make them public, with a docstring, or move the code): " + "; ".join(f"{m} uses {o}.{n}" for m, o, n in cross)
+
+
+def _ruff(*args: str) -> subprocess.CompletedProcess:
+    # ruff comes with the test extras (pip install -e '.[test]'); its rules are in pyproject.toml
+    if subprocess.run([sys.executable, "-m", "ruff", "--version"], capture_output=True).returncode != 0:
+        pytest.fail("ruff is not installed: pip install -e '.[test]' installs it")
+    return subprocess.run([sys.executable, "-m", "ruff", *args, "--no-cache", "tissuejax", "tests", "experiments"], cwd=ROOT, capture_output=True, text=True)
 
 
 def test_ruff_lint_is_clean():
-    # ruff comes with the test extras (pip install -e '.[test]'); its rules are in pyproject.toml
-    if shutil.which("ruff") is None and subprocess.run([sys.executable, "-m", "ruff", "--version"], capture_output=True).returncode != 0:
-        pytest.fail("ruff is not installed: pip install -e '.[test]' installs it")
-    out = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "tissuejax", "tests", "experiments"],
-                         cwd=ROOT, capture_output=True, text=True)
+    out = _ruff("check")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
+def test_ruff_format_is_applied():
+    """The tree is as ``ruff format`` leaves it (the formatter's style is pinned with ruff's
+    minor version in the test extras): run ``ruff format tissuejax tests experiments``."""
+    out = _ruff("format", "--check")
+    assert out.returncode == 0, "run `ruff format tissuejax tests experiments`:\n" + out.stdout[-4000:] + out.stderr[-2000:]
 
 
 #: layer -> package parts it must not import (a lower layer never reaches up)
 FORBIDDEN = {
     "tissuejax.atomic": ("tissuejax",),  # a leaf, like version.py
-    "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene",
-                       "tissuejax.output"),
-    "tissuejax.linalg": ("tissuejax.models", "tissuejax.materials", "tissuejax.mesh", "tissuejax.solvers", "tissuejax.scene",
-                         "tissuejax.output"),
-    "tissuejax.mesh": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene",
-                       "tissuejax.output"),
+    "tissuejax.math": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
+    "tissuejax.linalg": ("tissuejax.models", "tissuejax.materials", "tissuejax.mesh", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
+    "tissuejax.mesh": ("tissuejax.models", "tissuejax.materials", "tissuejax.linalg", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
     "tissuejax.materials": ("tissuejax.models", "tissuejax.solvers", "tissuejax.scene", "tissuejax.output"),
     "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.output", "tissuejax.batch", "tissuejax.haptics"),
-    "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.output", "tissuejax.lem", "tissuejax.identify",
-                          "tissuejax.haptics", "tissuejax.batch", "tissuejax.studies"),
+    "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.output", "tissuejax.lem", "tissuejax.identify", "tissuejax.haptics", "tissuejax.batch", "tissuejax.studies"),
 }
 
 
 def test_lower_layers_never_import_higher_ones():
     # e.g. a solver raises with its last good state and the caller saves it: solvers import no file writer
     edges, _ = _analyse()
-    bad = [(m, t) for m, targets in edges.items() for layer, banned in FORBIDDEN.items()
-           if m == layer or m.startswith(layer + ".") for t in targets if any(t == b or t.startswith(b + ".") for b in banned)]
+    bad = [
+        (m, t)
+        for m, targets in edges.items()
+        for layer, banned in FORBIDDEN.items()
+        if m == layer or m.startswith(layer + ".")
+        for t in targets
+        if any(t == b or t.startswith(b + ".") for b in banned)
+    ]
     assert not bad, "layering: " + "; ".join(f"{m} imports {t}" for m, t in sorted(bad))

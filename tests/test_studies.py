@@ -106,9 +106,11 @@ def test_edge_moduli_and_spring_calibration():
 
 
 def test_seed_comparison_reads_families():
-    rows = [dict(scene="s", model="ms_linear", solver="a", res="base", converged=True, wall_s=1.0, err_obs=0.3),
-            dict(scene="s", model="fem_linear", solver="a", res="base", converged=True, wall_s=3.0, err_obs=0.1),
-            dict(scene="s", model="fem_neohookean", solver="a", res="base", converged=True, wall_s=4.0, err_obs=0.01)]
+    rows = [
+        dict(scene="s", model="ms_linear", solver="a", res="base", converged=True, wall_s=1.0, err_obs=0.3),
+        dict(scene="s", model="fem_linear", solver="a", res="base", converged=True, wall_s=3.0, err_obs=0.1),
+        dict(scene="s", model="fem_neohookean", solver="a", res="base", converged=True, wall_s=4.0, err_obs=0.01),
+    ]
     table, verdict = report.seed_comparison(rows)
     fam = {r["family"]: r for r in table}
     assert fam["MS"]["fastest_s"] == 1.0 and fam["FEM"]["best_err_not_ref_law"] == 0.1 and fam["FEM"]["best_err"] == 0.01
@@ -117,8 +119,13 @@ def test_seed_comparison_reads_families():
 
 @pytest.mark.slow
 def test_quick_study_cli(tmp_path):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "error_vs_runtime.py"), "--quick", "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=1800, env=dict(os.environ, PYTHONPATH=ROOT))
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "experiments", "error_vs_runtime.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        env=dict(os.environ, PYTHONPATH=ROOT),
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     d = tmp_path / "error_vs_runtime_quick"
     assert (d / "pareto.png").is_file() and (d / "summary.md").is_file()
@@ -144,8 +151,7 @@ def test_full_study(tmp_path):
     while the study alone passes."""
     import json
 
-    out = subprocess.run([sys.executable, "-c", _FULL_STUDY, str(tmp_path)], capture_output=True, text=True, timeout=3000,
-                         env=dict(os.environ, PYTHONPATH=ROOT))
+    out = subprocess.run([sys.executable, "-c", _FULL_STUDY, str(tmp_path)], capture_output=True, text=True, timeout=3000, env=dict(os.environ, PYTHONPATH=ROOT))
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["problems"] == []

@@ -217,9 +217,7 @@ def _everything(tool, x, nodes, w, V):
         dE_dd=jax.grad(lambda d: T.contact_energy(x, tool.translate(d), PARAMS, nodes, w))(jnp.zeros(3)),
         fd=jax.vmap(lambda v: (E(x + h * v) - E(x - h * v)) / (2 * h))(V),
         # jax.hessian of the energy of each candidate node alone, and one Hessian-vector product
-        Hn=jax.vmap(lambda p, wi: jax.hessian(lambda q: T.contact_energy(q[None], tool, PARAMS, weights=wi[None]))(p))(
-            x[nodes], w[nodes]
-        ),
+        Hn=jax.vmap(lambda p, wi: jax.hessian(lambda q: T.contact_energy(q[None], tool, PARAMS, weights=wi[None]))(p))(x[nodes], w[nodes]),
         HV=jax.jvp(jax.grad(E), (x,), (V[0],))[1],
         Hb=T.contact_hessian_blocks(x, tool, PARAMS, nodes, w, project=False),
         Hp=T.contact_hessian_blocks(x, tool, PARAMS, nodes, w),

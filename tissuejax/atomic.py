@@ -65,8 +65,10 @@ _OS_ERRORS: dict[int, tuple[str, str]] = {
     errno.EROFS: ("the file system is read-only", "write to another file system (--out DIR)"),
     errno.ENOSPC: ("no space left on the device", "free disk space or write elsewhere (--out DIR); output.every = N, output.positions = false or output.xdmf = false make the outputs smaller"),
     errno.EDQUOT: ("the disk quota is exceeded", "free space within your quota or write elsewhere (--out DIR); output.every = N or output.positions = false make the outputs smaller"),
-    errno.EFBIG: ("file too large (a file-size limit such as `ulimit -f`, or the file system's largest file)",
-                  "raise the limit (ulimit -f unlimited) or make the outputs smaller (output.every = N, output.positions = false, output.xdmf = false)"),
+    errno.EFBIG: (
+        "file too large (a file-size limit such as `ulimit -f`, or the file system's largest file)",
+        "raise the limit (ulimit -f unlimited) or make the outputs smaller (output.every = N, output.positions = false, output.xdmf = false)",
+    ),
     errno.EEXIST: ("a file of that name already exists", "remove or rename it, or choose another path"),
     errno.ENOTDIR: ("a part of the path is a file, not a folder", "give a folder path (--out DIR), or remove the file"),
     errno.EISDIR: ("it is a folder, not a file", "give a file path"),

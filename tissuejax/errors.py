@@ -18,10 +18,20 @@ from typing import Any, Mapping
 
 __all__ = [
     "TissuejaxError",
-    "MeshError", "LEMError", "SceneError", "SweepError", "ToolError",
-    "SolverError", "TimeStepError", "PrecisionError",
-    "ResultsError", "OutputError", "RecordingError", "ModelError",
-    "DeviceError", "HapticLoopError",
+    "MeshError",
+    "LEMError",
+    "SceneError",
+    "SweepError",
+    "ToolError",
+    "SolverError",
+    "TimeStepError",
+    "PrecisionError",
+    "ResultsError",
+    "OutputError",
+    "RecordingError",
+    "ModelError",
+    "DeviceError",
+    "HapticLoopError",
 ]
 
 
@@ -97,8 +107,7 @@ class OutputError(TissuejaxError, OSError):
     saved).  ``saved``: kind -> path of the files that were written all the same;
     ``summary``: the run's summary dict (``status`` "failed"), when a run got that far."""
 
-    def __init__(self, message: str, *, code: int | None = None, filename: str | os.PathLike | None = None,
-                 saved: Mapping[str, str] | None = None, summary: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, message: str, *, code: int | None = None, filename: str | os.PathLike | None = None, saved: Mapping[str, str] | None = None, summary: Mapping[str, Any] | None = None) -> None:
         OSError.__init__(self, code, message, None if filename is None else str(filename))
         self.message = message
         self.saved = dict(saved or {})

@@ -35,8 +35,7 @@ def require_x64(what: str) -> None:
     """Raise :class:`~tissuejax.errors.PrecisionError` when float64 is off; ``what`` names the
     computation that needs it (e.g. ``"parameter identification"``)."""
     if not x64_enabled():
-        raise PrecisionError(f"{what} needs float64, but JAX runs in float32: call tissuejax.enable_x64() before building it "
-                             "(or set JAX_ENABLE_X64=1 in the environment)")
+        raise PrecisionError(f"{what} needs float64, but JAX runs in float32: call tissuejax.enable_x64() before building it (or set JAX_ENABLE_X64=1 in the environment)")
 
 
 def cli_wants_x64() -> bool:

@@ -61,8 +61,7 @@ def contact_positions(x, body, p):
     import jax.numpy as jnp
 
     if "axis" not in p:
-        raise ValueError("a tool term with linear contact kinematics needs its axis in the parameters: "
-                         "params[name] = {'tool': ..., 'stiffness': k, 'eps': ε, 'axis': (3,) unit vector}")
+        raise ValueError("a tool term with linear contact kinematics needs its axis in the parameters: params[name] = {'tool': ..., 'stiffness': k, 'eps': ε, 'axis': (3,) unit vector}")
     n = jnp.asarray(p["axis"], x.dtype)
     n = n / jnp.linalg.norm(n)
     X = body["reference"].astype(x.dtype)

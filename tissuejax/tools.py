@@ -493,10 +493,7 @@ class Trajectory:
         tv = _concrete(t)
         if tv is not None and tv.size > 1 and np.any(np.diff(tv) <= 0):
             k = int(np.nonzero(np.diff(tv) <= 0)[0][0])
-            raise ToolError(
-                f"Trajectory: keyframe times must be strictly increasing, but times[{k}] = {tv[k]} ≥ times[{k + 1}] = {tv[k + 1]}; "
-                "sort the keyframes and merge duplicates"
-            )
+            raise ToolError(f"Trajectory: keyframe times must be strictly increasing, but times[{k}] = {tv[k]} ≥ times[{k + 1}] = {tv[k + 1]}; sort the keyframes and merge duplicates")
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "positions", p)
 
@@ -635,10 +632,7 @@ def contact_params(stiffness: ArrayLike, eps: ArrayLike = 1e-4) -> dict:
 
 def _check_params(params) -> tuple[Any, Any]:
     if not isinstance(params, Mapping) or "stiffness" not in params or "eps" not in params:
-        raise ToolError(
-            f"contact params must be a mapping with keys 'stiffness' (k) and 'eps' (ε [m]), got {params!r}; "
-            "build one with tools.contact_params(k, eps)"
-        )
+        raise ToolError(f"contact params must be a mapping with keys 'stiffness' (k) and 'eps' (ε [m]), got {params!r}; build one with tools.contact_params(k, eps)")
     k, eps = params["stiffness"], params["eps"]
     kv, ev = _concrete(k), _concrete(eps)
     if kv is not None and (kv.shape != () or not np.isfinite(kv) or kv < 0):
@@ -696,10 +690,7 @@ def _check_weights(weights, n_nodes, n_c):
         return None, False
     shape = jnp.shape(weights)
     if len(shape) != 1 or shape[0] not in (n_nodes, n_c):
-        raise ToolError(
-            f"contact weights have shape {shape}; expected ({n_nodes},) per node of x (e.g. surface_node_areas) "
-            f"or ({n_c},) per candidate node"
-        )
+        raise ToolError(f"contact weights have shape {shape}; expected ({n_nodes},) per node of x (e.g. surface_node_areas) or ({n_c},) per candidate node")
     v = _concrete(weights)
     if v is not None and (not np.issubdtype(v.dtype, np.number) or not np.all(np.isfinite(v)) or np.any(v < 0)):
         raise ToolError("contact weights must be finite and ≥ 0 (nodal areas [m²] or 1)")

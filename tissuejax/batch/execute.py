@@ -29,6 +29,7 @@ from .plan import _plan, dtype_str, is_vmappable, same_leaf, signature, solve_po
 from .store import _check_file, _commit, _create_file, _file_summary
 from .sweep import Sweep, load_sweep, parse_scenario
 
+
 # ========================================================================================
 # The vmapped static path
 @functools.lru_cache(maxsize=32)
@@ -158,7 +159,9 @@ def _row(built: sc.Built, t, s, F, P, probes, iterations) -> dict:
         else:
             peak[i] = float(np.max(np.linalg.norm(F[:, i], axis=1)))
     out = {
-        "t": np.asarray(t, np.float64), "load": np.asarray(s, np.float64), "iterations": np.asarray(iterations, np.int64),
+        "t": np.asarray(t, np.float64),
+        "load": np.asarray(s, np.float64),
+        "iterations": np.asarray(iterations, np.int64),
         "tools": {bt.name: {"force": F[:, i], "position": P[:, i], "peak_force": peak[i]} for i, bt in enumerate(built.tools)},
         "probes": {k: np.asarray(v, np.float64) for k, v in probes.items()},
     }
@@ -406,8 +409,9 @@ def _executor(dask: Any, workers: int | None):
         client = dask
     elif dask == "local":
         n = workers or os.cpu_count() or 1
-        cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                           env={"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"})
+        cluster = distributed.LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, env={"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
+        )
         client = distributed.Client(cluster)
         own = [client, cluster]
     elif dask == "local-threads":  # in-process workers (tests: no process start-up, shared compile cache)
@@ -522,11 +526,22 @@ def run_sweep(
             status = "interrupted"
     summary = _file_summary(path)
     xla = [c.get("xla_bytes") for c in chunk_infos if c.get("xla_bytes")]
-    summary.update({
-        "status": status, "ran": ran, "skipped": int(done.sum()), "chunks": len(payloads), "chunk": plan_info["chunk"],
-        "groups": plan_info["groups"], "structural": plan_info["structural"], "per_scenario_bytes": plan_info["per_scenario_bytes"],
-        "xla_bytes": max(xla) if xla else None, "wall_s": round(time.perf_counter() - t0, 3), "file": str(path), "sweep": sweep.name,
-        "dask": None if dask is None else str(dask), "threads": n_threads,
-    })
+    summary.update(
+        {
+            "status": status,
+            "ran": ran,
+            "skipped": int(done.sum()),
+            "chunks": len(payloads),
+            "chunk": plan_info["chunk"],
+            "groups": plan_info["groups"],
+            "structural": plan_info["structural"],
+            "per_scenario_bytes": plan_info["per_scenario_bytes"],
+            "xla_bytes": max(xla) if xla else None,
+            "wall_s": round(time.perf_counter() - t0, 3),
+            "file": str(path),
+            "sweep": sweep.name,
+            "dask": None if dask is None else str(dask),
+            "threads": n_threads,
+        }
+    )
     return summary
-

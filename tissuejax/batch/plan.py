@@ -27,6 +27,8 @@ MAX_CHUNK_CPU = 8
 def _max_chunk() -> int:
     """The automatic chunk cap for the default JAX backend."""
     return MAX_CHUNK_CPU if jax.default_backend() == "cpu" else MAX_CHUNK
+
+
 #: default memory budget cap [bytes]
 MAX_BUDGET = 2 * 1024**3
 
@@ -145,10 +147,16 @@ def choose_chunk(per_scenario: int, n: int, budget: int | None = None, max_chunk
 # The chunk payload: what one chunk (the unit of work, of commits and of Dask tasks) carries
 def _chunk_payload(sweep: Sweep, indices: Sequence[int], mode: str, chunk: int, varying: tuple[int, ...] | None, number: int) -> dict:
     return {
-        "scene_text": sweep.scene_text, "scene_base": sweep.scene_base, "scene_name": sweep.scene_name,
-        "common": list(sweep.common), "indices": [int(i) for i in indices],
-        "overrides": [list(sweep.overrides(i)) for i in indices], "mode": mode, "chunk": int(chunk),
-        "varying": None if varying is None else [int(v) for v in varying], "number": int(number),
+        "scene_text": sweep.scene_text,
+        "scene_base": sweep.scene_base,
+        "scene_name": sweep.scene_name,
+        "common": list(sweep.common),
+        "indices": [int(i) for i in indices],
+        "overrides": [list(sweep.overrides(i)) for i in indices],
+        "mode": mode,
+        "chunk": int(chunk),
+        "varying": None if varying is None else [int(v) for v in varying],
+        "number": int(number),
         "x64": x64_enabled(),  # a Dask worker process computes in the precision of the caller
     }
 
@@ -196,7 +204,7 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
             other = next((sweep.values[i] for i in everyone if toml_literal(sweep.values[i][k]) != toml_literal(base_v[k])), None)
             if other is None:
                 continue
-            b = build(base_v[:k] + (other[k],) + base_v[k + 1:])
+            b = build(base_v[:k] + (other[k],) + base_v[k + 1 :])
             if b is None or signature(b) != sig0:
                 structural.append(k)
         groups = {}
@@ -225,7 +233,7 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
                     other = next((sweep.values[i] for i in group if toml_literal(sweep.values[i][k]) != toml_literal(ref_v[k])), None)
                     if other is None:
                         continue
-                    b = build(ref_v[:k] + (other[k],) + ref_v[k + 1:])
+                    b = build(ref_v[:k] + (other[k],) + ref_v[k + 1 :])
                     if b is None or signature(b) != signature(ref):
                         continue
                     lb = solver_leaves(b)[0]
@@ -240,12 +248,12 @@ def _plan(sweep: Sweep, pending: Sequence[int], chunk: int | None, loop: bool, b
         mode = "loop" if (loop and varying is not None) else ("vmap" if varying is not None else "single")
         if mode == "single":
             size = max(1, min(chunk or 8, -(-len(members) // max(parts, 1))))
-            parts_of = [members[s:s + size] for s in range(0, len(members), size)]
+            parts_of = [members[s : s + size] for s in range(0, len(members), size)]
         else:
             # chunks of similar scenarios (a chunk iterates until its slowest member has
             # converged), cut from the whole group so a resumed sweep re-forms the same chunks
             order = [group[j] for j in similar_order([sweep.values[i] for i in group], [k for k in range(len(sweep.parameters)) if k not in structural], size)]
-            parts_of = [[i for i in order[s:s + size] if i in todo] for s in range(0, len(order), size)]
+            parts_of = [[i for i in order[s : s + size] if i in todo] for s in range(0, len(order), size)]
         for part in parts_of:
             if part:
                 payloads.append(_chunk_payload(sweep, part, mode, size, varying, number))
@@ -292,4 +300,3 @@ def similar_order(values: Sequence[tuple], dims: Sequence[int], size: int) -> li
         return split(o[:h]) + split(o[h:])
 
     return split(np.arange(n))
-

@@ -31,8 +31,18 @@ def _create_file(path: Path, sweep: Sweep) -> None:
     n = sweep.n_scenarios
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
-            f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "sweep": sweep.name, "scene": sweep.scene_source,
-                            "fingerprint": sweep.fingerprint(), "n_scenarios": n, "mode": sweep.mode, **output.provenance_attrs()})
+            f.attrs.update(
+                {
+                    "format": FORMAT,
+                    "format_version": FORMAT_VERSION,
+                    "sweep": sweep.name,
+                    "scene": sweep.scene_source,
+                    "fingerprint": sweep.fingerprint(),
+                    "n_scenarios": n,
+                    "mode": sweep.mode,
+                    **output.provenance_attrs(),
+                }
+            )
             s = h5py.string_dtype()
             f.create_dataset("sweep_text", data=sweep.text, dtype=s)
             f.create_dataset("scene_text", data=sweep.scene_text, dtype=s)
@@ -119,8 +129,10 @@ def _check_file(path: Path, sweep: Sweep) -> np.ndarray:
         if f.attrs.get("format") != FORMAT:
             raise SweepError(f"{path} is not a tissuejax batch results file (format {f.attrs.get('format')!r}); choose another --out")
         if f.attrs.get("fingerprint") != sweep.fingerprint() or int(f.attrs["n_scenarios"]) != sweep.n_scenarios:
-            raise SweepError(f"{path} was written by a different sweep (other scene text, overrides or scenarios: fingerprint "
-                             f"{f.attrs.get('fingerprint')} != {sweep.fingerprint()}); resume only with the same sweep, or use another --out / --overwrite")
+            raise SweepError(
+                f"{path} was written by a different sweep (other scene text, overrides or scenarios: fingerprint "
+                f"{f.attrs.get('fingerprint')} != {sweep.fingerprint()}); resume only with the same sweep, or use another --out / --overwrite"
+            )
         return np.asarray(f["done"][()], bool)
 
 

@@ -149,7 +149,7 @@ def _chunk(v: Any, path: str) -> int | str:
 def _override(v: Any, path: str) -> str:
     s = keys.string(v, path)
     if "=" not in s:
-        raise SweepError(f"{path} = {s!r}: expected \"key=value\", e.g. \"body.0.mesh.n_xy=[8, 8]\"")
+        raise SweepError(f'{path} = {s!r}: expected "key=value", e.g. "body.0.mesh.n_xy=[8, 8]"')
     return s
 
 
@@ -184,7 +184,7 @@ class SweepTable(schema.Table):
         if self.mode == "grid":
             for k in ("samples", "seed"):
                 if k in self.model_fields_set:
-                    raise schema.refuse(f"{schema.HERE}.{k} applies to mode = \"random\" only; a grid runs every combination")
+                    raise schema.refuse(f'{schema.HERE}.{k} applies to mode = "random" only; a grid runs every combination')
         return self
 
 
@@ -241,9 +241,16 @@ def _parse_parameter(pm: ParameterTable, i: int, mode: str, seen: set) -> Parame
         if u not in allowed:
             what = {"range": "start/stop/num/spacing", "distribution": "distribution/low/high", "values": "values"}[u]
             other = "grid" if u == "range" else "random"
-            raise SweepError(f"{path}: {what} belong to sweep.mode = {other!r}; in {mode!r} mode give " + (" or ".join({"values": "values = [...]", "range": "start, stop, num", "distribution": "distribution, low, high"}[a] for a in allowed)))
+            raise SweepError(
+                f"{path}: {what} belong to sweep.mode = {other!r}; in {mode!r} mode give "
+                + (" or ".join({"values": "values = [...]", "range": "start, stop, num", "distribution": "distribution, low, high"}[a] for a in allowed))
+            )
     if len(used) != 1:
-        raise SweepError(f"{path} ({key}): give exactly one of " + " or ".join({"values": "values = [...]", "range": "start, stop, num (and spacing)", "distribution": "distribution, low, high"}[a] for a in allowed) + (f"; got {' and '.join(used)}" if used else ""))
+        raise SweepError(
+            f"{path} ({key}): give exactly one of "
+            + " or ".join({"values": "values = [...]", "range": "start, stop, num (and spacing)", "distribution": "distribution, low, high"}[a] for a in allowed)
+            + (f"; got {' and '.join(used)}" if used else "")
+        )
 
     def need(k: str) -> Any:
         if getattr(pm, k) is None:
@@ -262,7 +269,7 @@ def _parse_parameter(pm: ParameterTable, i: int, mode: str, seen: set) -> Parame
         spacing = pm.spacing or "linear"
         if spacing == "log":
             if start <= 0 or stop <= 0:
-                raise SweepError(f"{path}: spacing = \"log\" needs start > 0 and stop > 0, got {start:g}, {stop:g}")
+                raise SweepError(f'{path}: spacing = "log" needs start > 0 and stop > 0, got {start:g}, {stop:g}')
             pts = np.geomspace(start, stop, num)
         else:
             pts = np.linspace(start, stop, num)
@@ -274,7 +281,7 @@ def _parse_parameter(pm: ParameterTable, i: int, mode: str, seen: set) -> Parame
     if not low < high:
         raise SweepError(f"{path}: need low < high, got low = {low:g}, high = {high:g}")
     if dist == "log_uniform" and low <= 0:
-        raise SweepError(f"{path}: distribution = \"log_uniform\" needs low > 0, got {low:g}")
+        raise SweepError(f'{path}: distribution = "log_uniform" needs low > 0, got {low:g}')
     return Parameter(key, name, None, dist, low, high, integer, path)
 
 
@@ -389,4 +396,3 @@ def parse_sweep(raw: Mapping[str, Any] | SweepFile, *, text: str = "", base_dir:
     else:
         values = tuple(_draw(params, samples, seed))
     return Sweep(name, desc, src, scene_text, scene_base, scene_name, common, mode, samples, seed, ch, params, values, text)
-

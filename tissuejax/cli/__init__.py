@@ -54,7 +54,6 @@ def _fit(args: argparse.Namespace) -> int:
     return fit.run(args)
 
 
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tissuejax", description="Differentiable soft-tissue simulation in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -96,7 +95,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out (only unfinished scenarios run)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--chunk", type=int, default=None, help="scenarios per vmapped call (default: the sweep's chunk, else from a memory estimate)")
-    p.add_argument("--loop", action="store_true", help="run scenarios one by one through the same jitted solve instead of vmapped chunks (the faster path on a CPU: 73-114 against 89-154 ms per scenario on 2 threads in three bench_batch.py runs)")
+    p.add_argument(
+        "--loop",
+        action="store_true",
+        help="run scenarios one by one through the same jitted solve instead of vmapped chunks (the faster path on a CPU: 73-114 against 89-154 ms per scenario on 2 threads in three bench_batch.py runs)",
+    )
     p.add_argument("--dask", default=None, metavar="ADDRESS|local", help="run the chunks on a Dask distributed cluster: a scheduler address (tcp://host:8786) or 'local'")
     p.add_argument("--workers", type=int, default=None, help="with --dask local: worker processes (default: the CPU count)")
     p.add_argument("--threads", type=int, default=None, help="without --dask: chunks run on this many threads of this process (default: the CPU cores on a CPU, 1 on an accelerator)")
@@ -112,8 +115,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output directory (default ./tissuejax-out/haptic-<scene name>)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a haptic-scene value, e.g. --set loop.physics_rate=150")
     p.add_argument("--physics-set", action="append", metavar="KEY=VALUE", help="override a value of the physics scene")
-    p.add_argument("--physics-backend", choices=["process", "thread"], default=None,
-                   help="run the physics in its own process (default; shared-memory snapshots) or in a thread (= --set loop.physics_backend=...)")
+    p.add_argument(
+        "--physics-backend", choices=["process", "thread"], default=None, help="run the physics in its own process (default; shared-memory snapshots) or in a thread (= --set loop.physics_backend=...)"
+    )
     p.add_argument("--list", action="store_true", help="list the built-in haptic scenes")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_haptic)
@@ -124,7 +128,6 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_arguments(p)
     p.set_defaults(func=_fit)
     return parser
-
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,7 +163,6 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INTERRUPTED
 
 
-
 def entry() -> None:
     """The ``tissuejax`` console command: :func:`main`, then exit with its code.  After an
     interrupt the process leaves without interpreter finalisation (``os._exit``, streams
@@ -175,4 +177,3 @@ def entry() -> None:
             sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
-

@@ -14,14 +14,12 @@ from typing import Any
 from .codes import EXIT_BAD_SCENE, EXIT_DIVERGED, EXIT_FILESYSTEM, EXIT_INTERRUPTED, EXIT_OK
 
 
-
 #: overrides that make the demo scene small (slab_indentation, ~500 nodes, 10 steps)
 DEMO_SMALL = (
     "body.0.mesh.n_xy=[8, 8]",
     "body.0.mesh.layers.0.cells=3",
     "solver.n_steps=10",
 )
-
 
 
 def _energies(args: argparse.Namespace) -> int:
@@ -55,7 +53,9 @@ def _energies(args: argparse.Namespace) -> int:
         rows.append({"model": f"fem/{law}", "energy_J": e, "max_force_N": float(jnp.max(jnp.linalg.norm(g, axis=1))), "first_call_s": round(t1 - t0, 3)})
     sb = springs.edge_body(mesh, law="relative")
     sp = springs.make_params(sb, k=springs.rigidity_from_modulus(sb, E), c=0.0)
-    rows.append({"model": "springs/relative", "energy_J": float(springs.energy(x, sb, sp)), "max_force_N": float(jnp.max(jnp.linalg.norm(jax.grad(springs.energy)(x, sb, sp), axis=1))), "first_call_s": None})
+    rows.append(
+        {"model": "springs/relative", "energy_J": float(springs.energy(x, sb, sp)), "max_force_N": float(jnp.max(jnp.linalg.norm(jax.grad(springs.energy)(x, sb, sp), axis=1))), "first_call_s": None}
+    )
     print(f"total mass {float(mass.sum()):.6g} kg; gravity work of the bend {eg:.6g} J (x64={tj.x64_enabled()})")
     print(f"{'model':26s} {'energy [J]':>14s} {'max |f| [N]':>14s}")
     for r in rows:
@@ -63,7 +63,6 @@ def _energies(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows))
     return EXIT_OK
-
 
 
 def _resolve(name_or_path: str, overrides: list[str]):
@@ -74,7 +73,6 @@ def _resolve(name_or_path: str, overrides: list[str]):
     if name_or_path.endswith(".toml") or p.is_file():
         return sc.load_scene(p, overrides)
     return sc.builtin(name_or_path, overrides)
-
 
 
 def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
@@ -96,7 +94,6 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
         print(f"  {kind:10s} {path}")
 
 
-
 def _exit_code(summary: dict[str, Any]) -> int:
     status = summary["status"]
     if status == "diverged":
@@ -109,7 +106,6 @@ def _exit_code(summary: dict[str, Any]) -> int:
     return EXIT_OK
 
 
-
 def _run(args: argparse.Namespace) -> int:
     from tissuejax import scene as sc
 
@@ -118,7 +114,6 @@ def _run(args: argparse.Namespace) -> int:
     summary = sc.run_scene(scene, out, progress=not args.no_progress)
     _print_summary(summary, args.json)
     return _exit_code(summary)
-
 
 
 def _file_kind(source: str) -> tuple[str, str]:
@@ -145,9 +140,7 @@ def _file_kind(source: str) -> tuple[str, str]:
             return kind, source
     every = sc.list_builtin() + hcfg.list_builtin() + batch.builtin_sweeps()
     close = sc.keys.closest(source, every)
-    raise sc.SceneError(f"{source!r} is neither a .toml file nor a built-in scene, haptic scene or sweep"
-                        f"{f' (did you mean {close!r}?)' if close else ''}; built-in: {', '.join(every)}")
-
+    raise sc.SceneError(f"{source!r} is neither a .toml file nor a built-in scene, haptic scene or sweep{f' (did you mean {close!r}?)' if close else ''}; built-in: {', '.join(every)}")
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -162,8 +155,7 @@ def _check(args: argparse.Namespace) -> int:
     sets = list(args.set or [])
     if kind == "scene":
         scene = _resolve(source, sets)
-        what = {"kind": "scene", "name": scene.name, "scene_kind": scene.kind, "bodies": len(scene.bodies), "tools": len(scene.tools),
-                "solver": scene.solver.type}
+        what = {"kind": "scene", "name": scene.name, "scene_kind": scene.kind, "bodies": len(scene.bodies), "tools": len(scene.tools), "solver": scene.solver.type}
         if args.build:
             sc.build(scene)
     elif kind == "haptic":
@@ -188,7 +180,6 @@ def _check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-
 def _schema(args: argparse.Namespace) -> int:
     """``tissuejax schema [KIND]``: the JSON Schema of a scene (default), haptic, sweep or geometry
     file (for editors: e.g. the Even Better TOML extension's ``#:schema`` directive), to stdout
@@ -209,7 +200,6 @@ def _schema(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-
 def _scenes(args: argparse.Namespace) -> int:
     from tissuejax import scene as sc
 
@@ -217,7 +207,6 @@ def _scenes(args: argparse.Namespace) -> int:
         s = sc.builtin(name)
         print(f"{name:18s} {s.kind:12s} {s.info.description}")
     return EXIT_OK
-
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -234,7 +223,6 @@ def _demo(args: argparse.Namespace) -> int:
     return _exit_code(summary)
 
 
-
 def _batch(args: argparse.Namespace) -> int:
     """``tissuejax batch``: run a parameter sweep into one HDF5 file (tissuejax.batch).  A kill
     (SIGTERM, see :func:`main`) stops it like Ctrl-C: the committed chunks stay."""
@@ -244,17 +232,17 @@ def _batch(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("tissuejax-batch") / f"{sweep.name}.h5"
     output.check_output_file(out, "sweep results file (--out)")  # before any scenario runs
     try:
-        summary = batch.run_sweep(sweep, out, resume=args.resume, overwrite=args.overwrite, loop=args.loop,
-                                  dask=args.dask, workers=args.workers, threads=args.threads, progress=not args.no_progress)
+        summary = batch.run_sweep(sweep, out, resume=args.resume, overwrite=args.overwrite, loop=args.loop, dask=args.dask, workers=args.workers, threads=args.threads, progress=not args.no_progress)
     except ImportError as err:  # --dask without the distributed package
         print(f"tissuejax: error: {err}", file=sys.stderr)
         return EXIT_BAD_SCENE
     if args.json:
         print(json.dumps(summary, default=str))
     else:
-        print(f"{summary['sweep']}: {summary['status']}, {summary['done']}/{summary['n_scenarios']} scenarios done "
-              f"({summary['completed']} completed, {summary['failed']} failed, {summary['invalid']} invalid; ran {summary['ran']}, "
-              f"skipped {summary['skipped']} finished before) in {summary['wall_s']:.1f} s; chunk {summary['chunk']}, {summary['chunks']} chunks")
+        print(
+            f"{summary['sweep']}: {summary['status']}, {summary['done']}/{summary['n_scenarios']} scenarios done "
+            f"({summary['completed']} completed, {summary['failed']} failed, {summary['invalid']} invalid; ran {summary['ran']}, "
+            f"skipped {summary['skipped']} finished before) in {summary['wall_s']:.1f} s; chunk {summary['chunk']}, {summary['chunks']} chunks"
+        )
         print(f"results: {summary['file']}")
     return EXIT_INTERRUPTED if summary["status"] == "interrupted" else EXIT_OK
-

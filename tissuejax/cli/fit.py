@@ -35,7 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", type=float, default=0.0, help="smoothness prior weight gamma for parameters varying around the sites")
     p.add_argument("--max-iter", type=int, default=40, help="maximum optimiser iterations (LM) / L-BFGS steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", metavar="OPTION=VALUE", help="model option, e.g. E_mode=sites, prony=1, nu=0.49, law=neohookean, friction=bonded; LEM: spacing=0.004, fit_tension=false, families=xyz (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="OPTION=VALUE",
+        help="model option, e.g. E_mode=sites, prony=1, nu=0.49, law=neohookean, friction=bonded; LEM: spacing=0.004, fit_tension=false, families=xyz (repeatable)",
+    )
     p.add_argument("--init", action="append", metavar="PARAM=VALUE", help="start value of a parameter in SI units (repeatable)")
     g = p.add_argument_group("CSV import (geometry and columns)")
     g.add_argument("--geometry", default=None, help="a small TOML file with protocol, [probe], [specimen], [site], [columns], [units]")
@@ -71,7 +76,7 @@ def _value(text: str):
 def _pairs(items, what: str) -> dict:
     out = {}
     for it in items or []:
-        for part in (it.split(",") if what != "option" else [it]):
+        for part in it.split(",") if what != "option" else [it]:
             if "=" not in part:
                 raise ValueError(f"--{what}: expected KEY=VALUE, got {part!r}")
             k, v = part.split("=", 1)
@@ -153,8 +158,7 @@ def run(args: argparse.Namespace) -> int:
         print(rec.summary(), file=sys.stderr)
     opts = _pairs(args.set, "option")
     init = _pairs(args.init, "option") if args.init else None
-    res = identify.fit(rec, args.model, method=args.method, starts=args.starts, smooth=args.smooth, max_iter=args.max_iter, seed=args.seed,
-                       progress=progress, init=init, model_options=opts)
+    res = identify.fit(rec, args.model, method=args.method, starts=args.starts, smooth=args.smooth, max_iter=args.max_iter, seed=args.seed, progress=progress, init=init, model_options=opts)
     summary = report.write_report(res, out, plot=not args.no_plot)
     if args.json:
         print(json.dumps(report.json_ready(summary)))

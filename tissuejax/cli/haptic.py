@@ -10,7 +10,6 @@ from pathlib import Path
 from .codes import EXIT_BAD_SCENE, EXIT_HAPTIC_LOOP, EXIT_INTERRUPTED, EXIT_OK
 
 
-
 def _safety_line(sf: dict) -> str:
     """One console line of a haptic session's fail-safe figures (HapticRun.safety())."""
     f = sf.get("fault")
@@ -19,7 +18,6 @@ def _safety_line(sf: dict) -> str:
         zero = f"zero force at t = {f['zero_force_t_s']:.4f} s" if f.get("zero_force_t_s") is not None else f"zero-force write FAILED ({f.get('zero_force_error')})"
         line += f"; fault {f['kind']} at t = {f['t_s']:.4f} s ({f['message']}); {zero}"
     return line
-
 
 
 def _haptic(args: argparse.Namespace) -> int:
@@ -67,15 +65,18 @@ def _haptic(args: argparse.Namespace) -> int:
     st = summary["statistics"]
     h, ph, lm = st["haptic"], st["physics"], st["local_model"]
     print(f"{summary['scene']}: {summary['duration_s']:.1f} s with device {summary['device']}")
-    print(f"  haptic  {h['achieved_rate_hz']:.1f} Hz (target {h['target_rate_hz']:.0f}), tick latency p50/p99/p99.9/max "
-          f"{h['latency_ms']['p50']:.3f}/{h['latency_ms']['p99']:.3f}/{h['latency_ms']['p99.9']:.3f}/{h['latency_ms']['max']:.3f} ms, "
-          f"deadlines met {100 * h['deadlines_met_fraction']:.2f} %, largest force step {h['max_force_step_N']:.3f} N, thread priority {h['thread_priority']}")
-    print(f"  physics {ph['achieved_rate_hz']:.1f} Hz (target {ph['target_rate_hz']:.0f}), step p50 {ph['step_ms']['p50']:.1f} ms; "
-          f"model age p50/max {h['model_age_ms']['p50']:.1f}/{h['model_age_ms']['max']:.1f} ms")
+    print(
+        f"  haptic  {h['achieved_rate_hz']:.1f} Hz (target {h['target_rate_hz']:.0f}), tick latency p50/p99/p99.9/max "
+        f"{h['latency_ms']['p50']:.3f}/{h['latency_ms']['p99']:.3f}/{h['latency_ms']['p99.9']:.3f}/{h['latency_ms']['max']:.3f} ms, "
+        f"deadlines met {100 * h['deadlines_met_fraction']:.2f} %, largest force step {h['max_force_step_N']:.3f} N, thread priority {h['thread_priority']}"
+    )
+    print(
+        f"  physics {ph['achieved_rate_hz']:.1f} Hz (target {ph['target_rate_hz']:.0f}), step p50 {ph['step_ms']['p50']:.1f} ms; "
+        f"model age p50/max {h['model_age_ms']['p50']:.1f}/{h['model_age_ms']['max']:.1f} ms"
+    )
     print(f"  local model RMS force error {lm['rms_error_percent_of_peak']:.2f} % of the peak {lm['peak_force_N']:.3f} N")
     print(f"  {_safety_line(st['safety'])}")
     print("files written:")
     for kind, path in summary["files"].items():
         print(f"  {kind:14s} {path}")
     return EXIT_OK
-

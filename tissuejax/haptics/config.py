@@ -63,7 +63,19 @@ from . import schema
 from .devices import DEVICE_TYPES, DeviceLimits, Hand, Script
 from .loop import LoopOptions
 
-__all__ = ["HapticScene", "SessionInterrupted", "load_haptic_scene", "list_builtin", "builtin_path", "run_haptic", "make_device", "make_physics", "physics_recipe", "physics_from_scene", "write_outputs"]
+__all__ = [
+    "HapticScene",
+    "SessionInterrupted",
+    "load_haptic_scene",
+    "list_builtin",
+    "builtin_path",
+    "run_haptic",
+    "make_device",
+    "make_physics",
+    "physics_recipe",
+    "physics_from_scene",
+    "write_outputs",
+]
 
 _k = sc.schema.keys_of
 TOP_KEYS = _k(schema.HapticFile)
@@ -122,9 +134,19 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
     physics = sc.load_scene(ppath, list(physics_overrides))
     try:
         loop = LoopOptions(
-            haptic_rate=lt.haptic_rate, physics_rate=lt.physics_rate, model=h.model, k_initial=lt.k_initial, k_min=lt.k_min,
-            stiffness_every=lt.stiffness_every, spin=lt.spin, priority=lt.priority, sphere_radius=lt.sphere_radius,
-            physics_backend=lt.physics_backend, cpu_affinity=lt.cpu_affinity, watchdog_ticks=lt.watchdog_ticks, physics_timeout=lt.physics_timeout,
+            haptic_rate=lt.haptic_rate,
+            physics_rate=lt.physics_rate,
+            model=h.model,
+            k_initial=lt.k_initial,
+            k_min=lt.k_min,
+            stiffness_every=lt.stiffness_every,
+            spin=lt.spin,
+            priority=lt.priority,
+            sphere_radius=lt.sphere_radius,
+            physics_backend=lt.physics_backend,
+            cpu_affinity=lt.cpu_affinity,
+            watchdog_ticks=lt.watchdog_ticks,
+            physics_timeout=lt.physics_timeout,
         )
     except ValueError as err:
         if isinstance(err, SceneError):
@@ -145,8 +167,27 @@ def parse_haptic(raw: dict, *, text: str, base_dir: Path, default_name: str, phy
         rgaps = {"gaps": dt.recorded.gaps, "max_gap": dt.recorded.max_gap}
     mapping = {} if dt.mapping is None else {"origin": tuple(dt.mapping.origin), "scale": dt.mapping.scale}
     echo = None if m.echo is None else {"atlas": m.echo.atlas, "probe_area": m.echo.probe_area, "frames": m.echo.frames}
-    return HapticScene(h.name if h.name is not None else default_name, h.description, physics, ppath, h.tool, h.model, h.duration, loop, dt.type,
-                       limits, script, hand, recorded, rrep, mapping, echo, base_dir, text, recorded_gaps=rgaps)
+    return HapticScene(
+        h.name if h.name is not None else default_name,
+        h.description,
+        physics,
+        ppath,
+        h.tool,
+        h.model,
+        h.duration,
+        loop,
+        dt.type,
+        limits,
+        script,
+        hand,
+        recorded,
+        rrep,
+        mapping,
+        echo,
+        base_dir,
+        text,
+        recorded_gaps=rgaps,
+    )
 
 
 def list_builtin() -> list[str]:
@@ -199,8 +240,9 @@ def physics_recipe(hs: HapticScene):
     from .process import PhysicsRecipe
 
     if hs.source is None:
-        raise SceneError("physics_backend = 'process' rebuilds the physics from the haptic scene file: load the scene with load_haptic_scene "
-                         "(a file or built-in name), or set loop.physics_backend = \"thread\"")
+        raise SceneError(
+            "physics_backend = 'process' rebuilds the physics from the haptic scene file: load the scene with load_haptic_scene (a file or built-in name), or set loop.physics_backend = \"thread\""
+        )
     return PhysicsRecipe.haptic_scene(hs.source, hs.overrides, hs.physics_overrides)
 
 
@@ -302,17 +344,39 @@ def write_outputs(run, out: Path, *, name: str, text: str = "", params: dict | N
         if len(ph["t_wall"]):
             with folder.stage("physics.h5") as tmp:
                 output.write_results(
-                    tmp, times=ph["t_wall"], tool_forces=np.asarray(ph["force"])[:, None, :], tool_positions=np.asarray(ph["x_tool"])[:, None, :], tool_names=["tool"],
+                    tmp,
+                    times=ph["t_wall"],
+                    tool_forces=np.asarray(ph["force"])[:, None, :],
+                    tool_positions=np.asarray(ph["x_tool"])[:, None, :],
+                    tool_names=["tool"],
                     solver_stats={"iterations": ph["iterations"], "converged": ph["converged"], "step_time": ph["step_time"]},
                     outputs={"t_sim": ph["t_sim"], "force_local": np.asarray(ph["force_local"]), "stiffness": ph["stiffness"]},
-                    params=params or {}, scene_text=text, message="physics steps of the haptic loop", run_id=folder.run_id,
+                    params=params or {},
+                    scene_text=text,
+                    message="physics steps of the haptic loop",
+                    run_id=folder.run_id,
                 )
         with folder.stage("haptic.h5") as tmp:
             output.write_results(
-                tmp, times=run.t, tool_forces=run.force[:, None, :], tool_positions=run.x[:, None, :], tool_names=["device"],
-                outputs={"device_position": run.x, "penetration": np.minimum(run.d, 0.0), "distance": run.d, "stiffness": run.k, "model_age": run.age,
-                         "latency": run.latency, "work": run.work, "snapshot": run.seq},
-                params=params or {}, scene_text=text, message=f"haptic loop, {run.t.size} ticks", run_id=folder.run_id,
+                tmp,
+                times=run.t,
+                tool_forces=run.force[:, None, :],
+                tool_positions=run.x[:, None, :],
+                tool_names=["device"],
+                outputs={
+                    "device_position": run.x,
+                    "penetration": np.minimum(run.d, 0.0),
+                    "distance": run.d,
+                    "stiffness": run.k,
+                    "model_age": run.age,
+                    "latency": run.latency,
+                    "work": run.work,
+                    "snapshot": run.seq,
+                },
+                params=params or {},
+                scene_text=text,
+                message=f"haptic loop, {run.t.size} ticks",
+                run_id=folder.run_id,
                 run_files={"physics": "physics.h5"} if "physics.h5" in folder.staged else None,
             )
         with folder.stage("plot.png", required=False) as tmp:

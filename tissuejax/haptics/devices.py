@@ -325,8 +325,7 @@ class RecordedDevice:
     invalid read (zero force, the session stops).  A gap is never filled with another
     sample's position.  ``gaps`` reports the gaps found as (t_from, t_to) [s] pairs."""
 
-    def __init__(self, path: str | Path, limits: DeviceLimits = DeviceLimits(), repeat: bool = False, keep_forces: bool = False,
-                 gaps: str = "refuse", max_gap: float = 0.05):
+    def __init__(self, path: str | Path, limits: DeviceLimits = DeviceLimits(), repeat: bool = False, keep_forces: bool = False, gaps: str = "refuse", max_gap: float = 0.05):
         import h5py
 
         path = Path(path)
@@ -361,16 +360,19 @@ class RecordedDevice:
             raise DeviceError(f"{path}: every position in the trajectory is non-finite (NaN or inf); nothing to replay")
         self.gaps = [(float(t[i - 1]) if i > 0 else float(t[i]), float(t[j]) if j < t.size else float(t[j - 1])) for i, j in runs]
         if runs and gaps != "keep":
+
             def describe(i, j):
                 return f"rows {i}-{j - 1} (t = {t[i]:.4g}-{t[j - 1]:.4g} s)" if j - i > 1 else f"row {i} (t = {t[i]:.4g} s)"
 
             listed = ", ".join(describe(i, j) for i, j in runs[:5]) + (f" and {len(runs) - 5} more" if len(runs) > 5 else "")
             bad = [(i, j) for i, j in runs if i == 0 or j == t.size or t[j] - t[i - 1] > max_gap] if gaps == "interpolate" else runs
             if bad:
-                why = (f"; gaps = \"interpolate\" fills only interior gaps up to max_gap = {max_gap:g} s, and "
-                       f"{', '.join(describe(i, j) for i, j in bad[:5])} is not one" if gaps == "interpolate" else
-                       "; set gaps = \"interpolate\" (with max_gap) to bridge short interior gaps linearly, or gaps = \"keep\" to replay "
-                       "them as invalid reads (the loop then stops at the gap with zero force)")
+                why = (
+                    f'; gaps = "interpolate" fills only interior gaps up to max_gap = {max_gap:g} s, and {", ".join(describe(i, j) for i, j in bad[:5])} is not one'
+                    if gaps == "interpolate"
+                    else '; set gaps = "interpolate" (with max_gap) to bridge short interior gaps linearly, or gaps = "keep" to replay '
+                    "them as invalid reads (the loop then stops at the gap with zero force)"
+                )
                 raise DeviceError(f"{path}: the trajectory has non-finite positions at {listed}{why}")
         # the script interpolates between finite rows only: linear across an interior gap
         self.script = Script(t[ok], p[ok], repeat)

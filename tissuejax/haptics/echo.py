@@ -184,7 +184,7 @@ def resolve_atlas(spec: str, base_dir: Path) -> EchoAtlas:
     for c in tried:
         if c.is_file():
             return read_atlas(c)
-    raise FileNotFoundError(f"echo.atlas {spec!r} not found (tried {', '.join(str(c) for c in tried)}); make it with `python experiments/make_echo_images.py` or set echo.atlas = \"synthetic\"")
+    raise FileNotFoundError(f'echo.atlas {spec!r} not found (tried {", ".join(str(c) for c in tried)}); make it with `python experiments/make_echo_images.py` or set echo.atlas = "synthetic"')
 
 
 def write_exam_frames(hs: Any, run: Any, out: Path) -> dict[str, str]:

@@ -244,7 +244,7 @@ def sphere_update(o_prev: np.ndarray, r_prev: float, x: np.ndarray, D: float, n_
     c = pinv_update(np.concatenate([np.asarray(o_prev, float), [r_prev]]), residual, jacobian, iterations)
     o, r = c[:3], float(c[3])
     if r <= 0 or not np.isfinite(r):
-        raise FloatingPointError(f"sphere local model degenerated (r = {r:.3g} m); use model = \"plane\" or \"topological\"")
+        raise FloatingPointError(f'sphere local model degenerated (r = {r:.3g} m); use model = "plane" or "topological"')
     return o, r
 
 
@@ -412,8 +412,7 @@ def _kkt_small(Nl: list, dl: list, active: list, x) -> tuple[list, list]:
     m1 = (c11 * r1 + c12 * r2 + c13 * r3) / det
     m2 = (c12 * r1 + c22 * r2 + c23 * r3) / det
     m3 = (c13 * r1 + c23 * r2 + c33 * r3) / det
-    return ([x[0] + a[0] * m1 + b[0] * m2 + c[0] * m3, x[1] + a[1] * m1 + b[1] * m2 + c[1] * m3, x[2] + a[2] * m1 + b[2] * m2 + c[2] * m3],
-            [m1, m2, m3])
+    return ([x[0] + a[0] * m1 + b[0] * m2 + c[0] * m3, x[1] + a[1] * m1 + b[1] * m2 + c[1] * m3, x[2] + a[2] * m1 + b[2] * m2 + c[2] * m3], [m1, m2, m3])
 
 
 def _eigmin_sym3(g11: float, g12: float, g13: float, g22: float, g23: float, g33: float) -> float:
@@ -553,15 +552,15 @@ class _Geometry:
 class Renderer:
     """Haptic-side state machine (one per loop, used by the haptic thread only).
 
-    ``tick(x_h, snap)`` → (F (3,) [N] within the limits, d [m], k [N/m]).  ``snap`` is the
-    latest published snapshot; a new one (other ``seq``) retargets the stiffness ramp and
-    starts the force blend (module docstring).  Non-finite x_h is replaced by the last finite
-    one (counted in ``nan_reads``; :class:`~tissuejax.haptics.loop.HapticLoop` checks every read
-before the renderer and faults on an invalid one instead); the output force is always finite
-(a non-finite one becomes zero, counted in ``zeroed`` and ``clamped``).  The arithmetic runs
-    on plain Python floats (the snapshot's geometry is converted once per snapshot): the
-    same operations as :func:`model_force` / :func:`god_object`, several times cheaper than
-    NumPy calls on 3-vectors."""
+        ``tick(x_h, snap)`` → (F (3,) [N] within the limits, d [m], k [N/m]).  ``snap`` is the
+        latest published snapshot; a new one (other ``seq``) retargets the stiffness ramp and
+        starts the force blend (module docstring).  Non-finite x_h is replaced by the last finite
+        one (counted in ``nan_reads``; :class:`~tissuejax.haptics.loop.HapticLoop` checks every read
+    before the renderer and faults on an invalid one instead); the output force is always finite
+    (a non-finite one becomes zero, counted in ``zeroed`` and ``clamped``).  The arithmetic runs
+        on plain Python floats (the snapshot's geometry is converted once per snapshot): the
+        same operations as :func:`model_force` / :func:`god_object`, several times cheaper than
+        NumPy calls on 3-vectors."""
 
     def __init__(self, f_haptic: float, max_force: float, max_stiffness: float, max_force_step: float, k_min: float = 0.0):
         self.f_haptic = float(f_haptic)
@@ -668,7 +667,7 @@ class SurfaceTopology:
             vf[c].append(f)
         rings = []
         for a, b, c in tri.tolist():
-            rings.append(sorted(set(vf[a]) | set(vf[b]) | set(vf[c])) )
+            rings.append(sorted(set(vf[a]) | set(vf[b]) | set(vf[c])))
         R = max(len(r) for r in rings)
         ring = -np.ones((tri.shape[0], R), dtype=np.int64)
         for f, r in enumerate(rings):
@@ -709,8 +708,9 @@ def _facet_planes(X: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return n, np.einsum("ij,ij->i", n, b)
 
 
-def build_snapshot(kind: str, report: ContactReport, *, seq: int, t_wall: float, rate: float, k: float,
-                   prev: _Snapshot | None = None, topology: SurfaceTopology | None = None, sphere_radius: float = 0.1) -> _Snapshot:
+def build_snapshot(
+    kind: str, report: ContactReport, *, seq: int, t_wall: float, rate: float, k: float, prev: _Snapshot | None = None, topology: SurfaceTopology | None = None, sphere_radius: float = 0.1
+) -> _Snapshot:
     """The local model of ``kind`` (one of :data:`MODEL_KINDS`) for a physics report, with
     target stiffness k [N/m] (already chosen by the caller: the report's effective stiffness,
     or the previous one out of contact).  ``prev``: the previous snapshot of the same kind
@@ -776,9 +776,11 @@ def build_snapshot(kind: str, report: ContactReport, *, seq: int, t_wall: float,
     # rigid translation by lam along n_ref: contact plane at signed distance D from x0
     lam = (N[0] @ x0 - d[0] - D) / max(float(N[0] @ n_ref), 1e-6)
     if contact:
+
         def dist_of(lam_):
             xp, act, _ = god_object(N, d + lam_ * (N @ n_ref), x0, x0 + 0.1 * n_ref)
             return float(np.linalg.norm(xp - x0)) if act else -float(np.min(N @ x0 - d - lam_ * (N @ n_ref)))
+
         r0 = dist_of(lam) - target
         for _ in range(4):  # secant on the translation (linear while the active set is fixed)
             if abs(r0) <= 1e-9 * max(target, 1e-6):

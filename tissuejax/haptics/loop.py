@@ -95,6 +95,7 @@ _ZERO3 = np.zeros(3)
 
 __all__ = ["LoopOptions", "HapticLoop", "HapticLoopError", "HapticRun", "Fault", "FAULT_KINDS", "PhysicsStepper", "PHYSICS_BACKENDS", "cpu_plan", "wait_until"]
 
+
 def raise_priority(mode: str) -> str:
     """Raise the calling thread's scheduling priority (Linux): ``"fifo"`` → SCHED_FIFO
     priority 50 or an error; ``"auto"`` → SCHED_FIFO, else nice −10, else nothing.  Returns
@@ -256,7 +257,11 @@ class HapticRun:
                 "target_rate_hz": self.options.physics_rate,
                 "steps": n_ph,
                 "achieved_rate_hz": (n_ph - 1) / span if n_ph > 1 and span > 0 else float("nan"),
-                "step_ms": {"p50": pct(np.asarray(ph["step_time"]) * 1e3, 50), "p99": pct(np.asarray(ph["step_time"]) * 1e3, 99), "max": float(np.max(ph["step_time"]) * 1e3) if n_ph else float("nan")},
+                "step_ms": {
+                    "p50": pct(np.asarray(ph["step_time"]) * 1e3, 50),
+                    "p99": pct(np.asarray(ph["step_time"]) * 1e3, 99),
+                    "max": float(np.max(ph["step_time"]) * 1e3) if n_ph else float("nan"),
+                },
                 "not_converged_steps": int(np.sum(~np.asarray(ph["converged"], bool))) if n_ph else 0,
                 **{k: v for k, v in self.physics_info.items() if k in ("pid", "cpus", "xla_flags", "build_s", "compile_s", "exitcode")},
             },
@@ -275,9 +280,15 @@ class HapticRun:
         f = self.fault
         invalid = int(self.nan_reads) + (1 if f is not None and f["kind"] in ("device_error", "invalid_position", "position_jump", "stale_device") else 0)
         drop = float(np.linalg.norm(self.force[-2])) if f is not None and self.force.shape[0] > 1 else 0.0
-        return {"fault": f, "invalid_reads": invalid, "limited_ticks": int(self.clamps), "zeroed_ticks": int(self.zeroed), "fault_force_drop_N": drop,
-                "non_finite_forces_written": int(np.sum(~np.all(np.isfinite(self.force), axis=1))) if self.force.size else 0,
-                "interrupted": bool(self.interrupted)}
+        return {
+            "fault": f,
+            "invalid_reads": invalid,
+            "limited_ticks": int(self.clamps),
+            "zeroed_ticks": int(self.zeroed),
+            "fault_force_drop_N": drop,
+            "non_finite_forces_written": int(np.sum(~np.all(np.isfinite(self.force), axis=1))) if self.force.size else 0,
+            "interrupted": bool(self.interrupted),
+        }
 
     def local_model_error(self) -> dict:
         """RMS of F_local − F_full over the physics updates (prediction of the previous snapshot
@@ -338,8 +349,7 @@ class HapticLoop:
                 why += f"; device.stop() raised {type(exc2).__name__}: {exc2} as well: cut the device's power"
             return None, why
 
-    def _declare_fault(self, kind: str, side: str, message: str, t: float | None = None, exc: BaseException | None = None, tb: str = "", tick: int = -1,
-                       wait: float = -1.0) -> Fault:
+    def _declare_fault(self, kind: str, side: str, message: str, t: float | None = None, exc: BaseException | None = None, tb: str = "", tick: int = -1, wait: float = -1.0) -> Fault:
         """Record the first fault, write zero force at once and stop the loop; later calls
         return the first fault.  ``t`` [s, loop clock]: when the fault was seen (None: now,
         under the device lock, so every write after it is the fail-safe's).  ``wait`` [s]:
@@ -366,9 +376,12 @@ class HapticLoop:
         now = time.perf_counter()
         if self.fault is None and now - beat > limit:
             T = 1.0 / self.options.haptic_rate
-            self._declare_fault("haptic_stall", "haptic", f"the haptic thread stalled: no tick started for {1e3 * (now - beat):.1f} ms "
-                                f"(watchdog limit {1e3 * limit:.0f} ms = {self.options.watchdog_ticks} periods of {1e3 * T:.2f} ms)",
-                                wait=0.002)
+            self._declare_fault(
+                "haptic_stall",
+                "haptic",
+                f"the haptic thread stalled: no tick started for {1e3 * (now - beat):.1f} ms (watchdog limit {1e3 * limit:.0f} ms = {self.options.watchdog_ticks} periods of {1e3 * T:.2f} ms)",
+                wait=0.002,
+            )
 
     def _monitor_period(self) -> tuple[float, float]:
         """(watchdog limit [s], main-thread poll period [s])."""
@@ -434,21 +447,29 @@ class HapticLoop:
                     xa = np.asarray(x, dtype=np.float64)
                     xl = xa.tolist() if xa.shape == (3,) else None
                     if xl is None or not (isfinite(xl[0]) and isfinite(xl[1]) and isfinite(xl[2])):
-                        bad = ("invalid_position", f"the device returned an invalid position {np.array2string(xa.ravel()[:6], precision=4)} (shape {xa.shape}; a finite (3,) vector [m] is needed)", None, "")
+                        bad = (
+                            "invalid_position",
+                            f"the device returned an invalid position {np.array2string(xa.ravel()[:6], precision=4)} (shape {xa.shape}; a finite (3,) vector [m] is needed)",
+                            None,
+                            "",
+                        )
                     elif xp is not None:
                         d0, d1, d2 = xl[0] - xp[0], xl[1] - xp[1], xl[2] - xp[2]
                         dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
                         if dist > v_max * max(t_start - tp, T):
-                            bad = ("position_jump", f"the device position jumped {1e3 * dist:.2f} mm in {1e3 * (t_start - tp):.2f} ms "
-                                   f"(faster than max_speed = {v_max:g} m/s)", None, "")
+                            bad = ("position_jump", f"the device position jumped {1e3 * dist:.2f} mm in {1e3 * (t_start - tp):.2f} ms (faster than max_speed = {v_max:g} m/s)", None, "")
                     if bad is None and age_fn is not None:
                         a = age_fn(t_start - t0)
                         if not (a <= stale_after):
                             bad = ("stale_device", f"the device's position sample is {1e3 * a:.1f} ms old (stale_after = {1e3 * stale_after:.0f} ms)", None, "")
                 snap = latest()
                 if bad is None and t_start - snap.t_wall > phys_timeout:
-                    bad = ("physics_stall", f"the physics published no local model for {1e3 * (t_start - snap.t_wall):.0f} ms "
-                           f"(physics_timeout = {1e3 * phys_timeout:.0f} ms; snapshot {snap.seq})", None, "")
+                    bad = (
+                        "physics_stall",
+                        f"the physics published no local model for {1e3 * (t_start - snap.t_wall):.0f} ms (physics_timeout = {1e3 * phys_timeout:.0f} ms; snapshot {snap.seq})",
+                        None,
+                        "",
+                    )
                 if bad is None:
                     try:
                         f, d, k = renderer.tick(xa, snap)
@@ -518,8 +539,19 @@ class HapticLoop:
         return min(max(o.k_initial, o.k_min), lim.max_stiffness)
 
     def _records(self, n_slots: int) -> dict:
-        return {"t": np.zeros(n_slots), "latency": np.zeros(n_slots), "work": np.zeros(n_slots), "x": np.zeros((n_slots, 3)),
-                "force": np.zeros((n_slots, 3)), "d": np.zeros(n_slots), "k": np.zeros(n_slots), "age": np.zeros(n_slots), "seq": np.zeros(n_slots, np.int64), "n": 0, "skipped": 0}
+        return {
+            "t": np.zeros(n_slots),
+            "latency": np.zeros(n_slots),
+            "work": np.zeros(n_slots),
+            "x": np.zeros((n_slots, 3)),
+            "force": np.zeros((n_slots, 3)),
+            "d": np.zeros(n_slots),
+            "k": np.zeros(n_slots),
+            "age": np.zeros(n_slots),
+            "seq": np.zeros(n_slots, np.int64),
+            "n": 0,
+            "skipped": 0,
+        }
 
     def _renderer(self) -> Renderer:
         o, lim = self.options, self.device.limits
@@ -541,22 +573,37 @@ class HapticLoop:
             return
         if f.exception is not None and f.kind in ("physics_error", "haptic_error", "device_error", "write_error"):
             who = {"device_error": "haptic", "write_error": "haptic"}.get(f.kind, f.side)
-            msg = (f"the {who} thread failed ({type(f.exception).__name__}: {f.exception}); both threads stopped and the device force "
-                   f"was set to zero{f.zero_words()}.\n{f.traceback}")
+            msg = f"the {who} thread failed ({type(f.exception).__name__}: {f.exception}); both threads stopped and the device force was set to zero{f.zero_words()}.\n{f.traceback}"
             raise HapticLoopError(msg, thread=f.side, run=run, fault=f) from f.exception
         if f.side == "physics process":  # ``message`` is the whole text (the child's traceback included)
             raise HapticLoopError(f.message, thread=f.side, run=run, fault=f)
-        raise HapticLoopError(f"the haptic loop stopped at t = {f.t:.4f} s: {f.message}; both sides stopped and the device force was set to zero{f.zero_words()}",
-                              thread=f.side, run=run, fault=f)
+        raise HapticLoopError(f"the haptic loop stopped at t = {f.t:.4f} s: {f.message}; both sides stopped and the device force was set to zero{f.zero_words()}", thread=f.side, run=run, fault=f)
 
     def _result(self, rec: dict, renderer: Renderer, phys: dict, **extra) -> HapticRun:
         n = rec["n"]
         elapsed = (rec["t"][n - 1] + rec["latency"][n - 1]) if n else 0.0
         return HapticRun(
-            options=self.options, t=rec["t"][:n].copy(), latency=rec["latency"][:n].copy(), work=rec["work"][:n].copy(), x=rec["x"][:n].copy(), force=rec["force"][:n].copy(),
-            d=rec["d"][:n].copy(), k=rec["k"][:n].copy(), age=rec["age"][:n].copy(), seq=rec["seq"][:n].copy(), skipped=rec["skipped"], physics=phys, elapsed=float(elapsed),
-            nan_reads=renderer.nan_reads, clamps=renderer.clamped, limits=self.device.limits, priority=rec.get("priority", "normal"),
-            haptic_cpus=rec.get("cpus"), fault=None if self.fault is None else self.fault.as_dict(), zeroed=renderer.zeroed + (1 if self.fault is not None else 0), **extra,
+            options=self.options,
+            t=rec["t"][:n].copy(),
+            latency=rec["latency"][:n].copy(),
+            work=rec["work"][:n].copy(),
+            x=rec["x"][:n].copy(),
+            force=rec["force"][:n].copy(),
+            d=rec["d"][:n].copy(),
+            k=rec["k"][:n].copy(),
+            age=rec["age"][:n].copy(),
+            seq=rec["seq"][:n].copy(),
+            skipped=rec["skipped"],
+            physics=phys,
+            elapsed=float(elapsed),
+            nan_reads=renderer.nan_reads,
+            clamps=renderer.clamped,
+            limits=self.device.limits,
+            priority=rec.get("priority", "normal"),
+            haptic_cpus=rec.get("cpus"),
+            fault=None if self.fault is None else self.fault.as_dict(),
+            zeroed=renderer.zeroed + (1 if self.fault is not None else 0),
+            **extra,
         )
 
     def run(self, duration: float) -> HapticRun:
@@ -634,9 +681,11 @@ class HapticLoop:
     def _run_process(self, duration: float) -> HapticRun:
         o = self.options
         if not isinstance(self.physics, PhysicsRecipe):
-            raise ValueError(f"physics_backend = 'process' needs a PhysicsRecipe (how the physics process builds its adapter, e.g. "
-                             f"PhysicsRecipe.haptic_scene('liver_palpation')), got a {type(self.physics).__name__} object; pass a recipe, "
-                             f"or use LoopOptions(physics_backend='thread') to run this adapter in a thread")
+            raise ValueError(
+                f"physics_backend = 'process' needs a PhysicsRecipe (how the physics process builds its adapter, e.g. "
+                f"PhysicsRecipe.haptic_scene('liver_palpation')), got a {type(self.physics).__name__} object; pass a recipe, "
+                f"or use LoopOptions(physics_backend='thread') to run this adapter in a thread"
+            )
         haptic_cpus, physics_cpus = cpu_plan(o.cpu_affinity)
         renderer = self._renderer()
         n_slots = int(round(duration * o.haptic_rate))
@@ -672,8 +721,7 @@ class HapticLoop:
                 finally:
                     os.write(done_w, b"x")
 
-            haptic = threading.Thread(target=self._guard, args=("haptic", haptic_side, rec, n_slots, renderer, reader.latest, proc.publish_position, haptic_cpus),
-                                      name="tissuejax-haptic", daemon=True)
+            haptic = threading.Thread(target=self._guard, args=("haptic", haptic_side, rec, n_slots, renderer, reader.latest, proc.publish_position, haptic_cpus), name="tissuejax-haptic", daemon=True)
             proc.go(self._t0)
             self._beat = math.inf  # the watchdog arms at the first tick (the device force is zero until then)
             haptic.start()
@@ -724,8 +772,7 @@ class HapticLoop:
                 gc.unfreeze()
             if started:
                 self._zero_and_stop_device()
-        run = self._result(rec, renderer, phys, backend="process", physics_info=proc.info, snapshot_retries=0 if reader is None else reader.retries,
-                           interrupted=interrupted)
+        run = self._result(rec, renderer, phys, backend="process", physics_info=proc.info, snapshot_retries=0 if reader is None else reader.retries, interrupted=interrupted)
         self.last_run = run
         if interrupted:
             raise KeyboardInterrupt

@@ -16,8 +16,7 @@ PHYSICS_BACKENDS = ("process", "thread")
 
 
 #: what can fault a session (:class:`Fault`)
-FAULT_KINDS = ("device_error", "invalid_position", "position_jump", "stale_device", "write_error", "haptic_error", "haptic_stall",
-               "physics_error", "physics_died", "physics_stall")
+FAULT_KINDS = ("device_error", "invalid_position", "position_jump", "stale_device", "write_error", "haptic_error", "haptic_stall", "physics_error", "physics_died", "physics_stall")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,9 +45,16 @@ class Fault:
 
     def as_dict(self) -> dict:
         """JSON-ready (``stats.json``'s ``fault``)."""
-        return {"kind": self.kind, "side": self.side, "t_s": self.t, "message": self.message.splitlines()[0] if self.message else "",
-                "zero_force_t_s": self.zero_t, "zero_force_error": self.zero_error or None, "tick": self.tick,
-                "exception": None if self.exception is None else f"{type(self.exception).__name__}: {self.exception}"}
+        return {
+            "kind": self.kind,
+            "side": self.side,
+            "t_s": self.t,
+            "message": self.message.splitlines()[0] if self.message else "",
+            "zero_force_t_s": self.zero_t,
+            "zero_force_error": self.zero_error or None,
+            "tick": self.tick,
+            "exception": None if self.exception is None else f"{type(self.exception).__name__}: {self.exception}",
+        }
 
 
 @dataclasses.dataclass(frozen=True)

@@ -139,7 +139,7 @@ class SceneAdapter:
             self.kind = "static"
             opts = dataclasses.replace(s.newton, tangent_rtol=tangent_rtol)
         else:
-            raise ValueError(f"the haptic physics needs an implicit (kind = \"dynamic\", solver.type = \"implicit\") or static scene; got solver.type = {s.type!r}")
+            raise ValueError(f'the haptic physics needs an implicit (kind = "dynamic", solver.type = "implicit") or static scene; got solver.type = {s.type!r}')
         if built.amg is not None or built.plan is not None:
             raise ValueError("the haptic physics adapter supports CG (jacobi/block_jacobi/lu/none) and direct solvers, not AMG or SOR")
         self.built = built
@@ -192,8 +192,15 @@ class SceneAdapter:
             self._factor = info.factor if info.factor is not None else self._factor
         kk = None if k is None else float(k)
         return ContactReport(
-            t=self._t, x_tool=np.array(p, float), force=F, stiffness=kk, gap=float(g[i]), normal=np.asarray(normal, float),
-            surface_x=x[self._surf_ids], converged=bool(info.converged), iterations=int(info.iterations),
+            t=self._t,
+            x_tool=np.array(p, float),
+            force=F,
+            stiffness=kk,
+            gap=float(g[i]),
+            normal=np.asarray(normal, float),
+            surface_x=x[self._surf_ids],
+            converged=bool(info.converged),
+            iterations=int(info.iterations),
         )
 
     def _call(self, p: np.ndarray, n: np.ndarray, want: bool):

@@ -198,8 +198,9 @@ class PhysicsProcess:
         self._ch = _shm.Channels(self._shm.buf, self.planes)
         parent_conn, child_conn = ctx.Pipe(duplex=False)
         self._conn = parent_conn
-        self._proc = ctx.Process(target=_child_main, name="tissuejax-physics",
-                                 args=(self.recipe, self._shm.name, self.planes, self.options, self.k0, child_conn, self.cpus, _x64_enabled()), daemon=True)
+        self._proc = ctx.Process(
+            target=_child_main, name="tissuejax-physics", args=(self.recipe, self._shm.name, self.planes, self.options, self.k0, child_conn, self.cpus, _x64_enabled()), daemon=True
+        )
         with _environment(self._environment()):
             self._proc.start()
         child_conn.close()
@@ -207,8 +208,7 @@ class PhysicsProcess:
     # -- messages --------------------------------------------------------------------------
     def _error_text(self, msg: tuple, during: str) -> str:
         _, stage, etype, text, tb = msg
-        return (f"{_WHO} failed during {stage} ({etype}: {text}); {during}.\n"
-                f"--- traceback of the physics process (pid {self.pid}) ---\n{tb}")
+        return f"{_WHO} failed during {stage} ({etype}: {text}); {during}.\n--- traceback of the physics process (pid {self.pid}) ---\n{tb}"
 
     def _died_text(self, during: str) -> str:
         self._proc.join(0.5)
@@ -280,7 +280,7 @@ class PhysicsProcess:
             return True
         if not raw:
             return True
-        fields = raw[raw.rfind(b")") + 2:].split()  # state ppid pgrp session tty tpgid flags ...
+        fields = raw[raw.rfind(b")") + 2 :].split()  # state ppid pgrp session tty tpgid flags ...
         return len(fields) > 6 and (fields[0] in (b"Z", b"X", b"x") or int(fields[6]) & 0x4 != 0)  # PF_EXITING
 
     def snapshot_reader(self, first) -> SnapshotReader:
@@ -408,8 +408,13 @@ def _child_main(recipe: PhysicsRecipe, shm_name: str, planes: int, options: Loop
         buf = np.zeros(_shm.snapshot_words(planes))
         _shm.pack_snapshot(stepper.snap, buf, planes)
         ch.snapshot.write(buf)
-        info = {"pid": os.getpid(), "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-                "xla_flags": os.environ.get("XLA_FLAGS", ""), "build_s": build_s, "compile_s": compile_s}
+        info = {
+            "pid": os.getpid(),
+            "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "build_s": build_s,
+            "compile_s": compile_s,
+        }
         conn.send(("ready", info))
         stage = "waiting for the start"
         while int(ch.control[0]) == _shm.STARTING:

@@ -34,8 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SeqLock", "Channels", "pack_snapshot", "unpack_snapshot", "snapshot_words", "block_size", "DEFAULT_PLANES",
-           "STARTING", "RUNNING", "STOP"]
+__all__ = ["SeqLock", "Channels", "pack_snapshot", "unpack_snapshot", "snapshot_words", "block_size", "DEFAULT_PLANES", "STARTING", "RUNNING", "STOP"]
 
 STARTING, RUNNING, STOP = 0, 1, 2
 DEFAULT_PLANES = 64  # capacity of the topological model (a facet's one-ring on a triangle mesh has ~13)
@@ -157,9 +156,9 @@ def unpack_snapshot(buf: np.ndarray, planes: int):
     """The immutable snapshot object stored in ``buf`` (a private copy of the payload: the
     arrays of the result are read-only slices of fresh copies, never views of shared memory)."""
     from .local import PlaneModel, SphereModel, TopologicalModel  # (this module itself needs only NumPy)
+
     kind = int(buf[0])
-    base = dict(seq=int(buf[1]), t_phys=float(buf[2]), t_wall=float(buf[3]), k=float(buf[4]), rate=float(buf[5]),
-                x_ref=_ro(buf[6:9].copy()), f_ref=_ro(buf[9:12].copy()))
+    base = dict(seq=int(buf[1]), t_phys=float(buf[2]), t_wall=float(buf[3]), k=float(buf[4]), rate=float(buf[5]), x_ref=_ro(buf[6:9].copy()), f_ref=_ro(buf[9:12].copy()))
     if kind == 0:
         return PlaneModel(**base, n=_ro(buf[12:15].copy()), a=float(buf[15]))
     if kind == 1:

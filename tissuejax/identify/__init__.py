@@ -12,5 +12,22 @@ from .models import FEMModel, MassSpringThigh
 from .registry import MODELS, lem_available, make_model, register_model
 from . import geometry, synthetic, viscous
 
-__all__ = ["fit", "FitResult", "Problem", "pack", "predict", "MODELS", "Model", "ModelError", "Param", "MassSpringThigh", "FEMModel",
-           "make_model", "register_model", "lem_available", "geometry", "synthetic", "viscous"]
+__all__ = [
+    "fit",
+    "FitResult",
+    "Problem",
+    "pack",
+    "predict",
+    "MODELS",
+    "Model",
+    "ModelError",
+    "Param",
+    "MassSpringThigh",
+    "FEMModel",
+    "make_model",
+    "register_model",
+    "lem_available",
+    "geometry",
+    "synthetic",
+    "viscous",
+]

@@ -31,8 +31,7 @@ import numpy as np
 from ..errors import ModelError
 from .recording import Recording, RecordingError
 
-__all__ = ["Param", "Model", "ModelError", "to_physical", "to_unconstrained", "prony_params", "depth_grids", "thigh_args",
-           "max_time_span", "site_moduli_dependence"]
+__all__ = ["Param", "Model", "ModelError", "to_physical", "to_unconstrained", "prony_params", "depth_grids", "thigh_args", "max_time_span", "site_moduli_dependence"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,4 +193,3 @@ def site_moduli_dependence(W_el, params: Sequence[Param], rec: Recording) -> np.
 def max_time_span(rec: Recording) -> float:
     """The longest trial duration t_end − t_0 [s] of the recording."""
     return max(float(t.time[-1] - t.time[0]) for s in rec.sites for t in s.trials)
-

@@ -199,8 +199,7 @@ def _warm_functions(model: Model, params, pairs, sq, color, seeds, dep, J_prior)
             r, (Xn, frn, ok) = data_residual(y, D, (X, fr, jnp.asarray(False)))
             return (r, Xn), (frn, ok)
 
-        (r, Xn), (Jc, dX), (frn, ok) = jax.vmap(lambda sd: jax.jvp(f, (z,), (sd,), has_aux=True), in_axes=1,
-                                               out_axes=((None, None), (1, -1), (None, None)))(jnp.asarray(seeds, z.dtype))
+        (r, Xn), (Jc, dX), (frn, ok) = jax.vmap(lambda sd: jax.jvp(f, (z,), (sd,), has_aux=True), in_axes=1, out_axes=((None, None), (1, -1), (None, None)))(jnp.asarray(seeds, z.dtype))
         J = Jc[:, color]
         if dep is not None:
             J = J * jnp.asarray(dep, J.dtype)[jnp.repeat(D["site"], D["disp"].shape[1])]
@@ -239,8 +238,15 @@ def column_groups(dep: np.ndarray) -> np.ndarray:
 
 
 def _device_data(data: TrialData) -> dict:
-    return {"site": jnp.asarray(data.site), "disp": jnp.asarray(data.disp), "dt": jnp.asarray(data.dt), "rate": jnp.asarray(data.rate),
-            "force": jnp.asarray(data.force), "mask": jnp.asarray(data.mask), "sigma": jnp.asarray(data.sigma)}
+    return {
+        "site": jnp.asarray(data.site),
+        "disp": jnp.asarray(data.disp),
+        "dt": jnp.asarray(data.dt),
+        "rate": jnp.asarray(data.rate),
+        "force": jnp.asarray(data.force),
+        "mask": jnp.asarray(data.mask),
+        "sigma": jnp.asarray(data.sigma),
+    }
 
 
 class Problem:
@@ -275,7 +281,7 @@ class Problem:
 
     def _rows(self, r: np.ndarray) -> np.ndarray:
         """Data rows without padding, then the prior rows."""
-        return np.concatenate([r[: self._n_rows][self._mask_idx], r[self._n_rows:]])
+        return np.concatenate([r[: self._n_rows][self._mask_idx], r[self._n_rows :]])
 
     @property
     def n_data(self) -> int:
@@ -355,14 +361,14 @@ class Problem:
         r, J, (X, fr, ok), dX = self._fns["warm"]["jac"](jnp.asarray(z), self._D, state["X"], state["f_ref"])
         J = np.asarray(J)
         out = {"X": X, "f_ref": fr, "ok": ok, "z": z, "dX": dX}
-        return self._rows(np.asarray(r)), np.concatenate([J[: self._n_rows][self._mask_idx], J[self._n_rows:]]), out
+        return self._rows(np.asarray(r)), np.concatenate([J[: self._n_rows][self._mask_idx], J[self._n_rows :]]), out
 
     def residual_and_jacobian(self, z) -> tuple[np.ndarray, np.ndarray]:
         """(r(z), ∂r/∂z) from one forward-mode pass (``jax.jacfwd`` through the solves)."""
         self.calls["jacobian"] += 1
         J, r = self._fns["jac"](jnp.asarray(z), self._D)
         J = np.asarray(J)
-        return self._rows(np.asarray(r)), np.concatenate([J[: self._n_rows][self._mask_idx], J[self._n_rows:]])
+        return self._rows(np.asarray(r)), np.concatenate([J[: self._n_rows][self._mask_idx], J[self._n_rows :]])
 
     def jacobian(self, z) -> np.ndarray:
         return self.residual_and_jacobian(z)[1]
@@ -530,11 +536,27 @@ def bounded_step(z: np.ndarray, dz: np.ndarray, near: np.ndarray, logistic: np.n
     return z_new, at, dz_lin
 
 
-def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1e-3, xtol: float = 1e-6, ftol: float = 1e-6,
-                        max_step: float = 1.0, progress: bool = True, tag: str = "", warm: bool = True,
-                        joint: bool | str = "auto", joint_ratio: float = 2.0, pin_bounds: bool = True, pinned0=None,
-                        probe: bool = True, scale_step: bool = True, abort_above: float | None = None,
-                        _probed: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+def levenberg_marquardt(
+    prob: Problem,
+    z0,
+    *,
+    max_iter: int = 40,
+    mu0: float = 1e-3,
+    xtol: float = 1e-6,
+    ftol: float = 1e-6,
+    max_step: float = 1.0,
+    progress: bool = True,
+    tag: str = "",
+    warm: bool = True,
+    joint: bool | str = "auto",
+    joint_ratio: float = 2.0,
+    pin_bounds: bool = True,
+    pinned0=None,
+    probe: bool = True,
+    scale_step: bool = True,
+    abort_above: float | None = None,
+    _probed: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
     r"""Levenberg–Marquardt with the diag(JᵀJ) (Marquardt) scaling (module docstring).
 
     Step: (JᵀJ + μ D) Δz = −Jᵀr, D = diag(JᵀJ); each component capped at ``max_step`` (e-folds
@@ -664,8 +686,7 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
     logistic = np.array([q.transform != "log" for q in prob.params], bool)
     side = np.zeros(P) if pinned0 is None else np.sign(np.asarray(pinned0, float))  # pinned components: the bound they sit at (−1: z → −∞, +1: z → +∞)
     if side.shape != (P,) or not np.all(np.isfinite(side)) or np.any((side > 0) & ~hi_side) or np.any((side < 0) & ~lo_side):
-        raise ValueError(f"pinned0 must be {P} sides in {{−1, 0, +1}} (a bound each parameter's transform has; "
-                         f"'log' has only −1), with pin_bounds=True; got {pinned0!r}")
+        raise ValueError(f"pinned0 must be {P} sides in {{−1, 0, +1}} (a bound each parameter's transform has; 'log' has only −1), with pin_bounds=True; got {pinned0!r}")
     pinned = side != 0
     z[pinned] = side[pinned] * Z_BOUND
     bound_trials = releases = 0
@@ -847,9 +868,26 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
             names = [prob.params[i].name for i in np.nonzero(cand)[0]]
             _progress(f"  {tag}LM probe: {', '.join(names)} at the bound", progress)
             t_p = time.perf_counter() - t_start
-            zp, ip = levenberg_marquardt(prob, z, max_iter=PROBE_ITERS, mu0=mu0, xtol=xtol, ftol=ftol, max_step=max_step, progress=progress,
-                                         tag=tag + "probe ", warm=warm, joint=use_joint() if joint == "auto" else joint, joint_ratio=joint_ratio,
-                                         pin_bounds=True, pinned0=p0, probe=True, scale_step=False, abort_above=f, _probed=probed)
+            zp, ip = levenberg_marquardt(
+                prob,
+                z,
+                max_iter=PROBE_ITERS,
+                mu0=mu0,
+                xtol=xtol,
+                ftol=ftol,
+                max_step=max_step,
+                progress=progress,
+                tag=tag + "probe ",
+                warm=warm,
+                joint=use_joint() if joint == "auto" else joint,
+                joint_ratio=joint_ratio,
+                pin_bounds=True,
+                pinned0=p0,
+                probe=True,
+                scale_step=False,
+                abort_above=f,
+                _probed=probed,
+            )
             rejected += ip["rejected_trials"]
             bound_trials += ip["bound_trials"]
             releases += ip["releases"]
@@ -871,13 +909,29 @@ def levenberg_marquardt(prob: Problem, z0, *, max_iter: int = 40, mu0: float = 1
                     status = ip["status"]
                     break
                 # otherwise the main iteration goes on from the probe's point
-    return z, {"method": "lm", "iterations": len(hist) - 1, "cost": f, "status": status, "history": hist, "elapsed": elapsed, "J": J, "r": r, "rejected_trials": rejected,
-               "joint_trials": joint_used, "pinned": [(prob.params[i].name, int(side[i])) for i in np.nonzero(pinned)[0]], "bound_trials": bound_trials, "releases": releases,
-               "probes": probes, "scale_step": scale_info, "side": side, "mu": mu, "state": state}
+    return z, {
+        "method": "lm",
+        "iterations": len(hist) - 1,
+        "cost": f,
+        "status": status,
+        "history": hist,
+        "elapsed": elapsed,
+        "J": J,
+        "r": r,
+        "rejected_trials": rejected,
+        "joint_trials": joint_used,
+        "pinned": [(prob.params[i].name, int(side[i])) for i in np.nonzero(pinned)[0]],
+        "bound_trials": bound_trials,
+        "releases": releases,
+        "probes": probes,
+        "scale_step": scale_info,
+        "side": side,
+        "mu": mu,
+        "state": state,
+    }
 
 
-def adam_lbfgs(prob: Problem, z0, *, adam_steps: int = 30, lbfgs_steps: int = 40, lr: float = 0.05, gtol: float = 1e-8,
-               progress: bool = True, tag: str = "") -> tuple[np.ndarray, dict]:
+def adam_lbfgs(prob: Problem, z0, *, adam_steps: int = 30, lbfgs_steps: int = 40, lr: float = 0.05, gtol: float = 1e-8, progress: bool = True, tag: str = "") -> tuple[np.ndarray, dict]:
     """optax Adam (``adam_steps``) then optax L-BFGS with a zoom line search (module docstring)."""
     import optax
 
@@ -937,10 +991,23 @@ class FitResult:
     recording: Recording
 
 
-def fit(rec: Recording, model: str | Model = "mass-spring", *, method: str = "lm", starts: int = 1, spread: float = 0.5,
-        smooth: float = 0.0, max_iter: int = 40, seed: int = 0, progress: bool = True, sigma: float | None = None,
-        init: Mapping[str, float] | None = None, model_options: Mapping[str, Any] | None = None,
-        adam_steps: int = 30, lbfgs_steps: int = 40) -> FitResult:
+def fit(
+    rec: Recording,
+    model: str | Model = "mass-spring",
+    *,
+    method: str = "lm",
+    starts: int = 1,
+    spread: float = 0.5,
+    smooth: float = 0.0,
+    max_iter: int = 40,
+    seed: int = 0,
+    progress: bool = True,
+    sigma: float | None = None,
+    init: Mapping[str, float] | None = None,
+    model_options: Mapping[str, Any] | None = None,
+    adam_steps: int = 30,
+    lbfgs_steps: int = 40,
+) -> FitResult:
     """Fit ``model`` (a registered name or a :class:`Model`) to ``rec``.
 
     ``starts`` > 1 adds random starts z₀ + N(0, spread²) in the unconstrained space and keeps

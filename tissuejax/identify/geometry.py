@@ -93,7 +93,7 @@ def thigh_sector(
     R, T, Z = r_levels[idx[:, 0]], th[idx[:, 1]], zz[idx[:, 2]]
     nodes = np.stack([R * np.cos(T), R * np.sin(T), Z], axis=1)
     cent_i = idx[base.tets].mean(axis=1)[:, 0]  # radial lattice coordinate of each tet centroid
-    skin = (cent_i > (n_r if skin_thickness > 0 else np.inf))
+    skin = cent_i > (n_r if skin_thickness > 0 else np.inf)
     regions = skin.astype(int)
     sets = {
         "bone_surface": np.nonzero(idx[:, 0] == 0)[0],

@@ -134,8 +134,10 @@ def _axis_of(direction, what: str) -> tuple[int, int]:
     d = d / np.linalg.norm(d)
     k = int(np.argmax(np.abs(d)))
     if abs(abs(d[k]) - 1.0) > 1e-6:
-        raise ModelError(f"{what}: the LEM's long elements run along the coordinate axes, so the pressing direction must be ±x, ±y or ±z; "
-                         f"got {np.round(d, 6).tolist()} (rotate the specimen and the recorded poses, or use --model fem)")
+        raise ModelError(
+            f"{what}: the LEM's long elements run along the coordinate axes, so the pressing direction must be ±x, ±y or ±z; "
+            f"got {np.round(d, 6).tolist()} (rotate the specimen and the recorded poses, or use --model fem)"
+        )
     return k, (1 if d[k] > 0 else -1)
 
 
@@ -171,9 +173,22 @@ class LEMModel(Model):
 
     name = "lem"
 
-    def __init__(self, rec: Recording, *, E_mode: str = "homogeneous", spacing: float | None = None, families: str | Sequence | None = None,
-                 sector: Mapping | None = None, prony: int | None = None, n_depths: int = 12, fit_tension: bool = True,
-                 tension: float | None = None, E_init: float | None = None, min_alignment: float = 0.5, max_elements: int = 4000):
+    def __init__(
+        self,
+        rec: Recording,
+        *,
+        E_mode: str = "homogeneous",
+        spacing: float | None = None,
+        families: str | Sequence | None = None,
+        sector: Mapping | None = None,
+        prony: int | None = None,
+        n_depths: int = 12,
+        fit_tension: bool = True,
+        tension: float | None = None,
+        E_init: float | None = None,
+        min_alignment: float = 0.5,
+        max_elements: int = 4000,
+    ):
         from .. import lem
 
         if E_mode not in E_MODES:
@@ -215,8 +230,10 @@ class LEMModel(Model):
         if E_mode == "sites" and self.mode != "sector":
             raise ModelError("E_mode='sites' interpolates E in angle around a thigh (specimen generator 'thigh'); use 'homogeneous' or 'regions'")
         if self.mode == "sector" and families is not None and _families_str(families) != "x":
-            raise ModelError("the thigh sector uses one family of elements along the pressing axis (anchored on the femur and the cut faces); "
-                             "do not set families (other families would end on the clamped cut faces)")
+            raise ModelError(
+                "the thigh sector uses one family of elements along the pressing axis (anchored on the femur and the cut faces); "
+                "do not set families (other families would end on the clamped cut faces)"
+            )
         # ---- the body -------------------------------------------------------------------------
         self.site_angles = np.zeros(S_)
         poses = []
@@ -247,17 +264,18 @@ class LEMModel(Model):
                 if pr.kind == "echographic":
                     if ny % 2 != round(pr.width / s) % 2:
                         ny += 1
+
                     # along the probe: the parity whose ray centres lie farthest from the face ends ±L/2
                     def gap(n):
                         c = (np.arange(n) - 0.5 * (n - 1)) * s
                         return float(np.min(np.abs(np.abs(c) - 0.5 * pr.length)))
+
                     if gap(nz + 1) > gap(nz):
                         nz += 1
                 Th = math.asin(min((ny - 0.5) * s / (2 * R), 0.99))
                 Z = 0.5 * (nz - 0.5) * s
                 n_th = max(8, int(math.ceil(2 * Th * R / s)))
-                m = G.thigh_sector(bone_radius=Rb, outer_radius=R, skin_thickness=0.0, half_angle=Th, half_length=Z,
-                                   n_r=1, n_theta=n_th, n_z=4, n_skin=0, grading=0.0)
+                m = G.thigh_sector(bone_radius=Rb, outer_radius=R, skin_thickness=0.0, half_angle=Th, half_length=Z, n_r=1, n_theta=n_th, n_z=4, n_skin=0, grading=0.0)
                 return m, dict(sec, half_angle_deg=math.degrees(Th), half_length=Z, n_theta=n_th, rays=[ny, nz])
 
             for k, site in enumerate(rec.sites):
@@ -267,31 +285,30 @@ class LEMModel(Model):
                 cp[2] = 0.0
                 d, ax = Rm @ np.asarray(site.direction, float), Rm @ np.asarray(site.axis, float)
                 if abs(d[0] + 1.0) > 0.05:
-                    raise ModelError(f"sites/{site.name}: the LEM thigh model presses the probe normal to the skin (toward the thigh axis); "
-                                     f"the recorded direction is {np.round(site.direction, 4).tolist()}")
+                    raise ModelError(
+                        f"sites/{site.name}: the LEM thigh model presses the probe normal to the skin (toward the thigh axis); the recorded direction is {np.round(site.direction, 4).tolist()}"
+                    )
                 poses.append((cp, np.array([-1.0, 0.0, 0.0]), ax))
         else:
             mesh0 = rec.specimen.build(rec.base_dir)
             axes = {_axis_of(s.direction, f"sites/{s.name}") for s in rec.sites}
             if len(axes) != 1:
                 raise ModelError(f"every site must press along the same axis and sense for one LEM body (anchored opposite the probe); got {sorted(axes)}")
-            (k_ax, sgn), = axes
+            ((k_ax, sgn),) = axes
             support = ("-" if sgn < 0 else "+") + "xyz"[k_ax]
             if self.mode == "platen":
                 if k_ax != 2:
                     raise ModelError("platen compression is modelled with the platens normal to z; give direction [0, 0, -1] or [0, 0, 1]")
                 fams = tuple(_families_str(families or "xyz"))
                 if len(fams) < 2:
-                    raise ModelError("an incompressible LEM body between platens needs at least two element families (the sides must bulge); "
-                                     "use families='xyz'")
+                    raise ModelError("an incompressible LEM body between platens needs at least two element families (the sides must bulge); use families='xyz'")
             else:
                 fams = tuple(_families_str(families or "xyz"[k_ax]))
             if "xyz"[k_ax] not in fams:
                 raise ModelError(f"families {''.join(fams)!r} must include the pressing axis {'xyz'[k_ax]!r}")
             ext = float(np.max(mesh0.nodes.max(0) - mesh0.nodes.min(0)))
             if spacing is None:
-                size = {"sphere": lambda: math.sqrt(2 * (pr.radius or 0.01) * dmax), "flat_punch": lambda: pr.radius,
-                        "echographic": lambda: pr.width, "platen": lambda: ext}[pr.kind]()
+                size = {"sphere": lambda: math.sqrt(2 * (pr.radius or 0.01) * dmax), "flat_punch": lambda: pr.radius, "echographic": lambda: pr.width, "platen": lambda: ext}[pr.kind]()
                 spacing = min(ext / 16.0, size / 3.0)
             s0 = float(spacing)
             for site in rec.sites:
@@ -313,8 +330,9 @@ class LEMModel(Model):
             except lem.LEMError as err:
                 raise ModelError(f"the LEM body cannot be built from the specimen: {err}") from None
             if body.n > max_elements:
-                raise ModelError(f"the LEM body has {body.n} long elements (> max_elements = {max_elements}; its blocks are factored densely); "
-                                 f"use a coarser spacing (now {s:.4g} m) or raise max_elements")
+                raise ModelError(
+                    f"the LEM body has {body.n} long elements (> max_elements = {max_elements}; its blocks are factored densely); use a coarser spacing (now {s:.4g} m) or raise max_elements"
+                )
             hits, graze = self._reachable(lem, body, pr, s)
             if not graze:
                 break
@@ -325,8 +343,10 @@ class LEMModel(Model):
         self.families, self.support = "".join(fams), support
         # exact candidate bound: every element the deepest tool can reach
         if max(hits) == 0:
-            raise ModelError("the probe reaches no long element at the deepest recorded displacement; check the contact points and directions "
-                             "(the probe must touch the specimen surface at zero displacement) or use a finer spacing")
+            raise ModelError(
+                "the probe reaches no long element at the deepest recorded displacement; check the contact points and directions "
+                "(the probe must touch the specimen surface at zero displacement) or use a finer spacing"
+            )
         self.max_contacts = int(max(hits))
         # ---- element fields ------------------------------------------------------------------
         mid = np.asarray(body.midpoint)
@@ -338,8 +358,7 @@ class LEMModel(Model):
             regs = _point_regions(mesh, mid)
             present = sorted(set(np.unique(regs).tolist()))
             if len(present) < 2:
-                raise ModelError(f"E_mode='regions': the LEM elements lie in one region ({mesh.region_names[present[0]]!r}) of the specimen; "
-                                 "use E_mode='homogeneous'")
+                raise ModelError(f"E_mode='regions': the LEM elements lie in one region ({mesh.region_names[present[0]]!r}) of the specimen; use E_mode='homogeneous'")
             self.regions = [mesh.region_names[k] for k in present]
             self.region_of = jnp.asarray(regs)
             self.region_ids = {mesh.region_names[k]: k for k in present}
@@ -372,17 +391,39 @@ class LEMModel(Model):
         ps += prony_params(self.n_prony, max_time_span(rec))
         self.params = tuple(ps)
         self.n_solves_per_call = S_ * (n_depths - 1)
-        probe_as = {"sphere": "sphere", "flat_punch": "flat punch", "platen": "plane",
-                    "echographic": f"box punch {pr.width * 1e3:.3g} x {pr.length * 1e3:.3g} mm (the rounded rectangle as a rectangle)"
-                    if pr.kind == "echographic" else ""}[pr.kind]
+        probe_as = {
+            "sphere": "sphere",
+            "flat_punch": "flat punch",
+            "platen": "plane",
+            "echographic": f"box punch {pr.width * 1e3:.3g} x {pr.length * 1e3:.3g} mm (the rounded rectangle as a rectangle)" if pr.kind == "echographic" else "",
+        }[pr.kind]
         self._settings = dict(
-            E_mode=E_mode, mode=self.mode, spacing=self.spacing, families=self.families, support=support, elements=int(body.n),
-            tension_springs=int(body.n_pairs), blocks=int(body.n_groups), largest_block=int(body.nmax), max_contacts=self.max_contacts,
-            probe_tool=probe_as, tool_thickness=self.thickness, fit_tension=self.fit_tension, tension_fixed=self.tension_fixed, prony=self.n_prony,
-            n_depths=n_depths, min_alignment=self.min_alignment, volume_m3=float(body.volume), sector=self._sector,
-            rate_effects=("static elastic LEM; rate effects only through the QLV Prony layer on F_e(δ)" if self.n_prony else
-                          "none: the static elastic LEM curve F_e(δ) is compared with every sample (fit a loading branch or a quasi-static curve)"),
-            gravity="none (the recorded shape is the rest shape)", incompressible="ΔV = 0 (Pascal pressure, volume conservation)",
+            E_mode=E_mode,
+            mode=self.mode,
+            spacing=self.spacing,
+            families=self.families,
+            support=support,
+            elements=int(body.n),
+            tension_springs=int(body.n_pairs),
+            blocks=int(body.n_groups),
+            largest_block=int(body.nmax),
+            max_contacts=self.max_contacts,
+            probe_tool=probe_as,
+            tool_thickness=self.thickness,
+            fit_tension=self.fit_tension,
+            tension_fixed=self.tension_fixed,
+            prony=self.n_prony,
+            n_depths=n_depths,
+            min_alignment=self.min_alignment,
+            volume_m3=float(body.volume),
+            sector=self._sector,
+            rate_effects=(
+                "static elastic LEM; rate effects only through the QLV Prony layer on F_e(δ)"
+                if self.n_prony
+                else "none: the static elastic LEM curve F_e(δ) is compared with every sample (fit a loading branch or a quasi-static curve)"
+            ),
+            gravity="none (the recorded shape is the rest shape)",
+            incompressible="ΔV = 0 (Pascal pressure, volume conservation)",
         )
 
     # --------------------------------------------------------------------------------------
@@ -426,8 +467,7 @@ class LEMModel(Model):
         body = self.body
 
         def at(dep):
-            sol = lem.solve(body, prm, self._tool(cp, d, a, dep), factor=factor, gravity=None, max_contacts=self.max_contacts,
-                            min_alignment=self.min_alignment)
+            sol = lem.solve(body, prm, self._tool(cp, d, a, dep), factor=factor, gravity=None, max_contacts=self.max_contacts, min_alignment=self.min_alignment)
             return -jnp.dot(sol.tool_force, d)
 
         F = jax.vmap(at)(depths[1:])
@@ -439,8 +479,7 @@ class LEMModel(Model):
         factor = lem.factorize(self.body, prm)
         out = []
         for k, (cp, d, ax) in enumerate(self.poses):
-            sol = lem.solve(self.body, prm, self._tool(cp, d, ax, jnp.asarray(float(self.grid[k, -1]))), factor=factor, gravity=None,
-                            max_contacts=self.max_contacts, min_alignment=self.min_alignment)
+            sol = lem.solve(self.body, prm, self._tool(cp, d, ax, jnp.asarray(float(self.grid[k, -1]))), factor=factor, gravity=None, max_contacts=self.max_contacts, min_alignment=self.min_alignment)
             out.append(float(-jnp.dot(sol.tool_force, d)))
         return np.asarray(out)
 
@@ -503,8 +542,7 @@ class LEMModel(Model):
             factor = lem.factorize(self.body, prm)
             rows = {k: [] for k in out}
             for dep in self.grid[s, 1:]:
-                sol = lem.solve(self.body, prm, self._tool(cp, d, ax, jnp.asarray(float(dep))), factor=factor, gravity=None,
-                                max_contacts=self.max_contacts, min_alignment=self.min_alignment)
+                sol = lem.solve(self.body, prm, self._tool(cp, d, ax, jnp.asarray(float(dep))), factor=factor, gravity=None, max_contacts=self.max_contacts, min_alignment=self.min_alignment)
                 rows["n_contacts"].append(int(sol.n_contacts))
                 rows["converged"].append(bool(sol.converged))
                 rows["max_penetration"].append(float(sol.max_penetration))

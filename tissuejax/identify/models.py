@@ -52,7 +52,6 @@ def _static_path(system, opts, params_at, x0, depths, start=None):
     return X, ok, fr
 
 
-
 def _initial_stiffness(rec: Recording) -> float:
     """Secant stiffness F/δ [N/m] at the deepest point of the loading curves (mean over sites)."""
     ks = []
@@ -62,8 +61,6 @@ def _initial_stiffness(rec: Recording) -> float:
             if t.displacement[i] > 0:
                 ks.append(max(float(t.normal_force(s.direction)[i]), 1e-6) / float(t.displacement[i]))
     return float(np.median(ks)) if ks else 100.0
-
-
 
 
 # ------------------------------------------------------------------------------------------
@@ -117,9 +114,21 @@ class MassSpringThigh(Model):
     # Jacobian's tangent solves) run in lock-step to the slowest site; measured 20-25 % faster
     site_batching = "map"
 
-    def __init__(self, rec: Recording, *, n_theta: int = 20, n_z: int = 16, half_angle: float = np.deg2rad(27.0),
-                 half_length: float = 0.04, n_depths: int = 12, contact_stiffness: float = 1e8, contact_eps: float = 2e-4,
-                 law: str = "hyperbolic", shear_ratio: float = 100.0, linear: str = "cg"):
+    def __init__(
+        self,
+        rec: Recording,
+        *,
+        n_theta: int = 20,
+        n_z: int = 16,
+        half_angle: float = np.deg2rad(27.0),
+        half_length: float = 0.04,
+        n_depths: int = 12,
+        contact_stiffness: float = 1e8,
+        contact_eps: float = 2e-4,
+        law: str = "hyperbolic",
+        shear_ratio: float = 100.0,
+        linear: str = "cg",
+    ):
         a = thigh_args(rec, self.name)
         if rec.protocol != "indentation":
             raise ModelError("the mass-spring thigh model fits indentation recordings (protocol 'indentation')")
@@ -142,13 +151,12 @@ class MassSpringThigh(Model):
         radial[:, 2] = 0.0
         self.shear_ratio = float(shear_ratio)
         self.system = S.make_system(
-            [terms.spring_term("surface", sb), terms.spring_term("volume", vb), tether_term("shear", surf.nodes, radial),
-             terms.tool_term("probe", np.arange(N), N, w)],
-            np.full(N, 1e-3), rim,
+            [terms.spring_term("surface", sb), terms.spring_term("volume", vb), tether_term("shear", surf.nodes, radial), terms.tool_term("probe", np.arange(N), N, w)],
+            np.full(N, 1e-3),
+            rim,
         )
         # exact tangent (no PSD projection branch): the tethers keep it positive definite here
-        self.opts = NewtonOptions(linear=linear, precond="block_jacobi", rtol=1e-8, atol=1e-12, max_iter=30, lin_rtol=1e-8,
-                                  project=False, tangent_rtol=1e-9)
+        self.opts = NewtonOptions(linear=linear, precond="block_jacobi", rtol=1e-8, atol=1e-12, max_iter=30, lin_rtol=1e-8, project=False, tangent_rtol=1e-9)
         self.contact = {"stiffness": jnp.asarray(contact_stiffness), "eps": jnp.asarray(contact_eps)}
         self.grid = depth_grids(rec, n_depths)
         poses = []
@@ -182,9 +190,19 @@ class MassSpringThigh(Model):
             ps.append(Param(f"dmax[{site.name}]", "m", float(np.sqrt(lo * hi)), lo, hi, "logbounded", group="dmax", doc=f"hyperbolic limit Δ_max at {site.name}"))
         self.params = tuple(ps)
         self.n_solves_per_call = S_ * (n_depths - 1)
-        self._settings = dict(n_theta=n_theta, n_z=n_z, half_angle_deg=float(np.rad2deg(half_angle)), half_length=half_length, shear_ratio=shear_ratio,
-                              n_depths=n_depths, contact_stiffness=contact_stiffness, contact_eps=contact_eps, law=law, nodes=N,
-                              springs=int(sb.n_springs + vb.n_springs))
+        self._settings = dict(
+            n_theta=n_theta,
+            n_z=n_z,
+            half_angle_deg=float(np.rad2deg(half_angle)),
+            half_length=half_length,
+            shear_ratio=shear_ratio,
+            n_depths=n_depths,
+            contact_stiffness=contact_stiffness,
+            contact_eps=contact_eps,
+            law=law,
+            nodes=N,
+            springs=int(sb.n_springs + vb.n_springs),
+        )
 
     def settings(self) -> dict:
         return {**super().settings(), **self._settings}
@@ -286,12 +304,32 @@ class FEMModel(Model):
 
     name = "fem"
 
-    def __init__(self, rec: Recording, *, law: str = "stable_neohookean", E_mode: str = "homogeneous", nu: float = 0.45,
-                 fit_nu: bool = False, prony: int | None = None, n_depths: int = 12, mesh=None, sector: Mapping | None = None,
-                 contact_stiffness: float = 1e8, contact_eps: float = 2e-4, friction: str = "frictionless",
-                 fixed_set: str | None = None, E_init: float | None = None, rho: float = 1050.0, mesh_args: Mapping | None = None,
-                 fixed_mask=None, contact_nodes=None, contact_weights=None, force_scale: float = 1.0, project: bool | str = False,
-                 contact_kinematics: str = "finite"):
+    def __init__(
+        self,
+        rec: Recording,
+        *,
+        law: str = "stable_neohookean",
+        E_mode: str = "homogeneous",
+        nu: float = 0.45,
+        fit_nu: bool = False,
+        prony: int | None = None,
+        n_depths: int = 12,
+        mesh=None,
+        sector: Mapping | None = None,
+        contact_stiffness: float = 1e8,
+        contact_eps: float = 2e-4,
+        friction: str = "frictionless",
+        fixed_set: str | None = None,
+        E_init: float | None = None,
+        rho: float = 1050.0,
+        mesh_args: Mapping | None = None,
+        fixed_mask=None,
+        contact_nodes=None,
+        contact_weights=None,
+        force_scale: float = 1.0,
+        project: bool | str = False,
+        contact_kinematics: str = "finite",
+    ):
         if law not in fem.LAWS:
             raise ModelError(f"unknown FEM law {law!r}; use one of {list(fem.LAWS)}")
         if E_mode not in ("homogeneous", "sites"):
@@ -315,8 +353,7 @@ class FEMModel(Model):
         self.opts = NewtonOptions(linear="direct", rtol=1e-8, atol=1e-12, max_iter=40, project=project)
         if self.mode == "sector":
             a = thigh_args(rec, self.name)
-            sec = dict(bone_radius=a["bone_radius"], outer_radius=a["outer_radius"], skin_thickness=a["skin_thickness"],
-                       n_r=5, n_theta=12, n_z=10)
+            sec = dict(bone_radius=a["bone_radius"], outer_radius=a["outer_radius"], skin_thickness=a["skin_thickness"], n_r=5, n_theta=12, n_z=10)
             sec.update(dict(sector or {}))
             self.mesh = G.thigh_sector(**sec)
         elif mesh is not None:
@@ -435,10 +472,21 @@ class FEMModel(Model):
             self.W_el = jnp.asarray(np.stack([G.angle_weights(el_angle + self.site_angles[s], self.site_angles) for s in range(S_)]))  # (S, T, S)
         self.reg = jnp.asarray(m.regions)
         self.n_solves_per_call = S_ * (n_depths - 1)
-        self._settings = dict(law=law, E_mode=E_mode, nu=nu, fit_nu=fit_nu, prony=self.n_prony, n_depths=n_depths, mode=self.mode,
-                              nodes=int(N), tets=int(m.n_tets), friction=friction if self.mode == "platen" else None,
-                              contact_stiffness=contact_stiffness, contact_kinematics=contact_kinematics,
-                              sector=dict(sector or {}) if self.mode == "sector" else None)
+        self._settings = dict(
+            law=law,
+            E_mode=E_mode,
+            nu=nu,
+            fit_nu=fit_nu,
+            prony=self.n_prony,
+            n_depths=n_depths,
+            mode=self.mode,
+            nodes=int(N),
+            tets=int(m.n_tets),
+            friction=friction if self.mode == "platen" else None,
+            contact_stiffness=contact_stiffness,
+            contact_kinematics=contact_kinematics,
+            sector=dict(sector or {}) if self.mode == "sector" else None,
+        )
 
     def settings(self) -> dict:
         return {**super().settings(), **self._settings}
@@ -522,6 +570,7 @@ class FEMModel(Model):
 
             X, ok, fr = _static_path(self.system, self.opts, params_at, self.X, depths[1:], st)
             tl = jax.vmap(lambda dep: G.probe_tool(self.rec.probe, cp, d, a, dep))(depths[1:])
+
             def force(x, t):  # the reaction at the gap positions (linear kinematics maps x)
                 tp = {"tool": t, **self.contact, **lin}
                 return -tools.reaction_force(terms.contact_positions(x, self.probe_body, tp), t, tp, nodes=self.cand, weights=self.w) @ d

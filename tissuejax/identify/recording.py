@@ -314,9 +314,15 @@ def save(rec: Recording, path: str | Path) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
-            f.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, protocol=rec.protocol, description=rec.description,
-                           synthetic=bool(rec.synthetic), created_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                           tissuejax_version=__version__)
+            f.attrs.update(
+                format=FORMAT,
+                format_version=FORMAT_VERSION,
+                protocol=rec.protocol,
+                description=rec.description,
+                synthetic=bool(rec.synthetic),
+                created_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                tissuejax_version=__version__,
+            )
             g = f.create_group("probe")
             g.attrs["kind"] = rec.probe.kind
             for k in ("radius", "width", "length"):
@@ -413,25 +419,34 @@ def load(path: str | Path) -> Recording:
             for tname in g:
                 gt = g[tname]
                 tf = f"{field}/{tname}"
-                trials.append(Trial(
-                    tname,
-                    _read_dataset(gt, "time", tf, "time"),
-                    _read_dataset(gt, "displacement", tf, "length"),
-                    _read_dataset(gt, "force", tf, "force"),
-                    label=_attr_str(gt.attrs.get("label", "")),
-                    speed=float(gt.attrs["speed"]) if "speed" in gt.attrs else None,
-                ))
+                trials.append(
+                    Trial(
+                        tname,
+                        _read_dataset(gt, "time", tf, "time"),
+                        _read_dataset(gt, "displacement", tf, "length"),
+                        _read_dataset(gt, "force", tf, "force"),
+                        label=_attr_str(gt.attrs.get("label", "")),
+                        speed=float(gt.attrs["speed"]) if "speed" in gt.attrs else None,
+                    )
+                )
             sites.append(Site(sname, np.asarray(g.attrs["contact_point"], float), d, _unit_vector(axis, f"{field}.axis"), tuple(trials)))
         noise = f["noise"].attrs if "noise" in f else {}
         prov = {k: (v.item() if hasattr(v, "item") else _attr_str(v)) for k, v in (f["provenance"].attrs.items() if "provenance" in f else [])}
         gt_json = json.loads(_attr_str(f["ground_truth"].attrs["json"])) if "ground_truth" in f else None
         gen_json = json.loads(_attr_str(f["generator"].attrs["json"])) if "generator" in f else None
         return Recording(
-            protocol=protocol, probe=probe, specimen=specimen, sites=tuple(sites),
-            description=_attr_str(f.attrs.get("description", "")), synthetic=bool(f.attrs.get("synthetic", False)),
+            protocol=protocol,
+            probe=probe,
+            specimen=specimen,
+            sites=tuple(sites),
+            description=_attr_str(f.attrs.get("description", "")),
+            synthetic=bool(f.attrs.get("synthetic", False)),
             force_std=float(noise["force_std"]) if "force_std" in noise else None,
             displacement_std=float(noise["displacement_std"]) if "displacement_std" in noise else None,
-            provenance=prov, ground_truth=gt_json, generator_settings=gen_json, base_dir=str(path.parent),
+            provenance=prov,
+            ground_truth=gt_json,
+            generator_settings=gen_json,
+            base_dir=str(path.parent),
         )
 
 
@@ -540,9 +555,11 @@ def read_csv(
     if start is None:
         single = next((i for i, r in enumerate(rows) if _one_number(r)), None)
         if single is not None:
-            raise RecordingError(f"{path}: the numeric rows have one column only (line {single + 1}: {','.join(rows[single]).strip()[:40]!r}); "
-                                 f"the table needs at least two numeric columns (displacement, force) separated by {delim!r} "
-                                 "(another delimiter, e.g. tabs or spaces, is not read: convert the file to CSV)")
+            raise RecordingError(
+                f"{path}: the numeric rows have one column only (line {single + 1}: {','.join(rows[single]).strip()[:40]!r}); "
+                f"the table needs at least two numeric columns (displacement, force) separated by {delim!r} "
+                "(another delimiter, e.g. tabs or spaces, is not read: convert the file to CSV)"
+            )
         raise RecordingError(f"{path}: no numeric rows found; the table needs at least two numeric columns (displacement, force)")
     header = None
     if start > 0 and _float_row(rows[start - 1]) is None and len([c for c in rows[start - 1] if c.strip()]) >= 2:
@@ -588,7 +605,9 @@ def read_csv(
             idx = {"time": 0, "displacement": 1, "force": 2}
         else:
             missing = [r for r in ("displacement", "force") if idx[r] is None]
-            raise RecordingError(f"{path}: missing column(s) {missing}; the columns are {names}; name them or pass columns={{'displacement': ..., 'force': ...}} (CLI: --columns displacement=NAME,force=NAME)")
+            raise RecordingError(
+                f"{path}: missing column(s) {missing}; the columns are {names}; name them or pass columns={{'displacement': ..., 'force': ...}} (CLI: --columns displacement=NAME,force=NAME)"
+            )
     vals, found_units = {}, {}
     for role, k in idx.items():
         if k is None:
@@ -598,7 +617,9 @@ def read_csv(
             m = _UNIT_IN_NAME.search(names[k])
             unit = m.group(1) if m else None
         if unit is None:
-            raise RecordingError(f"{path}: the unit of the {role} column ({names[k]!r}) is not given; put it in the header, e.g. 'Load (N)', or pass units={{'{role}': ...}} (CLI: --units {role}=UNIT)")
+            raise RecordingError(
+                f"{path}: the unit of the {role} column ({names[k]!r}) is not given; put it in the header, e.g. 'Load (N)', or pass units={{'{role}': ...}} (CLI: --units {role}=UNIT)"
+            )
         col = data[:, k]
         bad = ~np.isfinite(col)
         if np.any(bad):
@@ -669,10 +690,15 @@ def read_csv(
     ax = axis if axis is not None else np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
     trial = Trial("trial0", t, disp, force, label="csv", speed=speed)
     return Recording(
-        protocol=protocol, probe=probe, specimen=specimen,
+        protocol=protocol,
+        probe=probe,
+        specimen=specimen,
         sites=(Site("site0", np.asarray(contact_point, float), d, _unit_vector(ax, "site.axis"), (trial,)),),
         description=description if description is not None else f"imported from {path.name}" + (f" ({meta['_lines'][0]})" if meta.get("_lines") else ""),
-        synthetic=False, force_std=force_std, provenance=prov, base_dir=str(path.parent),
+        synthetic=False,
+        force_std=force_std,
+        provenance=prov,
+        base_dir=str(path.parent),
     )
 
 
@@ -779,5 +805,3 @@ def geometry_from_toml(path: str | Path) -> dict[str, Any]:
     if m.units is not None:
         out["units"] = {k: v for k, v in m.units.model_dump().items() if v is not None}
     return out
-
-

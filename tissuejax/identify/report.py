@@ -47,8 +47,8 @@ def truth_value(name: str, gt: dict | None):
     if name == "nu":
         return gt.get("nu")
     for k, key in (("g", "prony_g"), ("tau", "prony_tau_s")):
-        if name.startswith(k) and name[len(k):].isdigit() and key in gt:
-            i = int(name[len(k):]) - 1
+        if name.startswith(k) and name[len(k) :].isdigit() and key in gt:
+            i = int(name[len(k) :]) - 1
             return gt[key][i] if i < len(gt[key]) else None
     return None
 
@@ -93,8 +93,17 @@ def summarize(res: FitResult) -> dict[str, Any]:
     for i, q in enumerate(prob.params):
         v = res.values[q.name]
         se_i = float(cv["se"][i]) if cv["free"][i] else None  # None: held at its bound (flagged)
-        row = {"name": q.name, "value": v, "unit": q.unit, "se": se_i, "rel_se": se_i / abs(v) if (v and se_i is not None) else None,
-               "start": q.init, "bounds": [q.lower, q.upper if math.isfinite(q.upper) else None], "transform": q.transform, "doc": q.doc}
+        row = {
+            "name": q.name,
+            "value": v,
+            "unit": q.unit,
+            "se": se_i,
+            "rel_se": se_i / abs(v) if (v and se_i is not None) else None,
+            "start": q.init,
+            "bounds": [q.lower, q.upper if math.isfinite(q.upper) else None],
+            "transform": q.transform,
+            "doc": q.doc,
+        }
         t = truth_value(q.name, gt)
         if t is not None:
             row["truth"] = t
@@ -107,8 +116,7 @@ def summarize(res: FitResult) -> dict[str, Any]:
             if abs(cv["corr"][i, j]) > CORR_FLAG:
                 flags.append({"pair": [names[i], names[j]], "correlation": float(cv["corr"][i, j]), "note": "not separable by these data"})
     for name, side in res.info.get("pinned", ()):
-        flags.append({"parameter": name, "at_bound": "lower" if side < 0 else "upper",
-                      "note": f"at its {'lower' if side < 0 else 'upper'} bound: the data push it there (its SE is not meaningful)"})
+        flags.append({"parameter": name, "at_bound": "lower" if side < 0 else "upper", "note": f"at its {'lower' if side < 0 else 'upper'} bound: the data push it there (its SE is not meaningful)"})
     for row in params:
         if row["rel_se"] is not None and row["rel_se"] > REL_SE_FLAG:
             flags.append({"parameter": row["name"], "rel_se": row["rel_se"], "note": "poorly determined (SE > 50 % of the value)"})
@@ -146,15 +154,24 @@ def summarize(res: FitResult) -> dict[str, Any]:
         "covariance_condition_number": cv["cond"],
         "residual_variance": cv["s2"],
         "identifiability_flags": flags,
-        "errors": {"overall": {"rms_N": float(np.sqrt(np.mean(e**2))), "max_N": float(np.max(np.abs(e))), "rel_rms_percent": 100 * float(np.sqrt(np.mean(e**2))) / fmax if fmax else None},
-                   "per_site": per_site},
+        "errors": {
+            "overall": {"rms_N": float(np.sqrt(np.mean(e**2))), "max_N": float(np.max(np.abs(e))), "rel_rms_percent": 100 * float(np.sqrt(np.mean(e**2))) / fmax if fmax else None},
+            "per_site": per_site,
+        },
         "wall_s": res.wall_s,
         "first_call_s": res.compile_s,
         "simulator_calls": {**calls, "total": n_eval, "equilibrium_solves": n_eval * m.n_solves_per_call},
         "starts": res.starts,
-        "recording": {"description": rec.description, "synthetic": rec.synthetic, "protocol": rec.protocol, "sites": len(rec.sites), "samples": prob.n_data,
-                      "probe": rec.probe.__dict__, "specimen": {"generator": rec.specimen.generator, "args": dict(rec.specimen.args), "file": rec.specimen.file},
-                      "provenance": dict(rec.provenance)},
+        "recording": {
+            "description": rec.description,
+            "synthetic": rec.synthetic,
+            "protocol": rec.protocol,
+            "sites": len(rec.sites),
+            "samples": prob.n_data,
+            "probe": rec.probe.__dict__,
+            "specimen": {"generator": rec.specimen.generator, "args": dict(rec.specimen.args), "file": rec.specimen.file},
+            "provenance": dict(rec.provenance),
+        },
         "machine": {"platform": platform.platform(), "cpu_count": __import__("os").cpu_count(), "jax": jax.__version__},
     }
     return out
@@ -245,8 +262,10 @@ def write_report(res: FitResult, out_dir: str | Path, plot: bool = True) -> dict
 
 def format_summary(s: dict) -> str:
     """A human-readable table of the summary."""
-    lines = [f"{s['model']['model']} fit: {s['status']} after {s['iterations']} iterations, cost {s['cost']:.6g}, "
-             f"{s['wall_s']:.1f} s wall ({s['first_call_s']:.1f} s first call incl. compile), {s['simulator_calls']['total']} simulator calls"]
+    lines = [
+        f"{s['model']['model']} fit: {s['status']} after {s['iterations']} iterations, cost {s['cost']:.6g}, "
+        f"{s['wall_s']:.1f} s wall ({s['first_call_s']:.1f} s first call incl. compile), {s['simulator_calls']['total']} simulator calls"
+    ]
     lines.append(f"{'parameter':22s} {'value':>12s} {'± SE':>11s} {'unit':6s} {'truth':>11s} {'err':>8s}")
     for p in s["parameters"]:
         t = f"{p['truth']:11.5g}" if "truth" in p else " " * 11

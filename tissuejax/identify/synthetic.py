@@ -36,9 +36,18 @@ def thigh_sites(n: int, outer_radius: float, z: float, phase: float = 0.0) -> li
     return out
 
 
-def thigh_recording(n_sites: int = 8, *, depth: float = 0.008, speeds: Sequence[tuple[str, float]] = (("slow", 0.002), ("fast", 0.008)),
-                    hold: float = 2.0, rate_hz: float = 50.0, thigh: Mapping | None = None, probe: Probe | None = None,
-                    description: str = "", synthetic: bool = True) -> Recording:
+def thigh_recording(
+    n_sites: int = 8,
+    *,
+    depth: float = 0.008,
+    speeds: Sequence[tuple[str, float]] = (("slow", 0.002), ("fast", 0.008)),
+    hold: float = 2.0,
+    rate_hz: float = 50.0,
+    thigh: Mapping | None = None,
+    probe: Probe | None = None,
+    description: str = "",
+    synthetic: bool = True,
+) -> Recording:
     """A thigh indentation recording skeleton (forces zero) with ``n_sites`` sites and one
     trial per speed; fill the forces with :func:`with_forces`."""
     a = dict(bone_radius=0.015, outer_radius=0.075, length=0.16, skin_thickness=0.002)

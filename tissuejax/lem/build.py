@@ -137,9 +137,11 @@ class LEMBody:
     def summary(self) -> str:
         fam = np.asarray(self.family)
         per = ", ".join(f"{'xyz'[d]}: {int(np.sum(fam == d))}" for d in self.families)
-        return (f"LEMBody: {self.n} long elements ({per}; mode {self.mode}), spacing {float(self.spacing):.4g} m, "
-                f"{self.n_pairs} tension springs, {self.n_groups} blocks (largest {self.nmax}), surface "
-                f"{self.surface_nodes.shape[0]} vertices / {self.triangles.shape[0]} triangles, volume {float(self.volume):.6g} m³")
+        return (
+            f"LEMBody: {self.n} long elements ({per}; mode {self.mode}), spacing {float(self.spacing):.4g} m, "
+            f"{self.n_pairs} tension springs, {self.n_groups} blocks (largest {self.nmax}), surface "
+            f"{self.surface_nodes.shape[0]} vertices / {self.triangles.shape[0]} triangles, volume {float(self.volume):.6g} m³"
+        )
 
 
 # ----------------------------------------------------------------------------------------
@@ -164,25 +166,25 @@ def _parse_support(support, mode: str, families: tuple) -> tuple[int, int] | Non
     """(axis, side) of the support: side −1 = the support is at the low end (e.g. "-z", a table)."""
     if mode != "anchored":
         if support is not None:
-            raise LEMError(f"support = {support!r} is only used with mode = \"anchored\"; remove it or set mode = \"anchored\"")
+            raise LEMError(f'support = {support!r} is only used with mode = "anchored"; remove it or set mode = "anchored"')
         return None
     if support is None:
         support = "-z"
     if not (isinstance(support, str) and len(support) == 2 and support[0] in "+-" and support[1] in "xyz"):
-        raise LEMError(f"support must be one of \"-x\", \"+x\", \"-y\", \"+y\", \"-z\", \"+z\" (the side the organ rests on), got {support!r}")
+        raise LEMError(f'support must be one of "-x", "+x", "-y", "+y", "-z", "+z" (the side the organ rests on), got {support!r}')
     axis = "xyz".index(support[1])
     if axis not in families:
-        raise LEMError(f"support {support!r} is along {support[1]}, which is not one of the families {[ 'xyz'[d] for d in families]}; add it")
+        raise LEMError(f"support {support!r} is along {support[1]}, which is not one of the families {['xyz'[d] for d in families]}; add it")
     return axis, (-1 if support[0] == "-" else 1)
 
 
 def _families(families) -> tuple[int, ...]:
     names = {"x": 0, "y": 1, "z": 2}
     out = []
-    for f in (families if isinstance(families, (list, tuple)) else [families]):
+    for f in families if isinstance(families, (list, tuple)) else [families]:
         f = names.get(f, f) if isinstance(f, str) else f
         if f not in (0, 1, 2) or isinstance(f, bool):
-            raise LEMError(f"families must list axes 0/1/2 or \"x\"/\"y\"/\"z\", got {families!r}")
+            raise LEMError(f'families must list axes 0/1/2 or "x"/"y"/"z", got {families!r}')
         out.append(int(f))
     if not out or len(set(out)) != len(out):
         raise LEMError(f"families must be 1 to 3 distinct axes, got {families!r}")
@@ -392,15 +394,37 @@ def build(
     f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     A = np.full(n, spacing * spacing)
     return LEMBody(
-        area=jnp.asarray(A, f64), length=jnp.asarray(cat["len"], f64), direction=jnp.asarray(cat["dir"], f64),
-        end=jnp.asarray(cat["end"], f64), midpoint=jnp.asarray(cat["mid"], f64), alignment=jnp.asarray(align, f64), family=jnp.asarray(cat["fam"], jnp.int32),
-        group=jnp.asarray(group, jnp.int32), local=jnp.asarray(local, jnp.int32), tri=jnp.asarray(cat["tri"], jnp.int32),
-        bary=jnp.asarray(cat["bary"], f64), group_start=jnp.asarray(starts, jnp.int32), group_index=jnp.asarray(gidx, jnp.int32),
-        pairs=jnp.asarray(pairs.reshape(-1, 2), jnp.int32), pair_weight=jnp.asarray(pw, f64), map_rows=jnp.asarray(rows, jnp.int32),
-        map_cols=jnp.asarray(cols, jnp.int32), map_w=jnp.asarray(w, f64), surface_nodes=jnp.asarray(X, f64),
-        triangles=jnp.asarray(surf.triangles, jnp.int32), spacing=jnp.asarray(spacing, f64), volume=jnp.asarray(vol, f64),
-        E0=jnp.asarray(Ev, f64), tension0=jnp.asarray(kT, f64), density0=jnp.asarray(float(density), f64),
-        n=int(n), n_groups=int(G), nmax=nmax, families=fams, mode=mode, support=support,
+        area=jnp.asarray(A, f64),
+        length=jnp.asarray(cat["len"], f64),
+        direction=jnp.asarray(cat["dir"], f64),
+        end=jnp.asarray(cat["end"], f64),
+        midpoint=jnp.asarray(cat["mid"], f64),
+        alignment=jnp.asarray(align, f64),
+        family=jnp.asarray(cat["fam"], jnp.int32),
+        group=jnp.asarray(group, jnp.int32),
+        local=jnp.asarray(local, jnp.int32),
+        tri=jnp.asarray(cat["tri"], jnp.int32),
+        bary=jnp.asarray(cat["bary"], f64),
+        group_start=jnp.asarray(starts, jnp.int32),
+        group_index=jnp.asarray(gidx, jnp.int32),
+        pairs=jnp.asarray(pairs.reshape(-1, 2), jnp.int32),
+        pair_weight=jnp.asarray(pw, f64),
+        map_rows=jnp.asarray(rows, jnp.int32),
+        map_cols=jnp.asarray(cols, jnp.int32),
+        map_w=jnp.asarray(w, f64),
+        surface_nodes=jnp.asarray(X, f64),
+        triangles=jnp.asarray(surf.triangles, jnp.int32),
+        spacing=jnp.asarray(spacing, f64),
+        volume=jnp.asarray(vol, f64),
+        E0=jnp.asarray(Ev, f64),
+        tension0=jnp.asarray(kT, f64),
+        density0=jnp.asarray(float(density), f64),
+        n=int(n),
+        n_groups=int(G),
+        nmax=nmax,
+        families=fams,
+        mode=mode,
+        support=support,
     )
 
 
@@ -465,5 +489,4 @@ def rebuild(body: LEMBody, surface_positions, *, spacing: float | None = None, E
     if tension is None:
         t0 = np.asarray(body.tension0)
         tension = float(t0.mean()) if t0.size else None
-    return build(surf, spacing or float(body.spacing), families=body.families, mode=body.mode, support=body.support, E=E,
-                 tension=tension, density=float(body.density0) if density is None else density)
+    return build(surf, spacing or float(body.spacing), families=body.families, mode=body.mode, support=body.support, E=E, tension=tension, density=float(body.density0) if density is None else density)

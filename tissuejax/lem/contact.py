@@ -123,10 +123,7 @@ def ray_interval(tool, p, u, length):
     elif isinstance(tool, ttools.BoxPunch):
         lo, hi, hit = _box(tool, p, u)
     else:
-        raise LEMError(
-            f"LEM contact supports the tools {', '.join(t.__name__ for t in SUPPORTED_TOOLS)}, got {type(tool).__name__}; "
-            "approximate a capsule tip by a Sphere"
-        )
+        raise LEMError(f"LEM contact supports the tools {', '.join(t.__name__ for t in SUPPORTED_TOOLS)}, got {type(tool).__name__}; approximate a capsule tip by a Sphere")
     hit = hit & (hi > -length)
     lo = jnp.where(hit, lo, _BIG)
     return lo, hi, hit

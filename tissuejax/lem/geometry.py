@@ -88,8 +88,7 @@ def check_closed_surface(surface: SurfaceMesh) -> float:
     vol = surface.signed_volume()
     if not vol > 0:
         raise LEMError(
-            f"the surface is oriented inward (enclosed signed volume {vol:.4g} m³ ≤ 0): its triangles are clockwise seen "
-            "from outside; reverse the vertex order of every triangle (triangles[:, ::-1])"
+            f"the surface is oriented inward (enclosed signed volume {vol:.4g} m³ ≤ 0): its triangles are clockwise seen from outside; reverse the vertex order of every triangle (triangles[:, ::-1])"
         )
     return float(vol)
 
@@ -154,9 +153,10 @@ def cast_rays(surface: SurfaceMesh, d: int, spacing: float) -> dict[str, np.ndar
     area2 = du1 * dv2 - dv1 * du2
     ok = np.abs(area2) > 1e-12 * max(1.0, float(np.max(np.abs(area2), initial=0.0)))
     cnt = np.where(ok, ni * nj, 0)
-    empty = {k: np.zeros((0,) + s, dt) for k, s, dt in (("cell", (2,), np.int64), ("t_in", (), float), ("t_out", (), float),
-                                                          ("tri_in", (), np.int64), ("tri_out", (), np.int64),
-                                                          ("bary_in", (3,), float), ("bary_out", (3,), float))}
+    empty = {
+        k: np.zeros((0,) + s, dt)
+        for k, s, dt in (("cell", (2,), np.int64), ("t_in", (), float), ("t_out", (), float), ("tri_in", (), np.int64), ("tri_out", (), np.int64), ("bary_in", (3,), float), ("bary_out", (3,), float))
+    }
     empty.update(origin=origin, shape=shape)
     total = int(cnt.sum())
     if total == 0:
@@ -218,8 +218,14 @@ def cast_rays(surface: SurfaceMesh, d: int, spacing: float) -> dict[str, np.ndar
     ein, eout = pos % 2 == 0, pos % 2 == 1
     return dict(
         cell=np.stack([cell[ein] // shape[1], cell[ein] % shape[1]], axis=1),
-        t_in=t[ein], t_out=t[eout], tri_in=f[ein], tri_out=f[eout], bary_in=bary[ein], bary_out=bary[eout],
-        origin=origin, shape=shape,
+        t_in=t[ein],
+        t_out=t[eout],
+        tri_in=f[ein],
+        tri_out=f[eout],
+        bary_in=bary[ein],
+        bary_out=bary[eout],
+        origin=origin,
+        shape=shape,
     )
 
 
@@ -228,11 +234,29 @@ def cast_rays(surface: SurfaceMesh, d: int, spacing: float) -> dict[str, np.ndar
 def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit icosphere: (nodes (N,3), outward triangles (F,3)), 20·4^k triangles."""
     t = (1.0 + 5.0**0.5) / 2.0
-    V = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t),
-         (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
-    F = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2), (10, 7, 6),
-         (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7),
-         (9, 8, 1)]
+    V = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t), (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
+    F = [
+        (0, 11, 5),
+        (0, 5, 1),
+        (0, 1, 7),
+        (0, 7, 10),
+        (0, 10, 11),
+        (1, 5, 9),
+        (5, 11, 4),
+        (11, 10, 2),
+        (10, 7, 6),
+        (7, 1, 8),
+        (3, 9, 4),
+        (3, 4, 2),
+        (3, 2, 6),
+        (3, 6, 8),
+        (3, 8, 9),
+        (4, 9, 5),
+        (2, 4, 11),
+        (6, 2, 10),
+        (8, 6, 7),
+        (9, 8, 1),
+    ]
     V = np.asarray(V, float)
     V /= np.linalg.norm(V, axis=1, keepdims=True)
     F = np.asarray(F, np.int64)
@@ -247,8 +271,7 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
         V = np.concatenate([V, mid])
         a, b, c = F[:, 0], F[:, 1], F[:, 2]
         m01, m12, m20 = m[:, 0], m[:, 1], m[:, 2]
-        F = np.concatenate([np.stack([a, m01, m20], 1), np.stack([b, m12, m01], 1), np.stack([c, m20, m12], 1),
-                            np.stack([m01, m12, m20], 1)])
+        F = np.concatenate([np.stack([a, m01, m20], 1), np.stack([b, m12, m01], 1), np.stack([c, m20, m12], 1), np.stack([m01, m12, m20], 1)])
     return V, F
 
 
@@ -285,8 +308,7 @@ def liver_map(points: np.ndarray, semi_axes=LIVER_SEMI_AXES, taper: float = 0.45
     return np.stack([x, y + bend * b * np.sin(0.5 * np.pi * xi), z * (1.0 - taper * (xi + 1.0) / 2.0) + arch * c * (1.0 - xi**2)], axis=1)
 
 
-def liver_surface(subdivisions: int = 3, semi_axes=LIVER_SEMI_AXES, center=(0.0, 0.0, 0.0), taper: float = 0.45,
-                  arch: float = 0.25, bend: float = 0.15) -> SurfaceMesh:
+def liver_surface(subdivisions: int = 3, semi_axes=LIVER_SEMI_AXES, center=(0.0, 0.0, 0.0), taper: float = 0.45, arch: float = 0.25, bend: float = 0.15) -> SurfaceMesh:
     """A closed outward liver-like surface (~10 cm long; :func:`liver_map` of an ellipsoid)."""
     ell = ellipsoid_surface(semi_axes, (0.0, 0.0, 0.0), subdivisions)
     X = liver_map(ell.nodes, semi_axes, taper, arch, bend) + np.asarray(center, float)
@@ -297,12 +319,10 @@ def _spherified_cube(p: np.ndarray) -> np.ndarray:
     """The smooth bijection of the cube [−1, 1]³ onto the unit ball (x√(1 − y²/2 − z²/2 + y²z²/3), ...)."""
     x, y, z = p.T
     x2, y2, z2 = x * x, y * y, z * z
-    return np.stack([x * np.sqrt(1 - y2 / 2 - z2 / 2 + y2 * z2 / 3), y * np.sqrt(1 - z2 / 2 - x2 / 2 + z2 * x2 / 3),
-                     z * np.sqrt(1 - x2 / 2 - y2 / 2 + x2 * y2 / 3)], axis=1)
+    return np.stack([x * np.sqrt(1 - y2 / 2 - z2 / 2 + y2 * z2 / 3), y * np.sqrt(1 - z2 / 2 - x2 / 2 + z2 * x2 / 3), z * np.sqrt(1 - x2 / 2 - y2 / 2 + x2 * y2 / 3)], axis=1)
 
 
-def liver_tets(n: int = 8, semi_axes=LIVER_SEMI_AXES, center=(0.0, 0.0, 0.0), taper: float = 0.45, arch: float = 0.25,
-               bend: float = 0.15, ellipsoid: bool = False) -> Mesh:
+def liver_tets(n: int = 8, semi_axes=LIVER_SEMI_AXES, center=(0.0, 0.0, 0.0), taper: float = 0.45, arch: float = 0.25, bend: float = 0.15, ellipsoid: bool = False) -> Mesh:
     """Tetrahedral mesh of the liver-like solid (or the plain ellipsoid with ``ellipsoid=True``):
     an n×n×n Kuhn-split cube mapped onto the ball, scaled by the semi-axes and deformed by
     :func:`liver_map`.  6n³ tets, 6n² + 2 surface nodes.  Node set ``bottom``: surface nodes in the

@@ -115,11 +115,26 @@ def _body_spec(b: schema.LEMBody, i: int) -> LEMBodySpec:
         args = tuple((k, getattr(srf, k)) for k in sc.schema.keys_of(type(srf)) if k != "generator" and k in srf.model_fields_set)
         surface = SurfaceSpec(srf.generator, args, path=f"{path}.surface")
     s = b.lem
-    lem = LEMSpec(spacing=s.spacing, families=tuple("xyz".index(a) for a in s.families), mode=s.mode, support=s.support, tension=s.tension, baseline=s.baseline,
-                  max_contacts=s.max_contacts, max_iter=s.max_iter, min_alignment=s.min_alignment)
+    lem = LEMSpec(
+        spacing=s.spacing,
+        families=tuple("xyz".index(a) for a in s.families),
+        mode=s.mode,
+        support=s.support,
+        tension=s.tension,
+        baseline=s.baseline,
+        max_contacts=s.max_contacts,
+        max_iter=s.max_iter,
+        min_alignment=s.min_alignment,
+    )
     return LEMBodySpec(
-        name=b.name or f"body{i}", mesh=sc.MeshSpec(None, path=f"{path}.surface"), model="lem", law="lem",
-        material=sc.MaterialSpec(E=b.material.E, rho=b.material.rho, path=f"{path}.material"), path=path, surface=surface, lem=lem,
+        name=b.name or f"body{i}",
+        mesh=sc.MeshSpec(None, path=f"{path}.surface"),
+        model="lem",
+        law="lem",
+        material=sc.MaterialSpec(E=b.material.E, rho=b.material.rho, path=f"{path}.material"),
+        path=path,
+        surface=surface,
+        lem=lem,
     )
 
 
@@ -171,9 +186,8 @@ def parse_scene(raw: Mapping[str, Any] | schema.LEMSceneFile, *, text: str = "",
             raise sc.SceneError(f"{pr.path}.name = {pr.name!r} is reserved or already used; choose another name")
         seen.add(pr.name)
         if pr.nodes is not None and pr.nodes.name not in (None, "all", "surface"):
-            raise sc.SceneError(f"{pr.path}.nodes: a long-element body has the node selections \"all\", \"surface\" or a box, got {pr.nodes.name!r}")
-    return sc.Scene(info=info, bodies=(body,), gravity=gravity, tools=tools_, solver=_solver_spec(m.solver, info.kind, tools_),
-                    output=output, text=text or m.to_toml(), base_dir=str(base_dir))
+            raise sc.SceneError(f'{pr.path}.nodes: a long-element body has the node selections "all", "surface" or a box, got {pr.nodes.name!r}')
+    return sc.Scene(info=info, bodies=(body,), gravity=gravity, tools=tools_, solver=_solver_spec(m.solver, info.kind, tools_), output=output, text=text or m.to_toml(), base_dir=str(base_dir))
 
 
 # ----------------------------------------------------------------------------------------
@@ -211,8 +225,7 @@ def build(scene: sc.Scene) -> LEMBuilt:
     ls = spec.lem
     surf = _surface(spec.surface, scene.base_dir)
     try:
-        body = lem_build(surf, ls.spacing, families=ls.families, mode=ls.mode, support=ls.support, E=spec.material.E,
-                         tension=ls.tension, density=spec.material.rho)
+        body = lem_build(surf, ls.spacing, families=ls.families, mode=ls.mode, support=ls.support, E=spec.material.E, tension=ls.tension, density=spec.material.rho)
     except (geo.LEMError, FileNotFoundError) as err:
         raise sc.scene_error(spec.path, err) from None
     params = make_params(body)
@@ -279,8 +292,10 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
                 sol = solve(body, params, tool, factor=factor, gravity=tuple(f * g_full), **opts)
                 x = np.asarray(sol.surface_positions)
                 if not (np.all(np.isfinite(x)) and np.isfinite(float(sol.pressure))):
-                    raise SolverError(f"the LEM solve at t = {t:.4g} s gave non-finite values (degenerate contact set?); "
-                                      "check the tool path and the spacing", state={"t": t, "x": rec["x"][-1] if rec["x"] else X, "step": k})
+                    raise SolverError(
+                        f"the LEM solve at t = {t:.4g} s gave non-finite values (degenerate contact set?); check the tool path and the spacing",
+                        state={"t": t, "x": rec["x"][-1] if rec["x"] else X, "step": k},
+                    )
                 rec["t"].append(t)
                 rec["s"].append(s)
                 rec["x"].append(x)
@@ -334,33 +349,45 @@ def run_scene(scene: sc.Scene | LEMBuilt, out_dir: str | os.PathLike, progress: 
 
     def plot(tmp: Path) -> None:
         if depth is not None:
-            plot_series(tmp, 1e3 * depth, {f"{built.tool_name} force [N]": force}, "indentation depth [mm]",
-                                "tool force along the indentation [N]", scene.name)
+            plot_series(tmp, 1e3 * depth, {f"{built.tool_name} force [N]": force}, "indentation depth [mm]", "tool force along the indentation [N]", scene.name)
         else:
             xs = np.asarray(rec["s"] if scene.kind == "static" else rec["t"])
-            plot_series(tmp, xs, {"pressure ΔP [Pa]": outputs["pressure"]},
-                                "load factor s [-]" if scene.kind == "static" else "time [s]", "fluid pressure [Pa]", scene.name)
+            plot_series(tmp, xs, {"pressure ΔP [Pa]": outputs["pressure"]}, "load factor s [-]" if scene.kind == "static" else "time [s]", "fluid pressure [Pa]", scene.name)
 
     kw = None
     if o.hdf5:
-        stats = {"active_set_iterations": np.asarray(rec["iters"]), "contacts": np.asarray(rec["contacts"]),
-                 "converged": np.asarray(rec["conv"]), "max_penetration": np.asarray(rec["pen"])}
-        kw = dict(times=np.asarray(rec["t"]), tool_forces=F, tool_positions=P, tool_names=[built.tool_name] if nt else [], solver_stats=stats,
-                  outputs=outputs, params={scene.bodies[0].name: {k: np.asarray(v) for k, v in params.items()}}, scene_text=scene.text)
+        stats = {"active_set_iterations": np.asarray(rec["iters"]), "contacts": np.asarray(rec["contacts"]), "converged": np.asarray(rec["conv"]), "max_penetration": np.asarray(rec["pen"])}
+        kw = dict(
+            times=np.asarray(rec["t"]),
+            tool_forces=F,
+            tool_positions=P,
+            tool_names=[built.tool_name] if nt else [],
+            solver_stats=stats,
+            outputs=outputs,
+            params={scene.bodies[0].name: {k: np.asarray(v) for k, v in params.items()}},
+            scene_text=scene.text,
+        )
     positions = np.asarray(rec["x"]).reshape(nf, X.shape[0], 3) if o.hdf5 and o.positions else None
     try:
-        files, state_file, status, message = sc.publish_run(folder, status, message, errors=errors, frames=frames, plot=plot if o.plot and nf else None,
-                                                            good=good, results_kw=kw, positions=positions)
+        files, state_file, status, message = sc.publish_run(folder, status, message, errors=errors, frames=frames, plot=plot if o.plot and nf else None, good=good, results_kw=kw, positions=positions)
     except BaseException:
         folder.abort()
         raise
     peak = float(np.max(force)) + 0.0 if force is not None and force.size else None  # + 0.0: never "-0 N"
     summary = {
-        "scene": scene.name, "status": status, "message": message, "frames": nf, "t_end": rec["t"][-1] if nf else None,
-        "wall_s": round(time.perf_counter() - t0, 3), "files": files, "state_file": state_file,
+        "scene": scene.name,
+        "status": status,
+        "message": message,
+        "frames": nf,
+        "t_end": rec["t"][-1] if nf else None,
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "files": files,
+        "state_file": state_file,
         "peak_tool_force_N": peak,
-        "probes": {k: np.asarray(v[-1]).tolist() for k, v in probes.items() if v}, "newton_iterations": 0,
-        "elements": body.n, "active_set_iterations": int(sum(rec["iters"])),
+        "probes": {k: np.asarray(v[-1]).tolist() for k, v in probes.items() if v},
+        "newton_iterations": 0,
+        "elements": body.n,
+        "active_set_iterations": int(sum(rec["iters"])),
         "notes": sc.untouched_tools([built.tool_name], F, X) if nt else [],
     }
     if errors:

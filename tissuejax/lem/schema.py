@@ -12,13 +12,46 @@ from pydantic import Field, model_validator
 from ..errors import SceneError
 from ..scene import keys
 from ..scene.schema import (
-    HERE, Bool, Choice, Gravity, Integer, Name, Output, Real, SceneTable, Str, Table, Tables, Times, Trajectory, Vector,
-    BoxPunchShape, FlatPunchShape, PlaneShape, SphereShape, field, generator_union, refuse, tagged_union,
+    HERE,
+    Bool,
+    Choice,
+    Gravity,
+    Integer,
+    Name,
+    Output,
+    Real,
+    SceneTable,
+    Str,
+    Table,
+    Tables,
+    Times,
+    Trajectory,
+    Vector,
+    BoxPunchShape,
+    FlatPunchShape,
+    PlaneShape,
+    SphereShape,
+    field,
+    generator_union,
+    refuse,
+    tagged_union,
 )
 
 __all__ = [
-    "LiverSurface", "EllipsoidSurface", "BoxSurface", "SurfaceFile", "LEMMaterial", "LEMSettings", "LEMBody", "LEMSphere",
-    "LEMPlane", "LEMFlatPunch", "LEMBoxPunch", "LEMSolver", "LEMSceneFile", "SURFACES",
+    "LiverSurface",
+    "EllipsoidSurface",
+    "BoxSurface",
+    "SurfaceFile",
+    "LEMMaterial",
+    "LEMSettings",
+    "LEMBody",
+    "LEMSphere",
+    "LEMPlane",
+    "LEMFlatPunch",
+    "LEMBoxPunch",
+    "LEMSolver",
+    "LEMSceneFile",
+    "SURFACES",
 ]
 
 _P = "(0, inf)"
@@ -75,7 +108,7 @@ def _families(v: Any, path: str) -> tuple:
     out = []
     for k, a in enumerate(items):
         if a not in ("x", "y", "z") or a in out:
-            raise SceneError(f"{path}[{k}] must be one of \"x\", \"y\", \"z\" (each at most once), got {keys.show(a)}")
+            raise SceneError(f'{path}[{k}] must be one of "x", "y", "z" (each at most once), got {keys.show(a)}')
         out.append(a)
     if not out:
         raise SceneError(f"{path} must list 1 to 3 axes")
@@ -103,7 +136,7 @@ class LEMSettings(Table):
     @model_validator(mode="after")
     def _support_needs_anchored(self) -> "LEMSettings":
         if self.support is not None and self.mode != "anchored":
-            raise refuse(f"{HERE}.support is only used with mode = \"anchored\"")
+            raise refuse(f'{HERE}.support is only used with mode = "anchored"')
         return self
 
 
@@ -185,8 +218,7 @@ class LEMSceneFile(Table):
             return data
         for key, what in (("constraint", "[[constraint]]"), ("load", "[[load]]")):
             if key in data:
-                raise refuse(f"{what} is not available for a long-element body: supports come from lem.mode = \"anchored\" "
-                             "(support = \"-z\"), loads from gravity and the tool")
+                raise refuse(f'{what} is not available for a long-element body: supports come from lem.mode = "anchored" (support = "-z"), loads from gravity and the tool')
         bodies = data.get("body")
         if isinstance(bodies, list) and len(bodies) != 1:
             raise refuse(f"a scene with a long-element body has exactly one [[body]], got {len(bodies)}")
@@ -196,7 +228,7 @@ class LEMSceneFile(Table):
         info = data.get("scene")
         kind = info.get("kind") if isinstance(info, dict) else getattr(info, "kind", None)
         if kind == "dynamic":
-            raise refuse("scene.kind = \"dynamic\" is not available for a long-element body (the LEM solve is static, SPEC §4.1); use \"quasistatic\"")
+            raise refuse('scene.kind = "dynamic" is not available for a long-element body (the LEM solve is static, SPEC §4.1); use "quasistatic"')
         return data
 
     @model_validator(mode="after")
@@ -204,5 +236,5 @@ class LEMSceneFile(Table):
         if self.scene.kind == "static":
             for k in ("n_steps", "times", "duration"):
                 if k in self.solver.model_fields_set:
-                    raise refuse(f"solver.{k} is only used with scene.kind = \"quasistatic\"")
+                    raise refuse(f'solver.{k} is only used with scene.kind = "quasistatic"')
         return self

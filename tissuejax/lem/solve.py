@@ -317,8 +317,7 @@ def surface_displacement(body: LEMBody, dL) -> jax.Array:
     if body.map_rows.shape[0] == 0:
         return jnp.zeros_like(body.surface_nodes)
     u = body.direction
-    return jax.ops.segment_sum((body.map_w * dL[body.map_cols])[:, None] * u[body.map_cols], body.map_rows,
-                               num_segments=body.surface_nodes.shape[0])
+    return jax.ops.segment_sum((body.map_w * dL[body.map_cols])[:, None] * u[body.map_cols], body.map_rows, num_segments=body.surface_nodes.shape[0])
 
 
 def _outputs(body, x, dP, lam, cand, mask, it, conv, s_lo, s_hi, hit, extra_pressure):
@@ -332,9 +331,18 @@ def _outputs(body, x, dP, lam, cand, mask, it, conv, s_lo, s_hi, hit, extra_pres
     disp = surface_displacement(body, x)
     pen = jnp.where(hit & ~contact & (x > s_lo) & (x < s_hi), jnp.minimum(x - s_lo, s_hi - x), 0.0)
     return LEMSolution(
-        dL=x, pressure=dP + extra_pressure, surface_displacement=disp, surface_positions=body.surface_nodes + disp,
-        end_positions=ends, contact=contact, element_forces=F, tool_force=tool_force, n_contacts=jnp.sum(contact),
-        iterations=it, converged=conv, max_penetration=jnp.max(pen, initial=0.0),
+        dL=x,
+        pressure=dP + extra_pressure,
+        surface_displacement=disp,
+        surface_positions=body.surface_nodes + disp,
+        end_positions=ends,
+        contact=contact,
+        element_forces=F,
+        tool_force=tool_force,
+        n_contacts=jnp.sum(contact),
+        iterations=it,
+        converged=conv,
+        max_penetration=jnp.max(pen, initial=0.0),
     )
 
 
@@ -391,8 +399,7 @@ def _solve(
         cand = jnp.zeros((0,), jnp.int32)
         mask = jnp.zeros((0,), bool)
         x, dP, lam = _kkt(body, kd, kp, b, rV, jnp.zeros((0,), dt), y, factor, cand, mask)
-        return _outputs(body, x, dP, lam, cand, mask, jnp.zeros((), jnp.int32), jnp.ones((), bool),
-                        jnp.full(body.n, 1e30, dt), jnp.full(body.n, -1e30, dt), jnp.zeros(body.n, bool), extra)
+        return _outputs(body, x, dP, lam, cand, mask, jnp.zeros((), jnp.int32), jnp.ones((), bool), jnp.full(body.n, 1e30, dt), jnp.full(body.n, -1e30, dt), jnp.zeros(body.n, bool), extra)
     s_lo, s_hi, hit = ray_interval(tool, body.end, body.direction, body.length)
     hit = hit & (body.alignment >= min_alignment)
     M = int(min(max_contacts, body.n))
@@ -407,8 +414,7 @@ def _solve(
     rows = _kinv_rows(body, factor, cand)
     xtol = 1e-9 * body.spacing
     ftol = 1e-9 * jax.lax.stop_gradient(jnp.max(kd)) * body.spacing
-    mask, it, conv = _active_set(body, factor, rows, cand, ys, jax.lax.stop_gradient(rV), s_lo_s[cand], s_hi_s[cand],
-                                 score[cand], max_iter, xtol, ftol)
+    mask, it, conv = _active_set(body, factor, rows, cand, ys, jax.lax.stop_gradient(rV), s_lo_s[cand], s_hi_s[cand], score[cand], max_iter, xtol, ftol)
     mask = jax.lax.stop_gradient(mask)
     x, dP, lam = _kkt(body, kd, kp, b, rV, s_lo[cand], y, factor, cand, mask)
     return _outputs(body, x, dP, lam, cand, mask, it, conv, s_lo, s_hi, hit, extra)
@@ -431,8 +437,7 @@ def _solve_imposed(body: LEMBody, params, elements, values, factor, gravity, dV)
     b = gravity_load(body, rho, g)
     y = _gravity_y(body, factor, rho, g)
     x, dP, lam = _kkt(body, kd, kp, b, body.n_families * jnp.asarray(dV, dt), vals, y, factor, cand, mask)
-    return _outputs(body, x, dP, lam, cand, mask, jnp.zeros((), jnp.int32), jnp.ones((), bool), jnp.full(body.n, 1e30, dt),
-                    jnp.full(body.n, -1e30, dt), jnp.zeros(body.n, bool), jnp.zeros((), dt))
+    return _outputs(body, x, dP, lam, cand, mask, jnp.zeros((), jnp.int32), jnp.ones((), bool), jnp.full(body.n, 1e30, dt), jnp.full(body.n, -1e30, dt), jnp.zeros(body.n, bool), jnp.zeros((), dt))
 
 
 _solve_jit = jax.jit(_solve, static_argnames=("baseline", "max_contacts", "max_iter", "min_alignment"))
@@ -450,11 +455,24 @@ def _prep(body, params, factor, gravity, dV):
     return factor, _gravity_vec(gravity, body.area.dtype), jnp.asarray(dV, body.area.dtype)
 
 
-def solve(body: LEMBody, params, tool=None, *, factor: LEMFactor | None = None, gravity=DEFAULT_GRAVITY, baseline: bool = False,
-          dV=0.0, max_contacts: int = 64, max_iter: int = 16, min_alignment: float = 0.5, forces=None) -> LEMSolution:
+def solve(
+    body: LEMBody,
+    params,
+    tool=None,
+    *,
+    factor: LEMFactor | None = None,
+    gravity=DEFAULT_GRAVITY,
+    baseline: bool = False,
+    dV=0.0,
+    max_contacts: int = 64,
+    max_iter: int = 16,
+    min_alignment: float = 0.5,
+    forces=None,
+) -> LEMSolution:
     factor, g, dV = _prep(body, params, factor, gravity, dV)
-    return _solve_jit(body, params, tool, factor=factor, gravity=g, baseline=bool(baseline), dV=dV, max_contacts=int(max_contacts),
-                      max_iter=int(max_iter), min_alignment=float(min_alignment), forces=forces)
+    return _solve_jit(
+        body, params, tool, factor=factor, gravity=g, baseline=bool(baseline), dV=dV, max_contacts=int(max_contacts), max_iter=int(max_iter), min_alignment=float(min_alignment), forces=forces
+    )
 
 
 solve.__doc__ = _solve.__doc__
@@ -468,8 +486,7 @@ def solve_imposed(body: LEMBody, params, elements, values, *, factor: LEMFactor 
     return _solve_imposed_jit(body, params, jnp.asarray(elements, jnp.int32), jnp.asarray(values, body.area.dtype), factor, g, dV)
 
 
-def _contact_stiffness(body: LEMBody, params, tool, *, factor, gravity, direction=None, max_contacts: int = 64,
-                       min_alignment: float = 0.5) -> jax.Array:
+def _contact_stiffness(body: LEMBody, params, tool, *, factor, gravity, direction=None, max_contacts: int = 64, min_alignment: float = 0.5) -> jax.Array:
     """Effective normal stiffness at the tool contact k = d|F|/d(depth) [N/m] for the current
     active set: the derivative of the tool force along the push direction d (default −F̂, the
     direction that deepens the contact) when the tool moves along d, projected on F̂.  0 without
@@ -491,12 +508,10 @@ def _contact_stiffness(body: LEMBody, params, tool, *, factor, gravity, directio
 _contact_stiffness_jit = jax.jit(_contact_stiffness, static_argnames=("max_contacts", "min_alignment"))
 
 
-def contact_stiffness(body: LEMBody, params, tool, *, factor: LEMFactor | None = None, gravity=DEFAULT_GRAVITY, direction=None,
-                      max_contacts: int = 64, min_alignment: float = 0.5) -> jax.Array:
+def contact_stiffness(body: LEMBody, params, tool, *, factor: LEMFactor | None = None, gravity=DEFAULT_GRAVITY, direction=None, max_contacts: int = 64, min_alignment: float = 0.5) -> jax.Array:
     factor, g, _ = _prep(body, params, factor, gravity, 0.0)
     d = None if direction is None else jnp.asarray(direction, body.area.dtype)
-    return _contact_stiffness_jit(body, params, tool, factor=factor, gravity=g, direction=d, max_contacts=int(max_contacts),
-                                  min_alignment=float(min_alignment))
+    return _contact_stiffness_jit(body, params, tool, factor=factor, gravity=g, direction=d, max_contacts=int(max_contacts), min_alignment=float(min_alignment))
 
 
 contact_stiffness.__doc__ = _contact_stiffness.__doc__

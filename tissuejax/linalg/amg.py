@@ -264,8 +264,7 @@ def _mv_flat(op: BlockOp, x: jax.Array) -> jax.Array:
     if op.fmt == "dia":
         lo, hi = _dia_pad(op)
         xp = jnp.pad(x, (bj * lo, bj * hi)) if (lo or hi) else x
-        shifted = [[jax.lax.slice(xp, (bj * (lo + o) + j,), (bj * (lo + o + nr - 1) + j + 1,), (bj,))
-                    for o in op.offsets] for j in range(bj)]
+        shifted = [[jax.lax.slice(xp, (bj * (lo + o) + j,), (bj * (lo + o + nr - 1) + j + 1,), (bj,)) for o in op.offsets] for j in range(bj)]
         return _dia_sum(op.values[0], shifted, bi, bj, len(op.offsets), axis=1).reshape(-1)
     return _ell_rows(op, x.reshape(nc, bj)).reshape(-1)
 
@@ -318,8 +317,7 @@ def _choose_buckets(counts: np.ndarray, max_buckets: int, penalty: float) -> lis
     return [np.nonzero((inv >= i) & (inv < j))[0] for i, j in bounds]
 
 
-def block_operator(M: sp.spmatrix, block: tuple[int, int] | int = 3, *, fmt: str = "auto", dtype=None,
-                   max_buckets: int = 6) -> BlockOp:
+def block_operator(M: sp.spmatrix, block: tuple[int, int] | int = 3, *, fmt: str = "auto", dtype=None, max_buckets: int = 6) -> BlockOp:
     """Convert a SciPy sparse matrix to a :class:`BlockOp` of ``block`` = (bi, bj) blocks.
 
     ``fmt="auto"`` picks block-DIA for a square matrix whose diagonals hold at most 1.3× its
@@ -351,8 +349,7 @@ def block_operator(M: sp.spmatrix, block: tuple[int, int] | int = 3, *, fmt: str
         vals = np.zeros((offsets.size, nr, bi, bj))
         vals[np.searchsorted(offsets, cols - rows), rows] = data
         vals = np.ascontiguousarray(np.transpose(vals, (2, 3, 0, 1)))
-        return BlockOp((jnp.asarray(vals, dtype),), (), (), empty_i, "dia", (nr, nc), (bi, bj),
-                       tuple(int(o) for o in offsets))
+        return BlockOp((jnp.asarray(vals, dtype),), (), (), empty_i, "dia", (nr, nc), (bi, bj), tuple(int(o) for o in offsets))
     if fmt != "ell":
         raise ValueError(f"unknown BlockOp format {fmt!r}; use 'auto', 'dia' or 'ell'")
     groups = _choose_buckets(counts, max_buckets, penalty=4096.0 / (bi * bj))
@@ -382,8 +379,7 @@ def block_operator(M: sp.spmatrix, block: tuple[int, int] | int = 3, *, fmt: str
 
 
 def _pattern_error() -> ValueError:
-    return ValueError("the new matrix has non-zeros outside the sparsity pattern the hierarchy was built for; "
-                      "call amg_setup instead of amg_refresh")
+    return ValueError("the new matrix has non-zeros outside the sparsity pattern the hierarchy was built for; call amg_setup instead of amg_refresh")
 
 
 def _refill(op: BlockOp, M: sp.spmatrix) -> BlockOp:
@@ -425,8 +421,7 @@ def _refill(op: BlockOp, M: sp.spmatrix) -> BlockOp:
     if not ok:  # general path: look every non-zero block up among the layout's (row, col) keys
         nz = np.any(data != 0, axis=(1, 2))
         rows, cols, data = rows[nz], cols[nz], data[nz]
-        keys = np.concatenate([(np.asarray(r).astype(np.int64)[:, None] * nc + np.asarray(c).astype(np.int64)).ravel()
-                               for c, r in zip(op.cols, op.rows)])
+        keys = np.concatenate([(np.asarray(r).astype(np.int64)[:, None] * nc + np.asarray(c).astype(np.int64)).ravel() for c, r in zip(op.cols, op.rows)])
         order = np.argsort(keys, kind="stable")  # the real slot of a key precedes its padding copies
         want = rows * nc + cols
         loc = np.minimum(np.searchsorted(keys[order], want), keys.size - 1)
@@ -437,7 +432,7 @@ def _refill(op: BlockOp, M: sp.spmatrix) -> BlockOp:
     flat[slot] = data
     values = []
     for q, (n_q, K) in enumerate(sizes):
-        v = flat[starts[q]:starts[q + 1]].reshape(n_q, K, bi, bj)
+        v = flat[starts[q] : starts[q + 1]].reshape(n_q, K, bi, bj)
         values.append(jnp.asarray(np.transpose(v, (0, 2, 1, 3)).reshape(n_q, bi, K * bj), dtype))
     return dataclasses.replace(op, values=tuple(values))
 
@@ -717,7 +712,7 @@ def _group_leftovers(agg: np.ndarray, G: sp.csr_matrix, k: int, eligible: np.nda
         if a[i] >= 0:
             continue
         a[i] = k
-        for j in ind[indptr[i]: indptr[i + 1]].tolist():
+        for j in ind[indptr[i] : indptr[i + 1]].tolist():
             if a[j] < 0:
                 a[j] = k
         k += 1
@@ -850,15 +845,13 @@ def _check_matrix(A, n_dofs: int | None = None) -> sp.bsr_matrix:
     d = np.einsum("kii->ki", _diag_blocks(Ab)).reshape(-1)
     if np.any(d <= 0):
         i = int(np.nonzero(d <= 0)[0][0])
-        raise ValueError(f"A has a non-positive diagonal entry at DOF {i} ({d[i]:g}): it is not symmetric positive "
-                         "definite (fixed DOFs need a positive diagonal, e.g. 1)")
+        raise ValueError(f"A has a non-positive diagonal entry at DOF {i} ({d[i]:g}): it is not symmetric positive definite (fixed DOFs need a positive diagonal, e.g. 1)")
     v = np.random.default_rng(12345).standard_normal(A.shape[0])
     Av, ATv = A @ v, A.T @ v
     scale = float(np.abs(d).max()) * float(np.abs(v).sum()) / math.sqrt(A.shape[0])
     gap = float(np.linalg.norm(Av - ATv))
     if gap > 1e-10 * scale:
-        raise ValueError(f"A is not symmetric: ‖Av − Aᵀv‖ = {gap:.3g} for a random v "
-                         f"(‖Av‖ = {float(np.linalg.norm(Av)):.3g})")
+        raise ValueError(f"A is not symmetric: ‖Av − Aᵀv‖ = {gap:.3g} for a random v (‖Av‖ = {float(np.linalg.norm(Av)):.3g})")
     return Ab
 
 
@@ -927,8 +920,7 @@ def amg_setup(
         bad = fixed_dofs & ~decoupled
         if np.any(bad):
             i = int(np.nonzero(bad)[0][0])
-            raise ValueError(f"DOF {i} is marked fixed but its row of A has off-diagonal non-zeros: apply the "
-                             "Dirichlet conditions to A first (zero the rows/columns, unit diagonal)")
+            raise ValueError(f"DOF {i} is marked fixed but its row of A has off-diagonal non-zeros: apply the Dirichlet conditions to A first (zero the rows/columns, unit diagonal)")
     if smoother not in ("chebyshev", "jacobi"):
         raise ValueError(f"unknown smoother {smoother!r}; use 'chebyshev' or 'jacobi'")
     if int(degree) < 1:
@@ -940,8 +932,7 @@ def amg_setup(
         raise ValueError(f"strength must be a value or per-level values in [0, 1), got {strength}")
     if int(max_coarse) < 1 or int(max_levels) < 1:
         raise ValueError("max_coarse and max_levels must be >= 1")
-    opts = AMGOptions(smoother=smoother, degree=int(degree), cheb_ratio=float(cheb_ratio), strength=strength,
-                      max_coarse=int(max_coarse), max_levels=int(max_levels))
+    opts = AMGOptions(smoother=smoother, degree=int(degree), cheb_ratio=float(cheb_ratio), strength=strength, max_coarse=int(max_coarse), max_levels=int(max_levels))
     dtype = dtype or jnp.asarray(0.0).dtype
 
     B = rigid_body_modes(X, fixed_dofs.reshape(N, 3))
@@ -1005,9 +996,7 @@ def amg_refresh(h: AMGHierarchy, A: sp.spmatrix, coords=None, *, mode: str = "fu
         lv = h.levels[0]
         dinv = _inv_blocks(_diag_blocks(Ab))
         rho = _lanczos_lmax(Ab, _blockdiag_bsr(dinv))
-        lv = dataclasses.replace(lv, A=_refill(lv.A, Ab),
-                                 dinv=jnp.asarray(np.transpose(dinv, (1, 2, 0)), lv.dinv.dtype),
-                                 lmax=jnp.asarray(_LMAX_SAFETY * rho, lv.lmax.dtype))
+        lv = dataclasses.replace(lv, A=_refill(lv.A, Ab), dinv=jnp.asarray(np.transpose(dinv, (1, 2, 0)), lv.dinv.dtype), lmax=jnp.asarray(_LMAX_SAFETY * rho, lv.lmax.dtype))
         return dataclasses.replace(h, levels=(lv,) + tuple(h.levels[1:]))
     B = None
     if coords is not None:
@@ -1027,20 +1016,21 @@ def amg_refresh(h: AMGHierarchy, A: sp.spmatrix, coords=None, *, mode: str = "fu
         T = _tentative_bsr(agg, tblocks, n_agg)
         dinv, rho, P, Ac = _numeric_level(Ab, T, coarse_fixed)
         dt = lv.dinv.dtype
-        new_levels.append(dataclasses.replace(
-            lv,
-            A=_refill(lv.A, Ab),
-            P=_refill(lv.P, P),
-            R=_refill(lv.R, P.T),
-            dinv=jnp.asarray(np.transpose(dinv, (1, 2, 0)), dt),
-            lmax=jnp.asarray(_LMAX_SAFETY * rho, dt),
-            tblocks=jnp.asarray(tblocks, lv.tblocks.dtype),
-            coarse_fixed=jnp.asarray(coarse_fixed),
-            fixed=jnp.asarray(fixed_k),
-        ))
+        new_levels.append(
+            dataclasses.replace(
+                lv,
+                A=_refill(lv.A, Ab),
+                P=_refill(lv.P, P),
+                R=_refill(lv.R, P.T),
+                dinv=jnp.asarray(np.transpose(dinv, (1, 2, 0)), dt),
+                lmax=jnp.asarray(_LMAX_SAFETY * rho, dt),
+                tblocks=jnp.asarray(tblocks, lv.tblocks.dtype),
+                coarse_fixed=jnp.asarray(coarse_fixed),
+                fixed=jnp.asarray(fixed_k),
+            )
+        )
         Ab, fixed_k = Ac, coarse_fixed
-    return dataclasses.replace(h, levels=tuple(new_levels),
-                               coarse_inv=jnp.asarray(_coarse_inverse(Ab), h.coarse_inv.dtype))
+    return dataclasses.replace(h, levels=tuple(new_levels), coarse_inv=jnp.asarray(_coarse_inverse(Ab), h.coarse_inv.dtype))
 
 
 # ----------------------------------------------------------------------------------------
@@ -1118,8 +1108,7 @@ def vcycle(h: AMGHierarchy, r: jax.Array) -> jax.Array:
 def block_jacobi(A: sp.spmatrix, b: int = 3, dtype=None) -> Callable[[jax.Array], jax.Array]:
     """The block-Jacobi preconditioner r ↦ D⁻¹r (D the b×b block diagonal of A) as a jittable
     closure — the baseline AMG is compared with."""
-    dinv = jnp.asarray(np.transpose(_inv_blocks(_diag_blocks(_as_bsr(A, (b, b)))), (1, 2, 0)),
-                       dtype or jnp.asarray(0.0).dtype)
+    dinv = jnp.asarray(np.transpose(_inv_blocks(_diag_blocks(_as_bsr(A, (b, b)))), (1, 2, 0)), dtype or jnp.asarray(0.0).dtype)
     return lambda r: _from_soa(_dinv_apply(dinv, _to_soa(r, b)))
 
 
@@ -1172,7 +1161,7 @@ def _linear_elastic_element_stiffness(grad_n, vol, mu, lam) -> np.ndarray:
     mu = np.broadcast_to(np.asarray(mu, np.float64), V.shape)
     lam = np.broadcast_to(np.asarray(lam, np.float64), V.shape)
     gg = np.einsum("tak,tbk->tab", g, g)
-    K = (mu[:, None, None, None, None] * (gg[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
-                                          + np.einsum("taj,tbi->taibj", g, g))
-         + lam[:, None, None, None, None] * np.einsum("tai,tbj->taibj", g, g))
+    K = mu[:, None, None, None, None] * (gg[:, :, None, :, None] * np.eye(3)[None, None, :, None, :] + np.einsum("taj,tbi->taibj", g, g)) + lam[:, None, None, None, None] * np.einsum(
+        "tai,tbj->taibj", g, g
+    )
     return (K * V[:, None, None, None, None]).reshape(-1, 12, 12)

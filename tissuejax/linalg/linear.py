@@ -56,8 +56,7 @@ from ..math import lazy_cond  # re-exported: solvers import it from here
 from ..math import polar_rotation
 from . import sparse
 
-__all__ = ["CGInfo", "cg", "make_preconditioner", "SORPlan", "sor_plan", "sor", "direct", "PRECONDITIONERS",
-           "lu_factor", "lu_reference", "lu_preconditioner", "node_rotations"]
+__all__ = ["CGInfo", "cg", "make_preconditioner", "SORPlan", "sor_plan", "sor", "direct", "PRECONDITIONERS", "lu_factor", "lu_reference", "lu_preconditioner", "node_rotations"]
 
 PRECONDITIONERS = ("none", "jacobi", "block_jacobi", "amg", "lu")
 
@@ -122,8 +121,7 @@ def _det3_cofactors(D):
     """det D and the cofactor matrix C (C[i][j] = (−1)^{i+j} minor_ij) of (…,3,3) blocks, in
     closed form (elementwise: no LAPACK call, see :func:`_safe_inv3`)."""
     a = [[D[..., i, j] for j in range(3)] for i in range(3)]
-    C = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3] - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3]
-          for j in range(3)] for i in range(3)]
+    C = [[a[(i + 1) % 3][(j + 1) % 3] * a[(i + 2) % 3][(j + 2) % 3] - a[(i + 1) % 3][(j + 2) % 3] * a[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
     det = a[0][0] * C[0][0] + a[0][1] * C[0][1] + a[0][2] * C[0][2]
     return det, C
 
@@ -406,8 +404,7 @@ def lu_factor(pattern, values, x_ref=None) -> jax.Array:
     corotated application (:func:`lu_reference`); default zeros (no rotation information)."""
     if x_ref is None:
         x_ref = jnp.zeros((pattern.n_nodes, 3), values.dtype)
-    return jax.pure_callback(_host_factor, jax.ShapeDtypeStruct((), jnp.int32), pattern.row, pattern.col, values,
-                             jnp.asarray(pattern.n_nodes), x_ref, vmap_method="sequential")
+    return jax.pure_callback(_host_factor, jax.ShapeDtypeStruct((), jnp.int32), pattern.row, pattern.col, values, jnp.asarray(pattern.n_nodes), x_ref, vmap_method="sequential")
 
 
 def lu_reference(handle, x) -> jax.Array:

@@ -113,8 +113,7 @@ def make_pattern(n_nodes: int, conns: Sequence[np.ndarray]) -> tuple[BlockPatter
         a, b, ok = _pairs(c)
         s = np.where(ok, np.searchsorted(uk, np.where(ok, a * N + b, 0)), B)
         slots.append(jnp.asarray(s.astype(np.int32)))
-    pattern = BlockPattern(row=jnp.asarray(row), col=jnp.asarray(col), diag=jnp.asarray(diag), mirror=jnp.asarray(mirror),
-                           layout=_layout(N, row, col), n_nodes=N, n_blocks=B)
+    pattern = BlockPattern(row=jnp.asarray(row), col=jnp.asarray(col), diag=jnp.asarray(diag), mirror=jnp.asarray(mirror), layout=_layout(N, row, col), n_nodes=N, n_blocks=B)
     return pattern, tuple(slots)
 
 
@@ -182,8 +181,7 @@ def assemble(pattern: BlockPattern, slots, blocks, diag=None) -> jax.Array:
     if not isinstance(slots, (list, tuple)):
         slots, blocks = (slots,), (blocks,)
     if not isinstance(blocks, (list, tuple)) or len(blocks) != len(slots):
-        raise ValueError(f"assemble needs one block array per slot array; got {len(slots)} slot arrays and "
-                         f"{len(blocks) if isinstance(blocks, (list, tuple)) else 'a non-sequence of'} block arrays")
+        raise ValueError(f"assemble needs one block array per slot array; got {len(slots)} slot arrays and {len(blocks) if isinstance(blocks, (list, tuple)) else 'a non-sequence of'} block arrays")
     if not slots and diag is None:
         raise ValueError("assemble needs at least one (slots, blocks) term or a diag")
     dtypes = [b.dtype for b in blocks] + ([jnp.asarray(diag).dtype] if diag is not None else [])
@@ -283,8 +281,10 @@ def _assembler(nb: int):
     def _rule(axis_size, in_batched, mirror, diag_slot, slots, blocks, d):
         mb, db, sb, bb, ddb = in_batched
         if mb or db or any(sb):
+
             def full(a, b):
                 return a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+
             args = jax.tree.map(full, (mirror, diag_slot, slots, blocks, d), in_batched)
             return jax.vmap(lambda *a: _assemble_plain(nb, *a))(*args), True
         blocks = tuple(h if b else jnp.broadcast_to(h, (axis_size,) + h.shape) for h, b in zip(blocks, bb))

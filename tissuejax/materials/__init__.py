@@ -25,9 +25,21 @@ from .projection import PROJECTIONS, projected_tangent_moduli
 from .registry import MATERIALS, MaterialLaw, get_material, moduli_from_piola, names, piola_from_psi, register_material
 
 __all__ = [
-    "MaterialLaw", "MATERIALS", "register_material", "get_material", "names",
-    "piola_from_psi", "moduli_from_piola", "PROJECTIONS", "projected_tangent_moduli", "projection",
-    "linear", "stvk", "corotational", "stable_neohookean", "neohookean",
+    "MaterialLaw",
+    "MATERIALS",
+    "register_material",
+    "get_material",
+    "names",
+    "piola_from_psi",
+    "moduli_from_piola",
+    "PROJECTIONS",
+    "projected_tangent_moduli",
+    "projection",
+    "linear",
+    "stvk",
+    "corotational",
+    "stable_neohookean",
+    "neohookean",
 ]
 
 # the built-in laws, in this order (the order of tissuejax.models.fem.LAWS)

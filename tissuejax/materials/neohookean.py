@@ -30,8 +30,7 @@ def _check_positive_J(J: Array, what: str) -> Array:
     return eqx.error_if(
         J,
         jnp.any(J <= 0),
-        f"classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where {what} is "
-        "undefined; use law='stable_neohookean', smaller load steps or a smaller time step",
+        f"classic neo-Hookean: an element is inverted or flat (J = det F <= 0), where {what} is undefined; use law='stable_neohookean', smaller load steps or a smaller time step",
     )
 
 

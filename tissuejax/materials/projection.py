@@ -83,8 +83,7 @@ def project_eigh(A: Array) -> Array:
     return (Q * jnp.maximum(w, 0.0)[..., None, :]) @ transpose(Q)
 
 
-def projected_tangent_moduli(law: MaterialLaw, F: Array, mu: jax.typing.ArrayLike, lam: jax.typing.ArrayLike,
-                             projection: str = "analytic") -> Array:
+def projected_tangent_moduli(law: MaterialLaw, F: Array, mu: jax.typing.ArrayLike, lam: jax.typing.ArrayLike, projection: str = "analytic") -> Array:
     """A⁺ (…,9,9) [Pa] of ``law`` at F (…,3,3) with Lamé parameters μ, λ [Pa] broadcastable to (…).
 
     ``projection="analytic"``: the law's closed form if it has one, else :func:`project_isotropic`

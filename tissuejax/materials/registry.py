@@ -119,10 +119,7 @@ def get_material(name: str) -> MaterialLaw:
     """The law registered as ``name``; ``ValueError`` naming the registered laws otherwise."""
     law = MATERIALS.get(name) if isinstance(name, str) else None
     if law is None:
-        raise ValueError(
-            f"unknown FEM law {name!r}; registered laws: {list(MATERIALS)} "
-            "(add one with tissuejax.materials.register_material)"
-        )
+        raise ValueError(f"unknown FEM law {name!r}; registered laws: {list(MATERIALS)} (add one with tissuejax.materials.register_material)")
     return law
 
 

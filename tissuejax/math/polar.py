@@ -18,8 +18,15 @@ from .eigh import sym_max_eigval
 from .small import SYM_IJ, Array, CompList, cof_l, comp, det_l, keep_l, materialize, stack33, sym6
 
 __all__ = [
-    "polar_rotation", "polar_rotation_l", "polar_signed", "polar_closed_form", "polar_fix",
-    "polar_dR", "unit_min_eigvec_l", "POLAR_TAU", "POLAR_GAP",
+    "polar_rotation",
+    "polar_rotation_l",
+    "polar_signed",
+    "polar_closed_form",
+    "polar_fix",
+    "polar_dR",
+    "unit_min_eigvec_l",
+    "POLAR_TAU",
+    "POLAR_GAP",
 ]
 
 
@@ -211,10 +218,7 @@ def polar_dR(R: CompList, S6, df: CompList) -> CompList:
     idm = 1.0 / (M[0][0] * cm[0][0] + M[0][1] * cm[0][1] + M[0][2] * cm[0][2])
     w = [materialize((cm[i][0] * a[0] + cm[i][1] * a[1] + cm[i][2] * a[2]) * idm) for i in range(3)]
     # (R [w]×)_ij = Σ_k R_ik ε_kjl w_l... column-wise: dR[:,0] = R (0, w2, −w1), etc.
-    return [
-        [R[i][1] * w[2] - R[i][2] * w[1], R[i][2] * w[0] - R[i][0] * w[2], R[i][0] * w[1] - R[i][1] * w[0]]
-        for i in range(3)
-    ]
+    return [[R[i][1] * w[2] - R[i][2] * w[1], R[i][2] * w[0] - R[i][0] * w[2], R[i][0] * w[1] - R[i][1] * w[0]] for i in range(3)]
 
 
 @jax.custom_jvp

@@ -24,12 +24,40 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
-    "Array", "CompList",
-    "det", "cof", "inverse", "inverse_transpose", "trace", "transpose", "eye_like",
-    "comp", "stack33", "components", "from_components",
-    "det_l", "cof_l", "sq_l", "sym6", "SYM_IJ", "materialize", "keep_l",
-    "bmm", "outer9", "t4",
-    "EYE", "EPS3", "I9", "IKJL", "ILJK", "IJKL", "P_SYM", "P_VOL", "P_DEV", "HJ_IDX", "HJ_SGN",
+    "Array",
+    "CompList",
+    "det",
+    "cof",
+    "inverse",
+    "inverse_transpose",
+    "trace",
+    "transpose",
+    "eye_like",
+    "comp",
+    "stack33",
+    "components",
+    "from_components",
+    "det_l",
+    "cof_l",
+    "sq_l",
+    "sym6",
+    "SYM_IJ",
+    "materialize",
+    "keep_l",
+    "bmm",
+    "outer9",
+    "t4",
+    "EYE",
+    "EPS3",
+    "I9",
+    "IKJL",
+    "ILJK",
+    "IJKL",
+    "P_SYM",
+    "P_VOL",
+    "P_DEV",
+    "HJ_IDX",
+    "HJ_SGN",
 ]
 
 
@@ -110,23 +138,13 @@ def from_components(L: CompList) -> Array:
 
 def det_l(A: CompList) -> Array:
     """det A of a nested-list 3×3 (the expansion of :func:`det`)."""
-    return (
-        A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1])
-        - A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0])
-        + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0])
-    )
+    return A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1]) - A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0]) + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0])
 
 
 def cof_l(A: CompList) -> CompList:
     """Cofactor matrix cof A = det(A) A⁻ᵀ of a nested-list 3×3:
     (cof A)_ij = A_{i+1,j+1} A_{i+2,j+2} − A_{i+1,j+2} A_{i+2,j+1} (indices mod 3)."""
-    return [
-        [
-            A[(i + 1) % 3][(j + 1) % 3] * A[(i + 2) % 3][(j + 2) % 3] - A[(i + 1) % 3][(j + 2) % 3] * A[(i + 2) % 3][(j + 1) % 3]
-            for j in range(3)
-        ]
-        for i in range(3)
-    ]
+    return [[A[(i + 1) % 3][(j + 1) % 3] * A[(i + 2) % 3][(j + 2) % 3] - A[(i + 1) % 3][(j + 2) % 3] * A[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
 
 
 def sq_l(A: CompList) -> Array:

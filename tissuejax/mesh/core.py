@@ -91,10 +91,7 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     inv = inv.reshape(-1)
     if np.any(counts > 2):
         bad = int(np.nonzero(counts[inv] > 2)[0][0] // 4)
-        raise MeshError(
-            f"non-manifold volume mesh: a face of tetrahedron {bad} is shared by more than two "
-            "tetrahedra (duplicate or overlapping elements); remove the duplicated tetrahedra"
-        )
+        raise MeshError(f"non-manifold volume mesh: a face of tetrahedron {bad} is shared by more than two tetrahedra (duplicate or overlapping elements); remove the duplicated tetrahedra")
     return faces[counts[inv] == 1]
 
 
@@ -116,10 +113,7 @@ def _check_nodes(nodes: np.ndarray, what: str = "mesh") -> np.ndarray:
         raise MeshError(f"{what}: the mesh is empty (no nodes); check the file or generator arguments")
     bad = np.nonzero(~np.all(np.isfinite(nodes), axis=1))[0]
     if bad.size:
-        raise MeshError(
-            f"{what}: node {int(bad[0])} has non-finite coordinates {nodes[bad[0]].tolist()} "
-            f"({bad.size} such nodes); fix or remove them before building a body"
-        )
+        raise MeshError(f"{what}: node {int(bad[0])} has non-finite coordinates {nodes[bad[0]].tolist()} ({bad.size} such nodes); fix or remove them before building a body")
     return nodes
 
 
@@ -148,10 +142,7 @@ def validate_tets(
     if tets.ndim != 2 or tets.shape[1] != 4:
         raise MeshError(f"tetrahedra array has shape {tets.shape}; expected (T, 4) node indices")
     if tets.shape[0] == 0:
-        raise MeshError(
-            "the mesh has no tetrahedra; a volume model needs a tetrahedral mesh "
-            "(for a surface-only model use SurfaceMesh / read_surface)"
-        )
+        raise MeshError("the mesh has no tetrahedra; a volume model needs a tetrahedral mesh (for a surface-only model use SurfaceMesh / read_surface)")
     if not np.issubdtype(tets.dtype, np.integer):
         if not np.all(np.isfinite(tets)) or np.any(tets != np.round(tets)):
             raise MeshError("tetrahedra must hold integer node indices")
@@ -160,18 +151,12 @@ def validate_tets(
     oob = np.nonzero(np.any((tets < 0) | (tets >= n), axis=1))[0]
     if oob.size:
         t = int(oob[0])
-        raise MeshError(
-            f"tetrahedron {t} references node indices {tets[t].tolist()} outside 0..{n - 1} "
-            f"({oob.size} such tetrahedra); check the index base (0-based) of the element table"
-        )
+        raise MeshError(f"tetrahedron {t} references node indices {tets[t].tolist()} outside 0..{n - 1} ({oob.size} such tetrahedra); check the index base (0-based) of the element table")
     srt = np.sort(tets, axis=1)
     rep = np.nonzero(np.any(srt[:, 1:] == srt[:, :-1], axis=1))[0]
     if rep.size:
         t = int(rep[0])
-        raise MeshError(
-            f"tetrahedron {t} repeats a node {tets[t].tolist()} (a degenerate, zero-volume element; "
-            f"{rep.size} such); remove it or repair the mesh"
-        )
+        raise MeshError(f"tetrahedron {t} repeats a node {tets[t].tolist()} (a degenerate, zero-volume element; {rep.size} such); remove it or repair the mesh")
     if regions is None:
         regions = np.zeros(tets.shape[0], dtype=np.int32)
     regions = np.asarray(regions).astype(np.int32).reshape(-1)
@@ -187,15 +172,11 @@ def validate_tets(
     zero = np.nonzero(np.abs(vol) <= tol)[0]
     if zero.size:
         t = int(zero[0])
-        raise MeshError(
-            f"tetrahedron {t} (nodes {tets[t].tolist()}) has zero volume ({vol[t]:.3e} m³; "
-            f"{zero.size} such); its nodes are coplanar: remove or re-mesh these elements"
-        )
+        raise MeshError(f"tetrahedron {t} (nodes {tets[t].tolist()}) has zero volume ({vol[t]:.3e} m³; {zero.size} such); its nodes are coplanar: remove or re-mesh these elements")
     neg = vol < 0
     if np.all(neg):
         warnings.warn(
-            "all tetrahedra are negatively oriented (inverted node order); re-oriented them by "
-            "swapping local nodes 1 and 2",
+            "all tetrahedra are negatively oriented (inverted node order); re-oriented them by swapping local nodes 1 and 2",
             stacklevel=3,
         )
         tets = tets[:, [0, 2, 1, 3]]
@@ -371,19 +352,13 @@ class SurfaceMesh:
         tri = tri.astype(np.int64)
         oob = np.nonzero(np.any((tri < 0) | (tri >= nodes.shape[0]), axis=1))[0]
         if oob.size:
-            raise MeshError(
-                f"surface triangle {int(oob[0])} references nodes {tri[oob[0]].tolist()} outside "
-                f"0..{nodes.shape[0] - 1}; check the index base of the face table"
-            )
+            raise MeshError(f"surface triangle {int(oob[0])} references nodes {tri[oob[0]].tolist()} outside 0..{nodes.shape[0] - 1}; check the index base of the face table")
         p = nodes[tri]
         area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
         scale = float(np.linalg.norm(nodes.max(0) - nodes.min(0))) ** 2
         bad = np.nonzero(area2 <= 1e-14 * max(scale, np.finfo(float).tiny))[0]
         if bad.size:
-            raise MeshError(
-                f"surface triangle {int(bad[0])} (nodes {tri[bad[0]].tolist()}) has zero area "
-                f"({bad.size} such); remove degenerate triangles"
-            )
+            raise MeshError(f"surface triangle {int(bad[0])} (nodes {tri[bad[0]].tolist()}) has zero area ({bad.size} such); remove degenerate triangles")
         return cls(nodes=nodes, triangles=tri)
 
     def edges(self) -> np.ndarray:

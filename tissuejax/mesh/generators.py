@@ -138,9 +138,14 @@ def quarter_cylinder(r_levels: Sequence[float], z_levels: Sequence[float], n_the
     srt = np.sort(tets, axis=1)
     tets = orient_tets(nodes, tets[np.all(srt[:, 1:] != srt[:, :-1], axis=1)])
     r = np.hypot(nodes[:, 0], nodes[:, 1])
-    sets = {"top": np.nonzero(nodes[:, 2] == 0.0)[0], "bottom": np.nonzero(nodes[:, 2] == zl[0])[0],
-            "outer": np.nonzero(np.isclose(r, lr[-1]))[0], "x0": np.nonzero(nodes[:, 0] == 0.0)[0],
-            "y0": np.nonzero(nodes[:, 1] == 0.0)[0], "axis": np.arange(n_ax)}
+    sets = {
+        "top": np.nonzero(nodes[:, 2] == 0.0)[0],
+        "bottom": np.nonzero(nodes[:, 2] == zl[0])[0],
+        "outer": np.nonzero(np.isclose(r, lr[-1]))[0],
+        "x0": np.nonzero(nodes[:, 0] == 0.0)[0],
+        "y0": np.nonzero(nodes[:, 1] == 0.0)[0],
+        "axis": np.arange(n_ax),
+    }
     return Mesh.from_tets(nodes, tets, node_sets=sets)
 
 
@@ -263,10 +268,10 @@ def thigh(
     # boundary ring of the core square, counter-clockwise, starting at (1, -1)
     ring_uv = []
     s = np.linspace(-1.0, 1.0, nq + 1)
-    ring_uv += [(1.0, t) for t in s[:-1]]          # right edge going up
-    ring_uv += [(-t, 1.0) for t in s[:-1]]         # top edge going left
-    ring_uv += [(-1.0, -t) for t in s[:-1]]        # left edge going down
-    ring_uv += [(t, -1.0) for t in s[:-1]]         # bottom edge going right
+    ring_uv += [(1.0, t) for t in s[:-1]]  # right edge going up
+    ring_uv += [(-t, 1.0) for t in s[:-1]]  # top edge going left
+    ring_uv += [(-1.0, -t) for t in s[:-1]]  # left edge going down
+    ring_uv += [(t, -1.0) for t in s[:-1]]  # bottom edge going right
     ring_uv = np.asarray(ring_uv)
     n_theta = ring_uv.shape[0]
     rx, ry = _disk_map(ring_uv[:, 0], ring_uv[:, 1])

@@ -47,10 +47,7 @@ PathLike = str | os.PathLike
 REGION_KEYS: tuple[str, ...] = ("gmsh:physical", "medit:ref", "region", "cell_tags", "CellEntityIds")
 """Cell-data keys searched, in order, for per-tetrahedron region tags."""
 
-_VOLUME_HELP = (
-    ".msh (Gmsh 2.2 / 4.1), .vtu, .vtk (legacy VTK), .mesh/.meshb (Medit), .inp (Abaqus), "
-    ".xdmf/.xmf (XDMF)"
-)
+_VOLUME_HELP = ".msh (Gmsh 2.2 / 4.1), .vtu, .vtk (legacy VTK), .mesh/.meshb (Medit), .inp (Abaqus), .xdmf/.xmf (XDMF)"
 _SURFACE_HELP = ".obj, .stl (ascii or binary), .ply, .off, and triangles in .vtk/.vtu/.msh"
 _SURFACE_TYPES = ("triangle", "quad", "polygon")
 # meshio's .msh readers are tried Gmsh first (meshio tries ANSYS first)
@@ -152,10 +149,7 @@ def _read_meshio(path: PathLike, file_format: str | None, what: str, help_text: 
 def _check_points(points: np.ndarray, source: str) -> np.ndarray:
     points = np.asarray(points)
     if points.ndim == 2 and points.shape[1] == 2:
-        raise MeshError(
-            f"{source}: the points are 2-D ({points.shape[0]}, 2); tissuejax needs a 3-D mesh with "
-            "(x, y, z) coordinates in metres: mesh the geometry as a 3-D volume (e.g. gmsh -3)"
-        )
+        raise MeshError(f"{source}: the points are 2-D ({points.shape[0]}, 2); tissuejax needs a 3-D mesh with (x, y, z) coordinates in metres: mesh the geometry as a 3-D volume (e.g. gmsh -3)")
     if points.ndim != 2 or points.shape[1] != 3:
         raise MeshError(f"{source}: point array has shape {points.shape}; expected (N, 3) coordinates in metres")
     return np.ascontiguousarray(points, dtype=np.float64)
@@ -315,14 +309,8 @@ def mesh_from_meshio(
     n_vol = sum(len(m.cells[i].data) for i in vol)
     if n_vol == 0:
         if surface:
-            raise MeshError(
-                f"{source} contains only surface cells ({_describe(surface)}) and no tetrahedra; "
-                "use read_surface for surface-only models or tetrahedralise it (gmsh -3, TetGen)"
-            )
-        raise MeshError(
-            f"{source}: the mesh is empty ({points.shape[0]} points, no tetrahedra); check that "
-            "the file was exported with its volume elements"
-        )
+            raise MeshError(f"{source} contains only surface cells ({_describe(surface)}) and no tetrahedra; use read_surface for surface-only models or tetrahedralise it (gmsh -3, TetGen)")
+        raise MeshError(f"{source}: the mesh is empty ({points.shape[0]} points, no tetrahedra); check that the file was exported with its volume elements")
 
     found = _region_tags(m, vol, region_key, source)
     tets, tags = [], []
@@ -338,8 +326,7 @@ def mesh_from_meshio(
         tags.append(tag)
     if n_hex:
         warnings.warn(
-            f"{source}: split {n_hex} hexahedra into {6 * n_hex} tetrahedra (Kuhn split along each "
-            "cell's 0-6 diagonal)",
+            f"{source}: split {n_hex} hexahedra into {6 * n_hex} tetrahedra (Kuhn split along each cell's 0-6 diagonal)",
             stacklevel=3,
         )
     tet_arr = np.concatenate(tets)
@@ -353,10 +340,7 @@ def mesh_from_meshio(
         else:
             names = [str(s) for s in region_names]
             if len(names) != len(values):
-                raise MeshError(
-                    f"{source}: {len(names)} region names given for {len(values)} region tags {values}; "
-                    "give one name per tag (in increasing tag order) or a mapping tag -> name"
-                )
+                raise MeshError(f"{source}: {len(names)} region names given for {len(values)} region tags {values}; give one name per tag (in increasing tag order) or a mapping tag -> name")
     elif found is None:
         names = ["default"]
     else:
@@ -539,16 +523,9 @@ def read_surface(path: PathLike, *, file_format: str | None = None) -> SurfaceMe
         elif _cell_dim(block) == 3:
             volume[block.type] = volume.get(block.type, 0) + len(data)
     if other:
-        raise MeshError(
-            f"{source}: unsupported surface cell type(s) ({_describe(other)}); convert the surface to "
-            "linear triangles (e.g. gmsh -order 1)"
-        )
+        raise MeshError(f"{source}: unsupported surface cell type(s) ({_describe(other)}); convert the surface to linear triangles (e.g. gmsh -order 1)")
     if not tris:
-        hint = (
-            f"it holds volume cells ({_describe(volume)}): use read_mesh(path).surface_mesh() for its boundary"
-            if volume
-            else "export the surface as triangles (or quads)"
-        )
+        hint = f"it holds volume cells ({_describe(volume)}): use read_mesh(path).surface_mesh() for its boundary" if volume else "export the surface as triangles (or quads)"
         raise MeshError(f"{source} contains no surface triangles; {hint}")
     tri = np.concatenate(tris)
     used = np.unique(tri)

@@ -64,6 +64,7 @@ __all__ = [
     "PROJECTIONS",
 ]
 
+
 def __getattr__(name: str):
     # LAWS: the registered law names at the time of access (a law registered later is included)
     if name == "LAWS":
@@ -254,10 +255,7 @@ def projected_tangent_moduli(law: str, F, mu, lam, projection: str = "analytic")
 # ----------------------------------------------------------------------------------------
 def _check_x(x, body: TetBody):
     if x.shape != body.rest.shape:
-        raise ValueError(
-            f"positions have shape {tuple(x.shape)} but the body has {body.rest.shape[0]} nodes; "
-            f"pass x with shape {tuple(body.rest.shape)} (metres)"
-        )
+        raise ValueError(f"positions have shape {tuple(x.shape)} but the body has {body.rest.shape[0]} nodes; pass x with shape {tuple(body.rest.shape)} (metres)")
 
 
 def deformation_gradient(x, body: TetBody):
@@ -381,6 +379,7 @@ energy.__doc__ = _energy.__doc__
 #   per-element scalar code (Jacobi, SVD frame) runs on component-major (T,) arrays and is
 #   stacked once.
 
+
 def _element_blocks(A, grad_n, vol):
     """(T,9,9) moduli → (T,12,12) element Hessians in two passes (the intermediate kept as a
     buffer: fusing it into the 144 outputs recomputes it, measured 6.2 vs 4.5 ms at r2):
@@ -416,4 +415,3 @@ def element_hessians(x, body: TetBody, params: FEMParams, project: bool = False,
     else:
         A = tangent_moduli(body.law, F, mu, lam)
     return _element_blocks(materialize(A), body.grad_n, body.vol)
-

@@ -63,6 +63,7 @@ def _hyperbolic_energy(dl, p):
     k, dmax = p["k"], p["dmax"]
     a = jnp.abs(dl)
     ac = (1.0 - _ETA) * dmax
+
     # ∫₀^a k t/(1 − t/dmax) dt = k(−dmax·a − dmax² ln(1 − a/dmax))
     def prim(t):
         return k * (-dmax * t - dmax**2 * jnp.log1p(-t / dmax))

@@ -32,8 +32,7 @@ def check_output_dir(path: PathLike, what: str = "output folder") -> Path:
     errno of the failure: EACCES, EROFS, ENOSPC, ...) naming the folder and the fix."""
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise OutputError(f"the {what} {path} is an existing file, not a folder: give a folder path (--out DIR) or move the file away",
-                          code=errno.ENOTDIR, filename=path)
+        raise OutputError(f"the {what} {path} is an existing file, not a folder: give a folder path (--out DIR) or move the file away", code=errno.ENOTDIR, filename=path)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -90,8 +89,7 @@ class RunFolder:
     Runners add their own (:func:`tissuejax.scene.run_scene`: ``"frame:<k>"``).
     """
 
-    def __init__(self, path: PathLike, names: Sequence[str], *, entry: str = "results.h5",
-                 phase_hook: Callable[[str], Any] | None = None, run_id: str | None = None) -> None:
+    def __init__(self, path: PathLike, names: Sequence[str], *, entry: str = "results.h5", phase_hook: Callable[[str], Any] | None = None, run_id: str | None = None) -> None:
         self.path = check_output_dir(path)
         names = [self._check_name(n) for n in names]
         entry = self._check_name(entry)

@@ -43,7 +43,6 @@ def h5_create(path: PathLike) -> Iterator[h5py.File]:
         fh.close()
 
 
-
 # ----------------------------------------------------------------------------------------
 # provenance
 def _dist_version(name: str) -> str:
@@ -149,8 +148,7 @@ def open_checked(path: PathLike, fmt: str, what: str) -> tuple[h5py.File, Path]:
     path = Path(path)
     if not path.exists():
         orphans = _temporaries_of(path)
-        hint = (f" (an interrupted run left {orphans[0].name} beside it: its outputs were never published; run it again)"
-                if orphans else "")
+        hint = f" (an interrupted run left {orphans[0].name} beside it: its outputs were never published; run it again)" if orphans else ""
         raise FileNotFoundError(errno.ENOENT, f"{what} file not found: {path}{hint}", str(path))
     if path.is_dir():
         raise ResultsError(f"{path} is a directory; give the path of a {what} file (.h5)")
@@ -164,18 +162,12 @@ def open_checked(path: PathLike, fmt: str, what: str) -> tuple[h5py.File, Path]:
     try:
         found = f.attrs.get("format")
         if found != fmt:
-            raise ResultsError(
-                f"{path} is not a tissuejax {what} file: root attribute 'format' is "
-                f"{found!r}, expected {fmt!r}"
-            )
+            raise ResultsError(f"{path} is not a tissuejax {what} file: root attribute 'format' is {found!r}, expected {fmt!r}")
         version = f.attrs.get("format_version")
         if version is None:
             raise ResultsError(f"{path}: the root attribute 'format_version' is missing")
         if int(version) > FORMAT_VERSION:
-            raise ResultsError(
-                f"{path} has format_version {int(version)}, newer than this tissuejax reads "
-                f"({FORMAT_VERSION}): upgrade tissuejax"
-            )
+            raise ResultsError(f"{path} has format_version {int(version)}, newer than this tissuejax reads ({FORMAT_VERSION}): upgrade tissuejax")
     except BaseException:
         f.close()
         raise
@@ -200,8 +192,7 @@ def read_error(path: Path, what: str, err: OSError) -> OSError:
     if code in (errno.EACCES, errno.EPERM):
         return PermissionError(errno.EACCES, f"cannot read the {what} file {path}: permission denied; fix its permissions (chmod u+r)", str(path))
     first = str(err).splitlines()[0] if str(err) else type(err).__name__
-    return ResultsError(f"{path}: this {what} file cannot be read ({first}); it is truncated or corrupt "
-                        "(an interrupted copy, a full disk?): write it again, e.g. rerun the scene")
+    return ResultsError(f"{path}: this {what} file cannot be read ({first}); it is truncated or corrupt (an interrupted copy, a full disk?): write it again, e.g. rerun the scene")
 
 
 def require(f: h5py.File, path: Path, names: Sequence[str], kind: type, what: str) -> None:

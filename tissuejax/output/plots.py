@@ -35,9 +35,7 @@ def plot_series(
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as err:
-        raise ImportError(
-            "plot_series needs matplotlib, which is not installed: pip install 'tissuejax[plot]'"
-        ) from err
+        raise ImportError("plot_series needs matplotlib, which is not installed: pip install 'tissuejax[plot]'") from err
     xa = np.asarray(x, dtype=np.float64)
     if xa.ndim != 1:
         raise ValueError(f"x must be (M,), got shape {xa.shape}")

@@ -13,8 +13,20 @@ import numpy as np
 from ..errors import ResultsError
 from ..atomic import atomic_path
 from .hdf5 import (
-    FORMAT_VERSION, RESULTS_FORMAT, PathLike, check_key, create_dataset, h5_create, open_checked, provenance_attrs, read_dataset,
-    read_error, read_tree, require, root_attrs, write_tree,
+    FORMAT_VERSION,
+    RESULTS_FORMAT,
+    PathLike,
+    check_key,
+    create_dataset,
+    h5_create,
+    open_checked,
+    provenance_attrs,
+    read_dataset,
+    read_error,
+    read_tree,
+    require,
+    root_attrs,
+    write_tree,
 )
 from .xdmf import XDMF_SUFFIXES
 
@@ -162,8 +174,7 @@ def _run_id_of(path: Path) -> str | None:
         with h5py.File(path, "r") as h:
             v = h.attrs.get("run_id")
     except (OSError, ET.ParseError) as err:
-        raise ResultsError(f"{path} cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__}); "
-                           "it is truncated or corrupt: run the scene again") from None
+        raise ResultsError(f"{path} cannot be read ({str(err).splitlines()[0] if str(err) else type(err).__name__}); it is truncated or corrupt: run the scene again") from None
     return None if v is None else str(v.decode() if isinstance(v, bytes) else v)
 
 

@@ -13,8 +13,18 @@ import numpy as np
 from ..errors import ResultsError
 from ..atomic import atomic_path
 from .hdf5 import (
-    FORMAT_VERSION, STATE_FORMAT, PathLike, create_dataset, h5_create, open_checked, provenance_attrs, read_error, read_tree, require,
-    root_attrs, write_tree,
+    FORMAT_VERSION,
+    STATE_FORMAT,
+    PathLike,
+    create_dataset,
+    h5_create,
+    open_checked,
+    provenance_attrs,
+    read_error,
+    read_tree,
+    require,
+    root_attrs,
+    write_tree,
 )
 
 

@@ -41,10 +41,7 @@ def _xdmf_array(name: str, value: Any, n: int, what: str, entity: str = "node") 
     if a.ndim == 3 and a.shape[1:] == (3, 3):
         a = a.reshape(n, 9)  # XDMF "Tensor": 9 components per entry
     if not (a.ndim == 1 or (a.ndim == 2 and a.shape[1] in (1, 2, 3, 6, 9))):
-        raise ValueError(
-            f"{what} {name!r} has shape {a.shape}; XDMF takes scalars (n,), vectors (n, 3), "
-            "symmetric tensors (n, 6) or tensors (n, 9) / (n, 3, 3)"
-        )
+        raise ValueError(f"{what} {name!r} has shape {a.shape}; XDMF takes scalars (n,), vectors (n, 3), symmetric tensors (n, 6) or tensors (n, 9) / (n, 3, 3)")
     if a.dtype == np.bool_:
         a = a.astype(np.uint8)
     elif a.dtype.kind == "f" and a.dtype.itemsize < 4:
@@ -63,8 +60,7 @@ def _xdmf_mesh(mesh: Mesh | SurfaceMesh) -> tuple[np.ndarray, str, np.ndarray, d
         return m.points, block.type, block.data, {"region": m.cell_data["region"][0]}
     if isinstance(mesh, SurfaceMesh):
         return np.asarray(mesh.nodes, np.float64), "triangle", np.asarray(mesh.triangles, np.int64), {}
-    raise TypeError(f"an XDMF series needs a tissuejax Mesh (tetrahedra) or SurfaceMesh (triangles), got {type(mesh).__name__}; "
-                    "wrap points and triangles as SurfaceMesh(points, triangles)")
+    raise TypeError(f"an XDMF series needs a tissuejax Mesh (tetrahedra) or SurfaceMesh (triangles), got {type(mesh).__name__}; wrap points and triangles as SurfaceMesh(points, triangles)")
 
 
 def _check_xdmf_path(path: PathLike) -> Path:
@@ -103,8 +99,9 @@ class XdmfSeriesWriter:
     them on :meth:`RunFolder.commit`.
     """
 
-    def __init__(self, path: PathLike, mesh: Mesh | SurfaceMesh, *, cell_data: Mapping[str, Any] | None = None,
-                 run_id: str | None = None, opener: Callable[[Path], ContextManager[Path]] = atomic_path) -> None:
+    def __init__(
+        self, path: PathLike, mesh: Mesh | SurfaceMesh, *, cell_data: Mapping[str, Any] | None = None, run_id: str | None = None, opener: Callable[[Path], ContextManager[Path]] = atomic_path
+    ) -> None:
         self.path = _check_xdmf_path(path)
         self.run_id = run_id or uuid.uuid4().hex
         self.h5_path = self.path.with_suffix(".h5")

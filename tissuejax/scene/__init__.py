@@ -127,7 +127,6 @@ per-frame solver statistics, probes, parameters, the scene text, the status), ``
 a run diverges or is interrupted, ``state.h5`` (:func:`tissuejax.output.save_state`).
 """
 
-
 from __future__ import annotations
 
 # The package's modules: keys (value converters and messages), schema (the pydantic tables of
@@ -258,5 +257,3 @@ __all__ = [
     "register_body_kind",
     "body_kinds",
 ]
-
-

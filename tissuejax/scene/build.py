@@ -183,7 +183,7 @@ def _select(bodies: Sequence[BuiltBody], sel: Selector) -> np.ndarray:
         close = _closest(sel.name, available)
         raise SceneError(f"{sel.path}: unknown node set {sel.name!r}{f' (did you mean {close!r}?)' if close else ''}; available: {', '.join(available)}")
     if len(hits) > 1:
-        raise SceneError(f"{sel.path}: node set {sel.name!r} exists in bodies {[b.name for b in hits]}; add body = \"...\" to choose one")
+        raise SceneError(f'{sel.path}: node set {sel.name!r} exists in bodies {[b.name for b in hits]}; add body = "..." to choose one')
     b = hits[0]
     ids = np.asarray(b.mesh.node_sets[sel.name], dtype=np.int64)
     if ids.size == 0:
@@ -203,8 +203,13 @@ def _combine(bodies: Sequence[BuiltBody]) -> Mesh:
         sets.update({f"{b.name}/{k}": v + b.offset for k, v in b.mesh.node_sets.items()})
     cat = lambda f: np.concatenate([getattr(b.mesh, f) + b.offset for b in bodies])  # noqa: E731
     return Mesh(
-        nodes=np.concatenate([b.mesh.nodes for b in bodies]), tets=cat("tets"), surface=cat("surface"), edges=cat("edges"),
-        regions=np.concatenate(regions).astype(np.int32), region_names=tuple(names), node_sets=sets,
+        nodes=np.concatenate([b.mesh.nodes for b in bodies]),
+        tets=cat("tets"),
+        surface=cat("surface"),
+        edges=cat("edges"),
+        regions=np.concatenate(regions).astype(np.int32),
+        region_names=tuple(names),
+        node_sets=sets,
     )
 
 
@@ -315,7 +320,7 @@ def _load_forces(ld: LoadSpec, bodies: Sequence[BuiltBody], mesh: Mesh) -> np.nd
         else:
             area = tools.surface_node_areas(mesh)[ids]
             if not area.sum() > 0:
-                raise SceneError(f"{ld.path}.nodes: none of the selected nodes is on the surface; use distribution = \"uniform\"")
+                raise SceneError(f'{ld.path}.nodes: none of the selected nodes is on the surface; use distribution = "uniform"')
             f[ids] = np.outer(area / area.sum(), ld.force)
         return f
     inset = np.zeros(mesh.n_nodes, bool)
@@ -511,8 +516,10 @@ def build(scene: Scene) -> Built:
         return kind.build(scene)
     dtype = jnp.float32 if scene.bodies[0].dtype == "float32" else jnp.float64
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
-        raise SceneError("the scene's bodies are float64 (the default) but JAX runs in float32: call tissuejax.enable_x64() first "
-                         "(or set JAX_ENABLE_X64=1; the tissuejax command does it unless TISSUEJAX_X64=0), or set dtype = \"float32\" on the bodies")
+        raise SceneError(
+            "the scene's bodies are float64 (the default) but JAX runs in float32: call tissuejax.enable_x64() first "
+            '(or set JAX_ENABLE_X64=1; the tissuejax command does it unless TISSUEJAX_X64=0), or set dtype = "float32" on the bodies'
+        )
     bodies, offset = [], 0
     for spec in scene.bodies:
         m = _make_mesh(spec.mesh, scene.base_dir)
@@ -548,8 +555,13 @@ def build(scene: Scene) -> Built:
         raise SceneError(f"cannot compose the system: {err}") from None
     x_rest = jnp.asarray(mesh.nodes, dtype)
     drive = Drive(
-        x_rest=x_rest, owner=jnp.asarray(owner), disp=jnp.asarray(table, dtype), trajectories=tuple(bt.trajectory for bt in built_tools),
-        disp_ramps=disp_ramps, load_ramps=tuple(load_ramps), tool_names=tuple(bt.name for bt in built_tools),
+        x_rest=x_rest,
+        owner=jnp.asarray(owner),
+        disp=jnp.asarray(table, dtype),
+        trajectories=tuple(bt.trajectory for bt in built_tools),
+        disp_ramps=disp_ramps,
+        load_ramps=tuple(load_ramps),
+        tool_names=tuple(bt.name for bt in built_tools),
     )
     probes = tuple(_make_probe(p, bodies, mesh.nodes) for p in scene.output.probes)
     common = dict(scene=scene, mesh=mesh, bodies=tuple(bodies), system=system, params=params, drive=drive, tools=tuple(built_tools), probes=probes, x_rest=x_rest)
@@ -558,9 +570,9 @@ def build(scene: Scene) -> Built:
 
 def _check_assembled(scene: Scene, system: sysm.System, options: newton.Newton | None) -> None:
     if options is not None and options.precond == "lu" and not system.assembled:
-        raise SceneError("solver: precond = \"lu\" factors the assembled tangent, but a term has no Hessian hook; use another preconditioner (e.g. \"none\" with operator = \"matrix_free\")")
+        raise SceneError('solver: precond = "lu" factors the assembled tangent, but a term has no Hessian hook; use another preconditioner (e.g. "none" with operator = "matrix_free")')
     if options is not None and options.operator == "assembled" and not system.assembled:
-        raise SceneError("solver: a term has no Hessian hook, so the tangent cannot be assembled; set solver.operator = \"matrix_free\" (with linear = \"cg\")")
+        raise SceneError('solver: a term has no Hessian hook, so the tangent cannot be assembled; set solver.operator = "matrix_free" (with linear = "cg")')
 
 
 def _build_solver(scene: Scene, common: dict) -> Built:
@@ -641,9 +653,9 @@ def _check_tool_travel(built_tools, mesh, dt: float) -> None:
                 f"tool {bt.name!r} moves up to {d:.3g} m per time step (dt = {dt:.3g} s), more than a quarter of the "
                 f"smallest element edge at its contact nodes ({h:.3g} m): the contact is not resolved and the recorded "
                 f"tool force is meaningless; use solver.dt <= {0.25 * h / vmax:.3g} s or a slower trajectory",
-                RuntimeWarning, stacklevel=3,
+                RuntimeWarning,
+                stacklevel=3,
             )
-
 
 
 class FrameContext:
@@ -667,4 +679,3 @@ class FrameContext:
 _jit_gradient = jax.jit(sysm.gradient)
 _jit_energy = jax.jit(sysm.energy)
 _jit_term_energy = jax.jit(sysm.term_energy, static_argnums=3)
-

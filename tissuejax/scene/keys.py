@@ -17,7 +17,25 @@ import numpy as np
 
 from ..errors import SceneError
 
-__all__ = ["boolean", "choice", "choice_message", "closest", "interval", "projection", "unknown_key_message", "direction", "identifier", "int_vector", "integer", "real", "reals", "sequence", "show", "string", "vector"]
+__all__ = [
+    "boolean",
+    "choice",
+    "choice_message",
+    "closest",
+    "interval",
+    "projection",
+    "unknown_key_message",
+    "direction",
+    "identifier",
+    "int_vector",
+    "integer",
+    "real",
+    "reals",
+    "sequence",
+    "show",
+    "string",
+    "vector",
+]
 
 
 # ========================================================================================
@@ -102,7 +120,7 @@ def boolean(v: Any, path: str) -> bool:
 def projection(v: Any, path: str) -> bool | str:
     if isinstance(v, bool) or v == "auto":
         return v
-    raise SceneError(f"{path} must be true, false or \"auto\" (project only where the tangent is indefinite), got {show(v)}")
+    raise SceneError(f'{path} must be true, false or "auto" (project only where the tangent is indefinite), got {show(v)}')
 
 
 def string(v: Any, path: str) -> str:

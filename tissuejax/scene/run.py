@@ -71,7 +71,6 @@ class _Stats:
         return {"iterations": self.iterations, "residual": self.residual, "inner_iterations": self.inner, "converged": self.converged, "substeps": self.substeps}
 
 
-
 class Recorder:
     """Collects frames (and streams them to the XDMF series) during a run."""
 
@@ -87,8 +86,7 @@ class Recorder:
         self.stats: dict[str, list[Any]] = {}
         self.last: dict[str, Any] | None = None
         self.xdmf_error: OSError | None = None
-        self.xdmf = (output.XdmfSeriesWriter(folder.path / FILES["xdmf"], built.mesh, run_id=folder.run_id, opener=folder.stage_path)
-                     if built.scene.output.xdmf and folder is not None else None)
+        self.xdmf = output.XdmfSeriesWriter(folder.path / FILES["xdmf"], built.mesh, run_id=folder.run_id, opener=folder.stage_path) if built.scene.output.xdmf and folder is not None else None
         self.X = np.asarray(built.mesh.nodes)
 
     def frame(self, t: float, s: float, x: Any, v: Any = None, stats: Mapping[str, Any] | None = None, step: int = 0) -> None:
@@ -273,7 +271,7 @@ def _hints(s: SolverSpec, info: newton.NewtonInfo, steps: str) -> str:
     else:
         tips.append("more solver.max_iter")
     if opts.linear.name != "direct":
-        tips.append("solver.linear = \"direct\"")
+        tips.append('solver.linear = "direct"')
     return "Try " + ", ".join(tips) + ", or check the materials, constraints (a body needs supports or contact) and loads"
 
 
@@ -282,8 +280,7 @@ def _static_error(scene: Scene, f: _Failure) -> SolverError:
     s = scene.solver
     where = f"load factor s = {a[1]:.4g}" if scene.kind == "static" else f"t = {a[0]:.4g} s (load factor {a[1]:.3g})"
     steps = "load_steps" if scene.kind == "static" else "n_steps"
-    msg = (f"the static solve diverged after the last equilibrium at {where}: {_describe(f.info)}, "
-           f"with {s.halvings} halving level(s). {_hints(s, f.info, steps)}")
+    msg = f"the static solve diverged after the last equilibrium at {where}: {_describe(f.info)}, with {s.halvings} halving level(s). {_hints(s, f.info, steps)}"
     return SolverError(msg, state={"t": a[0], "s": a[1], "x": np.asarray(x)}, info=f.info)
 
 
@@ -322,8 +319,10 @@ def _run_implicit(built: Built, rec: Recorder, bar: output.Progress) -> None:
             state, infos = _implicit_segment(step, state, built.dt, s.halvings, one_iteration=s.baraff_witkin)
         except _Failure as f:
             good = f.good
-            msg = (f"implicit Euler diverged at t = {float(good.t):.4g} s (step {k}, dt = {built.dt:.4g} s halved {s.halvings} time(s)): "
-                   f"{_describe(f.info)}. {_hints(s, f.info, 'halvings (or a smaller solver.dt)')}")
+            msg = (
+                f"implicit Euler diverged at t = {float(good.t):.4g} s (step {k}, dt = {built.dt:.4g} s halved {s.halvings} time(s)): "
+                f"{_describe(f.info)}. {_hints(s, f.info, 'halvings (or a smaller solver.dt)')}"
+            )
             raise SolverError(msg, state={"t": float(good.t), "x": np.asarray(good.x), "v": np.asarray(good.v), "step": k - 1}, info=f.info) from None
         stats.add(infos)
         rec.good(float(state.t), 1.0, state.x, state.v, k)
@@ -345,9 +344,11 @@ def _run_explicit(built: Built, rec: Recorder, bar: output.Progress) -> None:
         new = built.step(built.params, state, jnp.asarray(built.dt, dt), n)
         x = np.asarray(new.x)
         if not np.all(np.isfinite(x)) or np.max(np.abs(x - np.asarray(built.x_rest))) > 100 * size:
-            msg = (f"explicit integration blew up between t = {float(state.t):.4g} s and {float(state.t) + n * built.dt:.4g} s "
-                   f"(dt = {built.dt:.4g} s, stability bound {built.h_stable:.4g} s): non-finite or runaway positions. "
-                   "Use a smaller solver.dt (or \"auto\") or implicit Euler")
+            msg = (
+                f"explicit integration blew up between t = {float(state.t):.4g} s and {float(state.t) + n * built.dt:.4g} s "
+                f"(dt = {built.dt:.4g} s, stability bound {built.h_stable:.4g} s): non-finite or runaway positions. "
+                'Use a smaller solver.dt (or "auto") or implicit Euler'
+            )
             raise SolverError(msg, state={"t": float(state.t), "x": np.asarray(state.x), "v": np.asarray(state.v), "step": k})
         state, k = new, k + n
         rec.frame(float(state.t), 1.0, state.x, state.v, stats={"steps": n}, step=k)
@@ -371,17 +372,19 @@ def _run_ode(built: Built, rec: Recorder, bar: output.Progress) -> None:
     xf = (lambda t: drive.targets_at(t, jnp.ones((), dtype))) if drive.disp_ramps else None
     method = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "kvaerno5": diffrax.Kvaerno5}[s.method]()
     try:
-        sol = ode.simulate_ode(built.system, p, built.x_rest, t1=float(ts[-1]), alpha=s.alpha, beta=s.beta, x_fixed_fn=xf,
-                               solver=method, rtol=s.rtol, atol=s.atol, ts=ts, max_steps=s.max_steps)
+        sol = ode.simulate_ode(built.system, p, built.x_rest, t1=float(ts[-1]), alpha=s.alpha, beta=s.beta, x_fixed_fn=xf, solver=method, rtol=s.rtol, atol=s.atol, ts=ts, max_steps=s.max_steps)
         xs, vs = (np.asarray(a) for a in sol.ys)
         nsteps = int(np.asarray(sol.stats["num_steps"]))
     except Exception as err:  # diffrax raises when it exceeds max_steps or hits NaN
-        raise SolverError(f"the ode integration failed: {str(err).splitlines()[0]}. Try a smaller rtol, more max_steps, an implicit method (kvaerno5) or solver.type = \"implicit\"",
-                          state={"t": 0.0, "x": np.asarray(built.x_rest), "v": np.zeros_like(np.asarray(built.x_rest)), "step": 0}) from None
+        raise SolverError(
+            f'the ode integration failed: {str(err).splitlines()[0]}. Try a smaller rtol, more max_steps, an implicit method (kvaerno5) or solver.type = "implicit"',
+            state={"t": 0.0, "x": np.asarray(built.x_rest), "v": np.zeros_like(np.asarray(built.x_rest)), "step": 0},
+        ) from None
     for i, (k, t) in enumerate(zip(ks, ts)):
         if not (np.all(np.isfinite(xs[i])) and np.all(np.isfinite(vs[i]))):
-            raise SolverError(f"the ode integration produced non-finite values at t = {t:.4g} s; try a smaller rtol or an implicit method",
-                              state=dict(rec.last or {"t": 0.0, "x": np.asarray(built.x_rest)}))
+            raise SolverError(
+                f"the ode integration produced non-finite values at t = {t:.4g} s; try a smaller rtol or an implicit method", state=dict(rec.last or {"t": 0.0, "x": np.asarray(built.x_rest)})
+            )
         rec.frame(float(t), 1.0, xs[i], vs[i], stats={"converged": True, "solver_steps": nsteps if i == len(ts) - 1 else 0}, step=k)
     bar.update(built.n_steps, t=float(ts[-1]))
 
@@ -404,8 +407,7 @@ def _plot(built: Built, rec: Recorder, path: Path) -> Path | None:
     if curves:
         xs = next(iter(curves.values()))[0]
         if len(curves) == 1 or all(np.allclose(c[0], xs) for c in curves.values()):
-            return output.plot_series(path, 1e3 * xs, {f"{k} force [N]": c[1] for k, c in curves.items()},
-                                       "indentation depth [mm]", "tool force along the indentation [N]", built.scene.name)
+            return output.plot_series(path, 1e3 * xs, {f"{k} force [N]": c[1] for k, c in curves.items()}, "indentation depth [mm]", "tool force along the indentation [N]", built.scene.name)
     x = np.asarray(rec.loads if built.scene.kind == "static" else rec.times)
     xlabel = "load factor s [-]" if built.scene.kind == "static" else "time [s]"
     if built.probes:
@@ -442,10 +444,18 @@ def _io_status(status: str, message: str, errors: Sequence[tuple[str, OSError]])
     return "failed", (f"{message}; " if message else "") + what
 
 
-def publish_run(folder: output.RunFolder, status: str, message: str, *, errors: list[tuple[str, OSError]],
-                frames: Callable[[], bool] | None = None, plot: Callable[[Path], Any] | None = None,
-                good: Mapping[str, Any] | None = None, results_kw: Mapping[str, Any] | None = None,
-                positions: Any = None) -> tuple[dict[str, str], str | None, str, str]:
+def publish_run(
+    folder: output.RunFolder,
+    status: str,
+    message: str,
+    *,
+    errors: list[tuple[str, OSError]],
+    frames: Callable[[], bool] | None = None,
+    plot: Callable[[Path], Any] | None = None,
+    good: Mapping[str, Any] | None = None,
+    results_kw: Mapping[str, Any] | None = None,
+    positions: Any = None,
+) -> tuple[dict[str, str], str | None, str, str]:
     """Stage a run's files into ``folder`` and commit them (the commit order of
     :class:`~tissuejax.output.RunFolder`); shared by the FEM and the long-element runners.
 
@@ -487,7 +497,7 @@ def publish_run(folder: output.RunFolder, status: str, message: str, *, errors: 
     if results_kw is not None:
         companions = {"frames": FILES["xdmf_data"], "xdmf": FILES["xdmf"], "state": FILES["state"]}
         run_files = {k: v for k, v in companions.items() if v in kinds.values()}
-        for pos in ([positions, None] if positions is not None else [None]):
+        for pos in [positions, None] if positions is not None else [None]:
             st, msg = _io_status(status, message, errors)
             try:
                 with folder.stage(FILES["results"]) as tmp:
@@ -515,14 +525,13 @@ def io_failure(folder: output.RunFolder, errors: Sequence[tuple[str, OSError]], 
     saved = []
     if "results" in files:
         without = any(w.startswith(f"the results ({FILES['results']} with positions") for w, _ in errors)
-        saved.append(f"{FILES['results']} (status \"failed\", {summary['frames']} frames{', without positions' if without else ''})")
+        saved.append(f'{FILES["results"]} (status "failed", {summary["frames"]} frames{", without positions" if without else ""})')
     if "state" in files:
         saved.append(f"{FILES['state']} (the last good state)")
     saved += [Path(files[k]).name for k in ("xdmf", "xdmf_data", "plot") if k in files]
     tail = f"saved in {folder.path}: {', '.join(saved)}" if saved else f"nothing could be saved in {folder.path}"
     more = f" (and {len(errors) - 1} more failure(s), listed in the results message)" if len(errors) > 1 else ""
-    return output.OutputError(f"{what} could not be written: {atomic.describe_os_error(err)}{more}; {tail}",
-                              code=atomic.os_errno(err), filename=err.filename, saved=files, summary=summary)
+    return output.OutputError(f"{what} could not be written: {atomic.describe_os_error(err)}{more}; {tail}", code=atomic.os_errno(err), filename=err.filename, saved=files, summary=summary)
 
 
 def untouched_tools(names: Sequence[str], forces: np.ndarray, X: np.ndarray) -> list[str]:
@@ -535,8 +544,7 @@ def untouched_tools(names: Sequence[str], forces: np.ndarray, X: np.ndarray) -> 
     lo, hi = np.round(X.min(axis=0), 6).tolist(), np.round(X.max(axis=0), 6).tolist()
     for i, name in enumerate(names):
         if not np.any(F[:, i]):
-            note = (f"tool {name!r} never touched the body: its force is 0 N in all {F.shape[0]} frames; check its trajectory "
-                    f"(start, direction, depth) against the body's bounding box {lo}..{hi} m")
+            note = f"tool {name!r} never touched the body: its force is 0 N in all {F.shape[0]} frames; check its trajectory (start, direction, depth) against the body's bounding box {lo}..{hi} m"
             warnings.warn(note, RuntimeWarning, stacklevel=3)
             notes.append(note)
     return notes
@@ -610,8 +618,9 @@ def run_scene(scene: Scene | Built, out_dir: str | os.PathLike, progress: bool =
     return summary
 
 
-def _write_outputs(built: Built, rec: Recorder, folder: output.RunFolder, status: str, message: str, good: Mapping[str, Any] | None,
-                   errors: list[tuple[str, OSError]]) -> tuple[dict[str, str], str | None, str, str]:
+def _write_outputs(
+    built: Built, rec: Recorder, folder: output.RunFolder, status: str, message: str, good: Mapping[str, Any] | None, errors: list[tuple[str, OSError]]
+) -> tuple[dict[str, str], str | None, str, str]:
     o = built.scene.output
     nt = len(built.tools)
 
@@ -627,13 +636,20 @@ def _write_outputs(built: Built, rec: Recorder, folder: output.RunFolder, status
     outputs: dict[str, Any] = {name: _stack(v) for name, v in rec.probes.items()}
     if built.scene.kind == "static":
         outputs["load_factor"] = np.asarray(rec.loads)
-    for name, (depth, force) in (rec.tool_curves().items() if rec.n_frames else []):
+    for name, (depth, force) in rec.tool_curves().items() if rec.n_frames else []:
         outputs[f"{name}_depth"], outputs[f"{name}_force"] = depth, force
     kw = None
     if o.hdf5:
-        kw = dict(times=np.asarray(rec.times), tool_forces=_stack(rec.tool_forces, (nt, 3)), tool_positions=_stack(rec.tool_positions, (nt, 3)),
-                  tool_names=[t.name for t in built.tools], solver_stats={k: np.asarray(v) for k, v in rec.stats.items()}, outputs=outputs,
-                  params=_params_tree(built.params), scene_text=built.scene.text)
+        kw = dict(
+            times=np.asarray(rec.times),
+            tool_forces=_stack(rec.tool_forces, (nt, 3)),
+            tool_positions=_stack(rec.tool_positions, (nt, 3)),
+            tool_names=[t.name for t in built.tools],
+            solver_stats={k: np.asarray(v) for k, v in rec.stats.items()},
+            outputs=outputs,
+            params=_params_tree(built.params),
+            scene_text=built.scene.text,
+        )
     plot = (lambda tmp: _plot(built, rec, tmp)) if o.plot and rec.n_frames >= 1 else None
     positions = _stack(rec.positions, (built.mesh.n_nodes, 3)) if o.hdf5 and o.positions else None
     return publish_run(folder, status, message, errors=errors, frames=frames, plot=plot, good=good, results_kw=kw, positions=positions)

@@ -37,11 +37,51 @@ from ..solvers import newton as _newton, options as _options
 from . import keys
 
 __all__ = [
-    "SceneFile", "SceneTable", "FEMBody", "SpringBody", "BeamMesh", "BoxMesh", "LayeredSlabMesh", "Layer", "ThighMesh",
-    "CylinderMesh", "MeshFile", "Box", "Material", "Region", "Springs", "Fixed", "Displacement", "Gravity", "Force",
-    "Pressure", "Contact", "Indent", "LinearMove", "Constant", "Keyframes", "Sphere", "Plane", "Capsule", "FlatPunch",
-    "BoxPunch", "Static", "Implicit", "Explicit", "ODE", "MeanDisplacement", "MaxDisplacement", "PointDisplacement",
-    "Reaction", "EnergyProbe", "Output", "validate", "validate_table", "json_schema", "keys_of", "to_toml",
+    "SceneFile",
+    "SceneTable",
+    "FEMBody",
+    "SpringBody",
+    "BeamMesh",
+    "BoxMesh",
+    "LayeredSlabMesh",
+    "Layer",
+    "ThighMesh",
+    "CylinderMesh",
+    "MeshFile",
+    "Box",
+    "Material",
+    "Region",
+    "Springs",
+    "Fixed",
+    "Displacement",
+    "Gravity",
+    "Force",
+    "Pressure",
+    "Contact",
+    "Indent",
+    "LinearMove",
+    "Constant",
+    "Keyframes",
+    "Sphere",
+    "Plane",
+    "Capsule",
+    "FlatPunch",
+    "BoxPunch",
+    "Static",
+    "Implicit",
+    "Explicit",
+    "ODE",
+    "MeanDisplacement",
+    "MaxDisplacement",
+    "PointDisplacement",
+    "Reaction",
+    "EnergyProbe",
+    "Output",
+    "validate",
+    "validate_table",
+    "json_schema",
+    "keys_of",
+    "to_toml",
 ]
 
 HERE = "\x00"
@@ -127,7 +167,7 @@ Times = field(keys.reals(_NONNEG), {"type": "array", "items": {"type": "number",
 def _components(v: Any, path: str) -> str:
     s = keys.string(v, path)
     if not s or any(c not in "xyz" for c in s) or len(set(s)) != len(s):
-        raise SceneError(f"{path} must be a non-empty subset of \"xyz\" (e.g. \"xyz\", \"z\", \"xy\"), got {s!r}")
+        raise SceneError(f'{path} must be a non-empty subset of "xyz" (e.g. "xyz", "z", "xy"), got {s!r}')
     return "".join(c for c in "xyz" if c in s)
 
 
@@ -147,13 +187,15 @@ def _beam_res(v: Any, path: str) -> str | tuple[int, ...]:
     return keys.int_vector(3)(v, path)
 
 
-BeamRes = field(_beam_res, {"anyOf": [{"enum": list(tmesh.BEAM_RESOLUTIONS)}, {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 3, "maxItems": 3}]}, Union[str, tuple[int, ...]])
+BeamRes = field(
+    _beam_res, {"anyOf": [{"enum": list(tmesh.BEAM_RESOLUTIONS)}, {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 3, "maxItems": 3}]}, Union[str, tuple[int, ...]]
+)
 
 
 def _explicit_dt(v: Any, path: str) -> float | str:
     if isinstance(v, str):
         if v != "auto":
-            raise SceneError(f"{path} must be a time step in seconds or \"auto\", got {v!r}")
+            raise SceneError(f'{path} must be a time step in seconds or "auto", got {v!r}')
         return v
     return keys.real(_POS)(v, path)
 
@@ -379,7 +421,11 @@ class MeshFile(Table):
 GENERATORS: dict[str, type[_Mesh]] = {"beam": BeamMesh, "box": BoxMesh, "layered_slab": LayeredSlabMesh, "thigh": ThighMesh, "cylinder": CylinderMesh}
 """generator name → its mesh table."""
 GENERATOR_FUNCTIONS: dict[str, Callable[..., tmesh.Mesh]] = {
-    "beam": tmesh.beam, "box": tmesh.box, "layered_slab": tmesh.layered_slab, "thigh": tmesh.thigh, "cylinder": tmesh.cylinder,
+    "beam": tmesh.beam,
+    "box": tmesh.box,
+    "layered_slab": tmesh.layered_slab,
+    "thigh": tmesh.thigh,
+    "cylinder": tmesh.cylinder,
 }
 
 
@@ -458,7 +504,7 @@ class FEMBody(_Body):
     @classmethod
     def _no_springs(cls, data: Any) -> Any:
         if isinstance(data, dict) and "springs" in data:
-            raise refuse(f"{_PATH}.springs is only used with model = \"springs\"")
+            raise refuse(f'{_PATH}.springs is only used with model = "springs"')
         return data
 
     @model_validator(mode="after")
@@ -518,7 +564,7 @@ class Ramped(Table):
     @model_validator(mode="after")
     def _ramp_time_needs_time(self):
         if self.ramp_time is not None and self.ramp != "time":
-            raise refuse(f"{_PATH}.ramp_time is only used with ramp = \"time\" (ramp is {self.ramp!r})")
+            raise refuse(f'{_PATH}.ramp_time is only used with ramp = "time" (ramp is {self.ramp!r})')
         return self
 
 
@@ -721,9 +767,11 @@ class _PrecondTable(Table):
 
 
 def _precond_table(name: str, cls: type) -> type[Table]:
-    return type(f"Precond_{name}", (_PrecondTable,), {"__annotations__": {"type": Literal[name]}, "type": name,
-                                                       "__doc__": (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else name,
-                                                       "__module__": __name__})
+    return type(
+        f"Precond_{name}",
+        (_PrecondTable,),
+        {"__annotations__": {"type": Literal[name]}, "type": name, "__doc__": (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else name, "__module__": __name__},
+    )
 
 
 class LaggedFactorTable(Table):
@@ -734,9 +782,7 @@ class LaggedFactorTable(Table):
     corotate: Bool = True
 
 
-PRECOND_TABLES: dict[str, type[Table]] = {
-    name: (LaggedFactorTable if cls is _options.LaggedFactor else _precond_table(name, cls)) for name, cls in _options.PRECONDITIONERS.items()
-}
+PRECOND_TABLES: dict[str, type[Table]] = {name: (LaggedFactorTable if cls is _options.LaggedFactor else _precond_table(name, cls)) for name, cls in _options.PRECONDITIONERS.items()}
 PrecondTable = tagged_union("type", PRECOND_TABLES)
 PrecondName = field(lambda v, p: keys.choice(tuple(_options.PRECONDITIONERS))(v, p), {"type": "string", "enum": list(_options.PRECONDITIONERS)}, str)
 """A preconditioner name: the registry is read when the value is checked, so a class registered
@@ -850,8 +896,7 @@ class _Newton(Table):
         if isinstance(self.linear, Table):
             flat = [k for k in _LINEAR_FLAT_KEYS if getattr(self, k) is not None]
             if flat:
-                raise refuse(f"{_PATH}.{flat[0]}: with a linear = {{type = ...}} table, give the inner solver's settings inside it "
-                             f"(e.g. linear = {{type = \"cg\", precond = \"lu\", rtol = 1e-6}})")
+                raise refuse(f'{_PATH}.{flat[0]}: with a linear = {{type = ...}} table, give the inner solver\'s settings inside it (e.g. linear = {{type = "cg", precond = "lu", rtol = 1e-6}})')
         try:
             self.newton_options()
         except ValueError as err:
@@ -969,8 +1014,11 @@ class EnergyProbe(Table):
 
 
 PROBES: dict[str, type[Table]] = {
-    "mean_displacement": MeanDisplacement, "max_displacement": MaxDisplacement, "point_displacement": PointDisplacement,
-    "reaction": Reaction, "energy": EnergyProbe,
+    "mean_displacement": MeanDisplacement,
+    "max_displacement": MaxDisplacement,
+    "point_displacement": PointDisplacement,
+    "reaction": Reaction,
+    "energy": EnergyProbe,
 }
 Probe = tagged_union("type", PROBES)
 
@@ -1033,7 +1081,6 @@ class SceneFile(Table):
         return self
 
 
-
 # ========================================================================================
 # Validation with tissuejax's messages
 def _path(loc: tuple) -> str:
@@ -1079,7 +1126,7 @@ def _message(err: Mapping[str, Any], base: str = "") -> str:
         if ctx.get("what") == "generator_or_file" and key in value and "file" in value:
             return f"{path}: give either generator = ... or file = ..., not both"
         if ctx.get("what") == "generator_or_file" and key not in value:
-            return f"{path} needs generator = one of {', '.join(repr(g) for g in ctx['choices'])}, or file = \"path\""
+            return f'{path} needs generator = one of {", ".join(repr(g) for g in ctx["choices"])}, or file = "path"'
         if key not in value:
             return f"{path}.{key} is required: one of {', '.join(repr(c) for c in ctx['choices'])}"
         return keys.choice_message(f"{path}.{key}", value[key], ctx["choices"])
@@ -1088,7 +1135,7 @@ def _message(err: Mapping[str, Any], base: str = "") -> str:
     if typ == "tissuejax_selector":
         return f"{path} must be a node-set name (string) or a box {{min = [...], max = [...]}}, got {keys.show(value)}"
     if typ == "missing":
-        hint = ": a node-set name, \"all\", \"surface\" or a box {min = [x, y, z], max = [x, y, z]}" if path.endswith("nodes") else ""
+        hint = ': a node-set name, "all", "surface" or a box {min = [x, y, z], max = [x, y, z]}' if path.endswith("nodes") else ""
         gen = next((p[1:] for p in reversed(err["loc"]) if isinstance(p, str) and p.startswith(_TAG)), None)
         if gen in GENERATORS and path.split(".")[-1] in keys_of(GENERATORS[gen]):
             hint = f" for generator {gen!r}"

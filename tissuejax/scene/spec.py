@@ -407,8 +407,14 @@ def _body_spec(b: Any, i: int) -> BodySpec:
         s = b.springs or schema.Springs()
         spr = SpringSpec(k=s.k, c=s.c, extra=tuple((key, getattr(s, key)) for key in SPRING_LAW_PARAMS.get(b.law, ())))
     return BodySpec(
-        name=b.name or f"body{i}", mesh=_mesh_spec(b.mesh, f"{path}.mesh"), model=b.model, law=b.law,
-        material=_material_spec(b.material, f"{path}.material"), springs=spr, dtype=b.dtype, path=path,
+        name=b.name or f"body{i}",
+        mesh=_mesh_spec(b.mesh, f"{path}.mesh"),
+        model=b.model,
+        law=b.law,
+        material=_material_spec(b.material, f"{path}.material"),
+        springs=spr,
+        dtype=b.dtype,
+        path=path,
     )
 
 
@@ -535,11 +541,11 @@ def _cross_check(scene: Scene) -> None:
     if s.type == "ode":
         for tl in scene.tools:
             if tl.trajectory.type != "constant":
-                raise SceneError(f"{tl.path}.trajectory: an ode scene keeps the parameters fixed, so tools cannot move; use solver.type = \"implicit\" or \"explicit\", or a constant trajectory")
+                raise SceneError(f'{tl.path}.trajectory: an ode scene keeps the parameters fixed, so tools cannot move; use solver.type = "implicit" or "explicit", or a constant trajectory')
         for ld in list(scene.loads) + ([scene.gravity] if scene.gravity else []):
             if ld.ramp.kind == "time":
                 where = getattr(ld, "path", "[gravity]")
-                raise SceneError(f"{where}.ramp = \"time\" is not supported by an ode scene (its loads are constant); use solver.type = \"implicit\"")
+                raise SceneError(f'{where}.ramp = "time" is not supported by an ode scene (its loads are constant); use solver.type = "implicit"')
 
 
 def from_model(m: schema.SceneFile, *, text: str = "", base_dir: str | os.PathLike = ".", default_name: str = "scene") -> Scene:
@@ -674,5 +680,3 @@ def builtin_path(name: str) -> Path:
 def builtin(name: str, overrides: Sequence[str] = ()) -> Scene:
     """Load the built-in scene ``name`` (see :func:`list_builtin`) with optional overrides."""
     return load_scene(builtin_path(name), overrides)
-
-

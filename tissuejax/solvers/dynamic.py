@@ -40,8 +40,15 @@ from . import system as sysm
 from .newton import Newton
 
 __all__ = [
-    "State", "initial_state", "ImplicitOptions", "implicit_step", "explicit_step", "stable_time_step",
-    "check_time_step", "rollout", "TimeStepError",
+    "State",
+    "initial_state",
+    "ImplicitOptions",
+    "implicit_step",
+    "explicit_step",
+    "stable_time_step",
+    "check_time_step",
+    "rollout",
+    "TimeStepError",
 ]
 
 
@@ -131,9 +138,11 @@ def explicit_step(system, params, state: State, h, x_fixed=None, *, alpha=0.0, b
     free = sysm.free_mask(system, x0.dtype)
     minv = jnp.where(system.mass > 0, 1.0 / jnp.where(system.mass > 0, system.mass, 1.0), 0.0)[:, None]
     # a free node without mass has no explicit update (it would be frozen silently): raise instead
-    minv = eqx.error_if(minv, jnp.any((free > 0) & ~(system.mass[:, None] > 0)),
-                        "explicit integration needs a positive mass at every free node (a free node has mass <= 0); "
-                        "fix the density / lumped masses, hold the node (fixed), or use implicit Euler")
+    minv = eqx.error_if(
+        minv,
+        jnp.any((free > 0) & ~(system.mass[:, None] > 0)),
+        "explicit integration needs a positive mass at every free node (a free node has mass <= 0); fix the density / lumped masses, hold the node (fixed), or use implicit Euler",
+    )
     a = free * minv * _forces(system, params, x0, v0, alpha, beta)
     v1 = v0 + h * a
     x1 = x0 + h * (v1 if scheme == "symplectic" else v0)
@@ -189,8 +198,7 @@ def check_time_step(h: float, h_stable: float, *, scheme: str = "symplectic", ac
         msg = "forward Euler is unconditionally unstable for undamped oscillations; use scheme='symplectic' or implicit Euler"
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
     if h > h_stable:
-        msg = (f"explicit time step {h:.3g} s exceeds the stability bound 2/omega_max = {h_stable:.3g} s; "
-               f"use dt <= {0.9 * h_stable:.3g} s or implicit Euler (unconditionally stable)")
+        msg = f"explicit time step {h:.3g} s exceeds the stability bound 2/omega_max = {h_stable:.3g} s; use dt <= {0.9 * h_stable:.3g} s or implicit Euler (unconditionally stable)"
         if action == "raise":
             raise TimeStepError(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=2)

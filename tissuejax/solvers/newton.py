@@ -110,7 +110,7 @@ class Newton:
 
     @property
     def operator(self) -> str:
-        """"assembled", or "matrix_free" (CG with Hessian–vector products)."""
+        """ "assembled", or "matrix_free" (CG with Hessian–vector products)."""
         return "assembled" if self.linear.assembled else "matrix_free"
 
     @property
@@ -138,10 +138,26 @@ class Newton:
 
 
 FLAT_DEFAULTS: dict[str, Any] = {
-    "method": "newton", "refresh": 5, "linear": "cg", "precond": "block_jacobi", "operator": "assembled", "max_iter": 20,
-    "rtol": 1e-6, "atol": 1e-10, "lin_rtol": 1e-6, "lin_maxiter": 1000, "forcing": False, "sor_omega": 1.5, "omega": 1.0,
-    "omega_min": 1.0 / 16.0, "line_search": True, "project": "auto", "armijo": 1e-4, "tangent_rtol": 1e-10,
-    "lu_refresh_iters": 20, "lu_corotate": True,
+    "method": "newton",
+    "refresh": 5,
+    "linear": "cg",
+    "precond": "block_jacobi",
+    "operator": "assembled",
+    "max_iter": 20,
+    "rtol": 1e-6,
+    "atol": 1e-10,
+    "lin_rtol": 1e-6,
+    "lin_maxiter": 1000,
+    "forcing": False,
+    "sor_omega": 1.5,
+    "omega": 1.0,
+    "omega_min": 1.0 / 16.0,
+    "line_search": True,
+    "project": "auto",
+    "armijo": 1e-4,
+    "tangent_rtol": 1e-10,
+    "lu_refresh_iters": 20,
+    "lu_corotate": True,
 }
 """The flat keywords of :func:`NewtonOptions` and their defaults."""
 
@@ -253,7 +269,6 @@ def _operator(opts, system, params, load, quad, x, values):
     return mv
 
 
-
 _lazy_cond = linear.lazy_cond  # (defined with the inner solvers; see its docstring)
 
 
@@ -305,9 +320,16 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
     n = opts.max_iter
     nan_vec = jnp.full((n + 1,), jnp.nan, dt)
     st = _State(
-        x=x, k=jnp.asarray(0, jnp.int32), values=values0, res=r0, res_prev=r0,
-        hist=nan_vec.at[0].set(r0), inner=jnp.zeros((n,), jnp.int32), steps=jnp.zeros((n,), dt),
-        neg=jnp.asarray(0, jnp.int32), status=jnp.where(jnp.isfinite(r0), jnp.where(r0 <= tol, 0, 1), 2).astype(jnp.int32),
+        x=x,
+        k=jnp.asarray(0, jnp.int32),
+        values=values0,
+        res=r0,
+        res_prev=r0,
+        hist=nan_vec.at[0].set(r0),
+        inner=jnp.zeros((n,), jnp.int32),
+        steps=jnp.zeros((n,), dt),
+        neg=jnp.asarray(0, jnp.int32),
+        status=jnp.where(jnp.isfinite(r0), jnp.where(r0 <= tol, 0, 1), 2).astype(jnp.int32),
         done=(r0 <= tol) | ~jnp.isfinite(r0),
         factor=jnp.asarray(-1 if factor is None else factor, jnp.int32),
         last_inner=jnp.asarray(0, jnp.int32),
@@ -334,7 +356,9 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         idle = s.done
         if assembled:
             refresh = ((opts.method == "newton") | (s.k % opts.refresh == 0)) & ~idle
-            values = _lazy_cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
+            values = (
+                _lazy_cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
+            )
         else:
             values = s.values
         matvec = _operator(opts, system, params, load, quad, x, values)
@@ -423,11 +447,22 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         g_keep = jnp.where(finite, g_new, g)
         phi_keep = jnp.where(finite, phi_new, phi0)
         return _State(
-            x=x_keep, k=s.k + 1, values=values, res=jnp.where(finite, r_new, s.res), res_prev=s.res,
-            hist=s.hist.at[s.k + 1].set(r_new), inner=s.inner.at[s.k].set(info.iterations),
-            steps=s.steps.at[s.k].set(a), neg=s.neg + info.negative_curvature.astype(jnp.int32) + bad_dir.astype(jnp.int32),
-            status=status, done=conv | ~finite | (~ls_ok & opts.line_search),
-            factor=handle, last_inner=info.iterations, g=g_keep, phi=phi_keep, x_ref=x_ref,
+            x=x_keep,
+            k=s.k + 1,
+            values=values,
+            res=jnp.where(finite, r_new, s.res),
+            res_prev=s.res,
+            hist=s.hist.at[s.k + 1].set(r_new),
+            inner=s.inner.at[s.k].set(info.iterations),
+            steps=s.steps.at[s.k].set(a),
+            neg=s.neg + info.negative_curvature.astype(jnp.int32) + bad_dir.astype(jnp.int32),
+            status=status,
+            done=conv | ~finite | (~ls_ok & opts.line_search),
+            factor=handle,
+            last_inner=info.iterations,
+            g=g_keep,
+            phi=phi_keep,
+            x_ref=x_ref,
         )
 
     s = jax.lax.while_loop(cond, body, st)

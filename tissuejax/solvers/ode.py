@@ -81,6 +81,14 @@ def simulate_ode(
     saveat = diffrax.SaveAt(ts=jnp.asarray(ts)) if ts is not None else diffrax.SaveAt(t1=True)
     kw = {} if adjoint is None else {"adjoint": adjoint}
     return diffrax.diffeqsolve(
-        term, solver, t0=t0, t1=t1, dt0=dt0, y0=(x0, v0), saveat=saveat,
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), max_steps=max_steps, **kw,
+        term,
+        solver,
+        t0=t0,
+        t1=t1,
+        dt0=dt0,
+        y0=(x0, v0),
+        saveat=saveat,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps,
+        **kw,
     )

@@ -33,8 +33,20 @@ from typing import Any, Callable, ClassVar
 from ..linalg import linear, sparse
 
 __all__ = [
-    "LinearSolver", "CG", "SOR", "Direct", "Preconditioner", "Identity", "Jacobi", "BlockJacobi", "AMG", "LaggedFactor",
-    "LINEAR_SOLVERS", "PRECONDITIONERS", "register_linear_solver", "register_preconditioner",
+    "LinearSolver",
+    "CG",
+    "SOR",
+    "Direct",
+    "Preconditioner",
+    "Identity",
+    "Jacobi",
+    "BlockJacobi",
+    "AMG",
+    "LaggedFactor",
+    "LINEAR_SOLVERS",
+    "PRECONDITIONERS",
+    "register_linear_solver",
+    "register_preconditioner",
 ]
 
 
@@ -106,8 +118,7 @@ class LaggedFactor(Preconditioner):
     corotate: bool = True
 
     def __post_init__(self):
-        _check(isinstance(self.refresh_iters, int) and self.refresh_iters >= 0, "LaggedFactor",
-               f"refresh_iters must be >= 0 (refactor after a CG solve longer than this), got {self.refresh_iters!r}")
+        _check(isinstance(self.refresh_iters, int) and self.refresh_iters >= 0, "LaggedFactor", f"refresh_iters must be >= 0 (refactor after a CG solve longer than this), got {self.refresh_iters!r}")
         _check(isinstance(self.corotate, bool), "LaggedFactor", f"corotate must be True or False, got {self.corotate!r}")
 
     def make(self, pattern, values, amg=None, *, components: bool = False) -> Callable:

@@ -149,7 +149,9 @@ def solve_static(
             raise SolverError(msg, state={"t": s, "x": np.asarray(x), "step": len(loads)}, info=info)
         ds = ds / 2.0
     return StaticResult(
-        x=x, loads=loads, infos=infos,
+        x=x,
+        loads=loads,
+        infos=infos,
         newton_iterations=int(sum(int(i.iterations) for i in infos)),
         inner_iterations=int(sum(int(np.sum(i.inner_iterations)) for i in infos)),
     )

@@ -55,19 +55,26 @@ _DYN = (("implicit_bw", DYN_TOLS), ("implicit_newton", DYN_TOLS), ("explicit_sym
 _SOLVER_STUDY = ("ms_linear", "fem_neohookean")
 _BEAM_PLAN = (
     ("coarse", "static_newton_direct", (1e-6,)),
-    ("base", "static_newton_direct", (1e-6,)), ("base", "static_newton_cg", (1e-6,)), ("base", "explicit_symplectic", DYN_TOLS),
+    ("base", "static_newton_direct", (1e-6,)),
+    ("base", "static_newton_cg", (1e-6,)),
+    ("base", "explicit_symplectic", DYN_TOLS),
     # the seed's solver families, measured on two models (one spring, one FEM)
-    ("base", "static_newton_sor", (1e-6,), _SOLVER_STUDY), ("base", "static_modified_cg", (1e-6,), _SOLVER_STUDY),
-    ("base", "implicit_bw", DYN_TOLS, _SOLVER_STUDY), ("base", "implicit_newton", DYN_TOLS, _SOLVER_STUDY),
+    ("base", "static_newton_sor", (1e-6,), _SOLVER_STUDY),
+    ("base", "static_modified_cg", (1e-6,), _SOLVER_STUDY),
+    ("base", "implicit_bw", DYN_TOLS, _SOLVER_STUDY),
+    ("base", "implicit_newton", DYN_TOLS, _SOLVER_STUDY),
 )
 _INDENT_PLAN = (
     ("coarse", "static_newton_direct", (1e-6,)),
-    ("base", "static_newton_direct", (1e-6,)), ("base", "static_newton_cg", (1e-6,)),
-    ("base", "implicit_bw", DYN_TOLS), ("base", "explicit_symplectic", DYN_TOLS),
+    ("base", "static_newton_direct", (1e-6,)),
+    ("base", "static_newton_cg", (1e-6,)),
+    ("base", "implicit_bw", DYN_TOLS),
+    ("base", "explicit_symplectic", DYN_TOLS),
 )
 _THIGH_PLAN = (
     ("coarse", "static_newton_direct", (1e-6,)),
-    ("base", "static_newton_direct", (1e-6,)), ("base", "explicit_symplectic", DYN_TOLS),
+    ("base", "static_newton_direct", (1e-6,)),
+    ("base", "explicit_symplectic", DYN_TOLS),
 )
 
 FULL = StudyConfig(
@@ -166,7 +173,9 @@ def _reference(scene, res, cache_dir, n_inc, log, solver, tol, law) -> dict:
     if not r.converged and not r.extra.get("rel_residual", 1.0) <= 1e-7:
         raise RuntimeError(f"the reference solve of {scene} at {prob.res} did not converge: {r.status} {r.message}")
     obs = problems.observable(prob, r.x)
-    log(f"reference {scene} {prob.res}: {prob.n_nodes} nodes, observable {obs:.6g}, {r.iterations} Newton iterations, wall {r.wall_s:.2f} s (+{r.compile_s:.1f} s compile), total {time.perf_counter() - t0:.1f} s")
+    log(
+        f"reference {scene} {prob.res}: {prob.n_nodes} nodes, observable {obs:.6g}, {r.iterations} Newton iterations, wall {r.wall_s:.2f} s (+{r.compile_s:.1f} s compile), total {time.perf_counter() - t0:.1f} s"
+    )
     if path is not None:
         _atomic_save_npz(path, x=r.x, obs=obs, wall_s=r.wall_s, iterations=r.iterations)
     return {"problem": prob, "x": r.x, "obs": obs, "wall_s": r.wall_s, "iterations": r.iterations, "cached": False, "law": law}
@@ -175,23 +184,47 @@ def _reference(scene, res, cache_dir, n_inc, log, solver, tol, law) -> dict:
 def closed_form_note(scene: str, ref_obs: float) -> dict:
     """The closed-form check of a scene's reference (module docstring)."""
     if scene == "beam_sag":
-        return {"closed_form": "BENCHMARKS S1 r2 NH tip (jax-fem)", "value": BENCH_S1_TIP, "ref_rel_dev": abs(ref_obs - BENCH_S1_TIP) / abs(BENCH_S1_TIP),
-                "note": "not a continuum closed form: EB theory (0.0736 m) is far outside small strain"}
+        return {
+            "closed_form": "BENCHMARKS S1 r2 NH tip (jax-fem)",
+            "value": BENCH_S1_TIP,
+            "ref_rel_dev": abs(ref_obs - BENCH_S1_TIP) / abs(BENCH_S1_TIP),
+            "note": "not a continuum closed form: EB theory (0.0736 m) is far outside small strain",
+        }
     if scene == "slab_sphere":
         lo = sneddon_sphere_force(10e3, 0.45, 0.005, problems.SLAB_DEPTH)
         hi = sneddon_sphere_force(100e3, 0.45, 0.005, problems.SLAB_DEPTH)
-        return {"closed_form": "Sneddon sphere on a half-space, E = 10 kPa / 100 kPa", "value": [lo, hi], "inside": bool(lo <= ref_obs <= hi),
-                "note": "Hertz does not apply: layered slab (2 mm skin 10x stiffer), d/R = 0.4, finite thickness; only a bracket"}
+        return {
+            "closed_form": "Sneddon sphere on a half-space, E = 10 kPa / 100 kPa",
+            "value": [lo, hi],
+            "inside": bool(lo <= ref_obs <= hi),
+            "note": "Hertz does not apply: layered slab (2 mm skin 10x stiffer), d/R = 0.4, finite thickness; only a bracket",
+        }
     return {"closed_form": None, "note": "no closed form (curved finite body, capsule probe, rigid core)"}
 
 
 def _row(prob, solver, res_label, r: runners.RunResult, ref: dict, omega1) -> dict:
     row = {
-        "scene": prob.scene, "model": prob.model, "solver": solver, "res": res_label, "n_nodes": prob.n_nodes,
-        "tol": r.extra.get("tol", None), "status": r.status, "converged": r.converged,
-        "wall_s": r.wall_s, "compile_s": r.compile_s, "iterations": r.iterations, "inner": r.inner, "steps": r.steps,
-        "dt": r.extra.get("dt"), "alpha": r.extra.get("alpha"), "message": r.message,
-        "obs": np.nan, "obs_ref": ref["obs"], "err_obs": np.nan, "err_l2": np.nan, "err_max": np.nan,
+        "scene": prob.scene,
+        "model": prob.model,
+        "solver": solver,
+        "res": res_label,
+        "n_nodes": prob.n_nodes,
+        "tol": r.extra.get("tol", None),
+        "status": r.status,
+        "converged": r.converged,
+        "wall_s": r.wall_s,
+        "compile_s": r.compile_s,
+        "iterations": r.iterations,
+        "inner": r.inner,
+        "steps": r.steps,
+        "dt": r.extra.get("dt"),
+        "alpha": r.extra.get("alpha"),
+        "message": r.message,
+        "obs": np.nan,
+        "obs_ref": ref["obs"],
+        "err_obs": np.nan,
+        "err_l2": np.nan,
+        "err_max": np.nan,
     }
     if r.x is not None and np.all(np.isfinite(r.x)):
         X = np.asarray(prob.built.x_rest)
@@ -221,9 +254,29 @@ def lem_row(scene: str, res: str, ref: dict) -> dict:
     from .. import lem
 
     prob = problems.make_problem(scene, "fem_linear", res)
-    row = {"scene": scene, "model": "lem", "solver": "lem_static_schur", "res": prob.res, "n_nodes": 0, "tol": None, "status": "error", "converged": False,
-           "wall_s": np.nan, "compile_s": np.nan, "iterations": 0, "inner": 0, "steps": 1, "dt": None, "alpha": None, "message": "",
-           "obs": np.nan, "obs_ref": ref["obs"], "err_obs": np.nan, "err_l2": np.nan, "err_max": np.nan}
+    row = {
+        "scene": scene,
+        "model": "lem",
+        "solver": "lem_static_schur",
+        "res": prob.res,
+        "n_nodes": 0,
+        "tol": None,
+        "status": "error",
+        "converged": False,
+        "wall_s": np.nan,
+        "compile_s": np.nan,
+        "iterations": 0,
+        "inner": 0,
+        "steps": 1,
+        "dt": None,
+        "alpha": None,
+        "message": "",
+        "obs": np.nan,
+        "obs_ref": ref["obs"],
+        "err_obs": np.nan,
+        "err_l2": np.nan,
+        "err_max": np.nan,
+    }
     try:
         t0 = time.perf_counter()
         if scene == "slab_sphere":
@@ -252,9 +305,18 @@ def lem_row(scene: str, res: str, ref: dict) -> dict:
             obs = float(np.mean(u[tip, 2]))
         else:
             obs = float(-np.dot(np.asarray(sol.tool_force), prob.tool.direction))
-        row.update(n_nodes=int(Xs.shape[0]), status="converged", converged=True, wall_s=t2 - t1, compile_s=t1 - t0, obs=obs,
-                   err_obs=abs(obs - ref["obs"]) / abs(ref["obs"]), err_l2=l2, err_max=mx,
-                   message=f"{int(np.asarray(body.area).shape[0])} long elements, spacing {sp * 1e3:.2f} mm, {int(np.sum(np.asarray(sol.contact)))} in contact")
+        row.update(
+            n_nodes=int(Xs.shape[0]),
+            status="converged",
+            converged=True,
+            wall_s=t2 - t1,
+            compile_s=t1 - t0,
+            obs=obs,
+            err_obs=abs(obs - ref["obs"]) / abs(ref["obs"]),
+            err_l2=l2,
+            err_max=mx,
+            message=f"{int(np.asarray(body.area).shape[0])} long elements, spacing {sp * 1e3:.2f} mm, {int(np.sum(np.asarray(sol.contact)))} in contact",
+        )
     except Exception as err:  # noqa: BLE001
         row["message"] = f"{type(err).__name__}: {str(err).splitlines()[0][:240] if str(err) else ''}"
     return row
@@ -263,9 +325,17 @@ def lem_row(scene: str, res: str, ref: dict) -> dict:
 def _write_partial(rows, refs, config, out, t_start) -> None:
     from . import report
 
-    meta = {"config": config.name, "platform": platform.platform(), "cpu_count": os.cpu_count(), "jax_version": __import__("jax").__version__,
-            "total_s": time.perf_counter() - t_start, "lem": dict(zip(("available", "note"), lem_available())), "references": refs,
-            "load_note": "2-core machine shared with other jobs during the run: wall times are pessimistic and noisy", "partial": True}
+    meta = {
+        "config": config.name,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "jax_version": __import__("jax").__version__,
+        "total_s": time.perf_counter() - t_start,
+        "lem": dict(zip(("available", "note"), lem_available())),
+        "references": refs,
+        "load_note": "2-core machine shared with other jobs during the run: wall times are pessimistic and noisy",
+        "partial": True,
+    }
     report.write_error_runtime(rows, meta, out)
 
 
@@ -282,9 +352,16 @@ def run_study(config: StudyConfig, out_dir: str | os.PathLike = "tissuejax-studi
     t_start = time.perf_counter()
     for scene in config.scenes:
         ref = reference(scene, config.ref[scene], out, config.n_inc[scene], log, config.ref_solver, config.ref_tol)
-        refs[scene] = {"res": ref["problem"].res, "n_nodes": ref["problem"].n_nodes, "obs": ref["obs"], "wall_s": ref["wall_s"], "law": ref["law"],
-                       "fallback": ref.get("fallback"),
-                       "iterations": ref["iterations"], **closed_form_note(scene, ref["obs"])}
+        refs[scene] = {
+            "res": ref["problem"].res,
+            "n_nodes": ref["problem"].n_nodes,
+            "obs": ref["obs"],
+            "wall_s": ref["wall_s"],
+            "law": ref["law"],
+            "fallback": ref.get("fallback"),
+            "iterations": ref["iterations"],
+            **closed_form_note(scene, ref["obs"]),
+        }
         for model in config.models:
             by_res: dict = {}
             plan = config.plan[scene] if isinstance(config.plan, dict) else config.plan
@@ -317,8 +394,13 @@ def run_study(config: StudyConfig, out_dir: str | os.PathLike = "tissuejax-studi
             _write_partial(rows, refs, config, out, t_start)
     lem_ok, lem_msg = lem_available() if with_lem else (False, "LEM rows not requested")
     meta = {
-        "config": config.name, "platform": platform.platform(), "cpu_count": os.cpu_count(), "jax_version": __import__("jax").__version__,
-        "total_s": time.perf_counter() - t_start, "lem": {"available": lem_ok, "note": lem_msg}, "references": refs,
+        "config": config.name,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "jax_version": __import__("jax").__version__,
+        "total_s": time.perf_counter() - t_start,
+        "lem": {"available": lem_ok, "note": lem_msg},
+        "references": refs,
         "load_note": "2-core machine shared with other jobs during the run: wall times are pessimistic and noisy",
     }
     paths = report.write_error_runtime(rows, meta, out)

@@ -91,7 +91,9 @@ def scene_dict(scene: str, res: Any, model: str = "fem_neohookean") -> dict:
     if scene == "slab_sphere":
         nxy, nt, ns = res
         body["mesh"] = {
-            "generator": "layered_slab", "size_xy": [0.03, 0.03], "n_xy": [nxy, nxy],
+            "generator": "layered_slab",
+            "size_xy": [0.03, 0.03],
+            "n_xy": [nxy, nxy],
             "layers": [{"name": "tissue", "thickness": 0.018, "cells": nt}, {"name": "skin", "thickness": 0.002, "cells": ns}],
         }
         body["material"] = {"nu": 0.45, "rho": 1050.0, "regions": {"tissue": {"E": 10e3}, "skin": {"E": 100e3}}}
@@ -99,27 +101,36 @@ def scene_dict(scene: str, res: Any, model: str = "fem_neohookean") -> dict:
             "scene": {"name": "slab_sphere", "kind": "quasistatic"},
             "body": [body],
             "constraint": [{"type": "fixed", "nodes": "bottom"}],
-            "tool": [{
-                "name": "sphere", "shape": "sphere", "radius": 0.005,
-                "contact": {"stiffness": 3e8, "eps": 5e-5, "area_weighted": True},
-                "trajectory": {"type": "indent", "start": [0.015, 0.015, 0.025], "direction": [0.0, 0.0, -1.0], "depth": SLAB_DEPTH, "t_load": 1.0, "t_unload": 0.0},
-            }],
+            "tool": [
+                {
+                    "name": "sphere",
+                    "shape": "sphere",
+                    "radius": 0.005,
+                    "contact": {"stiffness": 3e8, "eps": 5e-5, "area_weighted": True},
+                    "trajectory": {"type": "indent", "start": [0.015, 0.015, 0.025], "direction": [0.0, 0.0, -1.0], "depth": SLAB_DEPTH, "t_load": 1.0, "t_unload": 0.0},
+                }
+            ],
             "solver": {"type": "static"},
         }
     if scene == "thigh_probe":
         nc, ntis, nz = res
-        body["mesh"] = {"generator": "thigh", "bone_radius": 0.015, "outer_radius": 0.075, "length": 0.10, "skin_thickness": 0.002,
-                        "n_core": nc, "n_tissue": ntis, "n_z": nz, "include_bone": False}
+        body["mesh"] = {"generator": "thigh", "bone_radius": 0.015, "outer_radius": 0.075, "length": 0.10, "skin_thickness": 0.002, "n_core": nc, "n_tissue": ntis, "n_z": nz, "include_bone": False}
         body["material"] = {"nu": 0.45, "rho": 1050.0, "regions": {"tissue": {"E": 20e3}, "skin": {"E": 100e3}}}
         return {
             "scene": {"name": "thigh_probe", "kind": "quasistatic"},
             "body": [body],
             "constraint": [{"type": "fixed", "nodes": "bone"}],
-            "tool": [{
-                "name": "probe", "shape": "capsule", "radius": 0.010, "length": 0.040, "axis": [0.0, 1.0, 0.0],
-                "contact": {"stiffness": 1e8, "eps": 2e-4},
-                "trajectory": {"type": "indent", "start": [0.085, 0.0, 0.05], "direction": [-1.0, 0.0, 0.0], "depth": THIGH_DEPTH, "t_load": 1.0, "t_unload": 0.0},
-            }],
+            "tool": [
+                {
+                    "name": "probe",
+                    "shape": "capsule",
+                    "radius": 0.010,
+                    "length": 0.040,
+                    "axis": [0.0, 1.0, 0.0],
+                    "contact": {"stiffness": 1e8, "eps": 2e-4},
+                    "trajectory": {"type": "indent", "start": [0.085, 0.0, 0.05], "direction": [-1.0, 0.0, 0.0], "depth": THIGH_DEPTH, "t_load": 1.0, "t_unload": 0.0},
+                }
+            ],
             "solver": {"type": "static"},
         }
     raise ValueError(f"unknown study scene {scene!r}; scenes: {list(SCENES)}")

@@ -23,8 +23,29 @@ from . import metrics
 
 __all__ = ["write_text", "write_csv", "markdown_table", "write_error_runtime", "write_stability", "read_rows", "regenerate", "pareto_rows", "primary_error", "seed_comparison", "SEED_TABLE"]
 
-CSV_COLUMNS = ["scene", "model", "solver", "res", "n_nodes", "tol", "status", "converged", "wall_s", "compile_s", "iterations", "inner", "steps",
-               "dt", "alpha", "obs", "obs_ref", "err_obs", "err_l2", "err_max", "message"]
+CSV_COLUMNS = [
+    "scene",
+    "model",
+    "solver",
+    "res",
+    "n_nodes",
+    "tol",
+    "status",
+    "converged",
+    "wall_s",
+    "compile_s",
+    "iterations",
+    "inner",
+    "steps",
+    "dt",
+    "alpha",
+    "obs",
+    "obs_ref",
+    "err_obs",
+    "err_l2",
+    "err_max",
+    "message",
+]
 
 # SPEC §9 numeric version (good = 3, fair = 2, poor = 1)
 SEED_TABLE = {
@@ -155,19 +176,29 @@ def seed_comparison(rows: Sequence[dict]) -> tuple[list[dict], str]:
             acc = min(fr, key=lambda r: r["err_obs"] if math.isfinite(r["err_obs"]) else np.inf)
             nl = [r for r in fr if r["model"] not in ("fem_neohookean",)]
             acc_nonref = min(nl, key=lambda r: r["err_obs"] if math.isfinite(r["err_obs"]) else np.inf) if nl else None
-            out.append({"scene": sc, "family": fam, "fastest_s": fast["wall_s"], "fastest": f"{fast['model']} / {fast['solver']}",
-                        "best_err": acc["err_obs"], "best": f"{acc['model']} / {acc['solver']}",
-                        "best_err_not_ref_law": acc_nonref["err_obs"] if acc_nonref else np.nan,
-                        "best_not_ref_law": f"{acc_nonref['model']}" if acc_nonref else ""})
+            out.append(
+                {
+                    "scene": sc,
+                    "family": fam,
+                    "fastest_s": fast["wall_s"],
+                    "fastest": f"{fast['model']} / {fast['solver']}",
+                    "best_err": acc["err_obs"],
+                    "best": f"{acc['model']} / {acc['solver']}",
+                    "best_err_not_ref_law": acc_nonref["err_obs"] if acc_nonref else np.nan,
+                    "best_not_ref_law": f"{acc_nonref['model']}" if acc_nonref else "",
+                }
+            )
     lines = []
     for sc in scenes:
         d = {r["family"]: r for r in out if r["scene"] == sc}
         if "MS" in d and "FEM" in d:
             ratio = d["FEM"]["fastest_s"] / d["MS"]["fastest_s"]
-            lines.append(f"- {sc}: fastest FEM run / fastest MS run = {ratio:.2g} "
-                         f"({'MS faster: agrees with MS ++ / FEM −' if ratio > 1.5 else 'no clear speed advantage of MS: disagrees with MS ++ / FEM −'}); "
-                         f"MS best error {d['MS']['best_err']:.2g} vs FEM (other than the reference law) {d['FEM']['best_err_not_ref_law']:.2g} "
-                         f"({'FEM more realistic: agrees with MS − / FEM ++' if d['FEM']['best_err_not_ref_law'] < d['MS']['best_err'] else 'MS as accurate: disagrees'}).")
+            lines.append(
+                f"- {sc}: fastest FEM run / fastest MS run = {ratio:.2g} "
+                f"({'MS faster: agrees with MS ++ / FEM −' if ratio > 1.5 else 'no clear speed advantage of MS: disagrees with MS ++ / FEM −'}); "
+                f"MS best error {d['MS']['best_err']:.2g} vs FEM (other than the reference law) {d['FEM']['best_err_not_ref_law']:.2g} "
+                f"({'FEM more realistic: agrees with MS − / FEM ++' if d['FEM']['best_err_not_ref_law'] < d['MS']['best_err'] else 'MS as accurate: disagrees'})."
+            )
     return out, "\n".join(lines)
 
 
@@ -191,8 +222,10 @@ def write_error_runtime(rows: Sequence[dict], meta: dict, out: Path) -> dict:
 def summary(rows: Sequence[dict], meta: dict) -> str:
     """The generated summary (Markdown)."""
     L = [f"# Error against run time — generated summary ({meta.get('config')})", ""]
-    L.append(f"Machine: {meta.get('platform')}, {meta.get('cpu_count')} CPUs, jax {meta.get('jax_version')}; {meta.get('load_note', '')}. "
-             f"Study wall time {meta.get('total_s', float('nan')):.0f} s. Wall times exclude compilation (reported separately in the table).")
+    L.append(
+        f"Machine: {meta.get('platform')}, {meta.get('cpu_count')} CPUs, jax {meta.get('jax_version')}; {meta.get('load_note', '')}. "
+        f"Study wall time {meta.get('total_s', float('nan')):.0f} s. Wall times exclude compilation (reported separately in the table)."
+    )
     L.append("")
     lem = meta.get("lem", {})
     if not lem.get("available"):
@@ -222,10 +255,12 @@ def summary(rows: Sequence[dict], meta: dict) -> str:
         disc = {r["res"]: r["err_obs"] for r in ok if r["model"] == "fem_neohookean" and r["solver"] == "static_newton_direct"}
         disc_obs = {r["res"]: r["obs"] for r in ok if r["model"] == "fem_neohookean" and r["solver"] == "static_newton_direct"}
         if disc:
-            L.append("Discretisation error of the reference law itself (classic NH, direct): "
-                     + ", ".join(f"{k} {v:.2g}" for k, v in disc.items())
-                     + ". On a mesh, an error well below this value is a cancellation of model and discretisation errors, not accuracy; "
-                       "the reference mesh is itself a discretisation (its own error is not known).")
+            L.append(
+                "Discretisation error of the reference law itself (classic NH, direct): "
+                + ", ".join(f"{k} {v:.2g}" for k, v in disc.items())
+                + ". On a mesh, an error well below this value is a cancellation of model and discretisation errors, not accuracy; "
+                "the reference mesh is itself a discretisation (its own error is not known)."
+            )
             L.append("")
         for thr in (0.2, 0.05, 0.01):
             c = [r for r in ok if r["err_obs"] <= thr]
@@ -259,8 +294,13 @@ def summary(rows: Sequence[dict], meta: dict) -> str:
     comp, verdict = seed_comparison(rows)
     L.append("## Against the seed's qualitative table (SPEC §9)")
     L.append("")
-    L.append(markdown_table(comp, ["scene", "family", "fastest_s", "fastest", "best_err", "best", "best_err_not_ref_law", "best_not_ref_law"],
-                            ["scene", "family", "fastest (s)", "fastest run", "best error", "best run", "best error (not the reference law)", "which"]))
+    L.append(
+        markdown_table(
+            comp,
+            ["scene", "family", "fastest_s", "fastest", "best_err", "best", "best_err_not_ref_law", "best_not_ref_law"],
+            ["scene", "family", "fastest (s)", "fastest run", "best error", "best run", "best error (not the reference law)", "which"],
+        )
+    )
     L.append(verdict)
     L.append("")
     return "\n".join(L)
@@ -268,8 +308,17 @@ def summary(rows: Sequence[dict], meta: dict) -> str:
 
 # ------------------------------------------------------------------------------------------ stability
 STAB_COLUMNS = ["case", "value", "model", "solver", "outcome", "metric", "wall_s", "detail"]
-_OUTCOME_COLORS = {"converged": "#2ca02c", "bounded": "#98df8a", "energy decays": "#1f77b4", "locking": "#ff7f0e", "clear error": "#bcbd22", "clear warning": "#dbdb8d",
-                   "divergence detected": "#9467bd", "SILENT NaN": "#d62728", "silently wrong": "#8c564b"}
+_OUTCOME_COLORS = {
+    "converged": "#2ca02c",
+    "bounded": "#98df8a",
+    "energy decays": "#1f77b4",
+    "locking": "#ff7f0e",
+    "clear error": "#bcbd22",
+    "clear warning": "#dbdb8d",
+    "divergence detected": "#9467bd",
+    "SILENT NaN": "#d62728",
+    "silently wrong": "#8c564b",
+}
 
 
 def write_stability(rows: Sequence[dict], out: Path) -> dict:
@@ -283,7 +332,7 @@ def write_stability(rows: Sequence[dict], out: Path) -> dict:
     md = "# Stability study — generated table\n\n"
     md += "Outcome counts: " + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())) + "\n\n"
     bugs = [r for r in rows if r["outcome"] in ("SILENT NaN", "silently wrong")]
-    md += (f"**{len(bugs)} case(s) end silently wrong or as a silent NaN.**\n\n" if bugs else "No case ends as a silent NaN or silently wrong.\n\n")
+    md += f"**{len(bugs)} case(s) end silently wrong or as a silent NaN.**\n\n" if bugs else "No case ends as a silent NaN or silently wrong.\n\n"
     md += markdown_table(rows, STAB_COLUMNS)
     paths["md"] = write_text(out / "stability.md", md)
     try:

@@ -71,16 +71,19 @@ class SolverSpec:
         return NewtonOptions(max_iter=it, refresh=5, precond="block_jacobi", lin_rtol=1e-4, forcing=True, lin_maxiter=3000, **common)
 
 
-SOLVERS: dict[str, SolverSpec] = {s.name: s for s in (
-    SolverSpec("static_newton_direct", "static", "newton", "direct"),
-    SolverSpec("static_newton_cg", "static", "newton", "cg"),
-    SolverSpec("static_newton_sor", "static", "newton", "sor"),
-    SolverSpec("static_modified_cg", "static", "modified", "cg"),
-    SolverSpec("static_modified_sor", "static", "modified", "sor"),
-    SolverSpec("implicit_bw", "implicit", "newton", "cg", baraff_witkin=True),
-    SolverSpec("implicit_newton", "implicit", "newton", "cg"),
-    SolverSpec("explicit_symplectic", "explicit"),
-)}
+SOLVERS: dict[str, SolverSpec] = {
+    s.name: s
+    for s in (
+        SolverSpec("static_newton_direct", "static", "newton", "direct"),
+        SolverSpec("static_newton_cg", "static", "newton", "cg"),
+        SolverSpec("static_newton_sor", "static", "newton", "sor"),
+        SolverSpec("static_modified_cg", "static", "modified", "cg"),
+        SolverSpec("static_modified_sor", "static", "modified", "sor"),
+        SolverSpec("implicit_bw", "implicit", "newton", "cg", baraff_witkin=True),
+        SolverSpec("implicit_newton", "implicit", "newton", "cg"),
+        SolverSpec("explicit_symplectic", "explicit"),
+    )
+}
 
 
 class RunResult(NamedTuple):
@@ -303,8 +306,7 @@ def _run_dynamic(problem, spec: SolverSpec, tols, *, omega1: float, dt_implicit:
     return out
 
 
-def run(problem, solver: str, tols, *, n_inc: int = 4, omega1: float | None = None, dt_implicit: float = 0.05, ramp_steps: int = 4,
-        max_time: float = 5.0, max_steps: int = 200_000) -> list:
+def run(problem, solver: str, tols, *, n_inc: int = 4, omega1: float | None = None, dt_implicit: float = 0.05, ramp_steps: int = 4, max_time: float = 5.0, max_steps: int = 200_000) -> list:
     """Run ``solver`` (:data:`SOLVERS`) on ``problem`` at each tolerance of ``tols``; returns one
     :class:`RunResult` per tolerance (static solvers: one compiled solve per tolerance; dynamic
     runners: one run, each tolerance recorded when first met).  Errors raised by the library

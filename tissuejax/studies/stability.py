@@ -54,8 +54,15 @@ __all__ = ["OUTCOMES", "Record", "run_case", "review", "cases", "run_stability",
 
 OUTCOMES = ("converged", "bounded", "energy decays", "locking", "clear error", "clear warning", "divergence detected", "SILENT NaN", "silently wrong")
 FULL_MODELS = ("ms_linear", "ms_nonlinear", "fem_linear", "fem_stvk", "fem_corotational", "fem_neohookean", "fem_stable_neohookean")
-_LAW = {"ms_linear": ("springs", "relative"), "ms_nonlinear": ("springs", "hyperbolic"), "fem_linear": ("fem", "linear"), "fem_stvk": ("fem", "stvk"),
-        "fem_corotational": ("fem", "corotational"), "fem_neohookean": ("fem", "neohookean"), "fem_stable_neohookean": ("fem", "stable_neohookean")}
+_LAW = {
+    "ms_linear": ("springs", "relative"),
+    "ms_nonlinear": ("springs", "hyperbolic"),
+    "fem_linear": ("fem", "linear"),
+    "fem_stvk": ("fem", "stvk"),
+    "fem_corotational": ("fem", "corotational"),
+    "fem_neohookean": ("fem", "neohookean"),
+    "fem_stable_neohookean": ("fem", "stable_neohookean"),
+}
 
 
 @dataclasses.dataclass
@@ -86,11 +93,9 @@ def _solver(solver: str, dt: float | None = None, duration: float = 0.25, alpha:
     if solver == "static":
         return {"type": "static", "linear": "direct", "rtol": 1e-8, "max_iter": 30, "load_steps": 1, "halvings": 6}
     if solver in ("implicit", "implicit_bw"):
-        return {"type": "implicit", "linear": "direct", "dt": dt or 1 / 60, "duration": duration, "alpha": alpha, "rtol": 1e-6, "max_iter": 15,
-                "baraff_witkin": solver == "implicit_bw", "halvings": 4}
+        return {"type": "implicit", "linear": "direct", "dt": dt or 1 / 60, "duration": duration, "alpha": alpha, "rtol": 1e-6, "max_iter": 15, "baraff_witkin": solver == "implicit_bw", "halvings": 4}
     if solver in ("explicit", "explicit_forward"):
-        return {"type": "explicit", "dt": dt if dt is not None else "auto", "duration": duration, "alpha": alpha,
-                "scheme": "forward" if solver == "explicit_forward" else "symplectic"}
+        return {"type": "explicit", "dt": dt if dt is not None else "auto", "duration": duration, "alpha": alpha, "scheme": "forward" if solver == "explicit_forward" else "symplectic"}
     raise ValueError(solver)
 
 
@@ -103,10 +108,15 @@ def beam_scene(model: str, solver: str, *, E: float = 20e3, nu: float = 0.45, dt
         "constraint": [{"type": "fixed", "nodes": "clamp"}],
         "gravity": {"g": [0.0, 0.0, -9.81]},
         "solver": _solver(solver, dt, duration),
-        "output": {"xdmf": False, "plot": False, "hdf5": True, "probes": [
-            {"name": "tip", "type": "mean_displacement", "nodes": "tip", "component": "z"},
-            {"name": "energy", "type": "energy"},
-        ]},
+        "output": {
+            "xdmf": False,
+            "plot": False,
+            "hdf5": True,
+            "probes": [
+                {"name": "tip", "type": "mean_displacement", "nodes": "tip", "component": "z"},
+                {"name": "energy", "type": "energy"},
+            ],
+        },
     }
 
 
@@ -119,9 +129,17 @@ def compression_scene(model: str, solver: str, strain: float = 0.3) -> dict:
     return {
         "scene": {"name": "stability_compression", "kind": kind},
         "body": [_body(model, {"generator": "box", "nx": 2, "ny": 2, "nz": 2, "size": [0.01, 0.01, 0.01]})],
-        "constraint": [{"type": "fixed", "nodes": "zmin"},
-                       {"type": "displacement", "nodes": "zmax", "components": "z", "value": [0.0, 0.0, -strain * 0.01],
-                        "ramp": "load" if solver == "static" else "time", **({} if solver == "static" else {"ramp_time": 0.2})}],
+        "constraint": [
+            {"type": "fixed", "nodes": "zmin"},
+            {
+                "type": "displacement",
+                "nodes": "zmax",
+                "components": "z",
+                "value": [0.0, 0.0, -strain * 0.01],
+                "ramp": "load" if solver == "static" else "time",
+                **({} if solver == "static" else {"ramp_time": 0.2}),
+            },
+        ],
         "solver": s,
         "output": {"xdmf": False, "plot": False, "hdf5": True, "probes": [{"name": "reaction", "type": "reaction", "nodes": "zmax", "component": "z"}]},
     }
@@ -135,8 +153,15 @@ def tool_scene(model: str, solver: str, speed: float) -> dict:
         "scene": {"name": "stability_tool", "kind": "dynamic"},
         "body": [_body(model, {"generator": "box", "nx": 4, "ny": 4, "nz": 2, "size": [0.02, 0.02, 0.01]}, 10e3, 0.45, 1050.0)],
         "constraint": [{"type": "fixed", "nodes": "zmin"}],
-        "tool": [{"name": "sphere", "shape": "sphere", "radius": 0.004, "contact": {"stiffness": 3e8, "eps": 5e-5},
-                  "trajectory": {"type": "linear", "start": [0.01, 0.01, 0.014], "velocity": [0.0, 0.0, -speed], "t_end": t_end}}],
+        "tool": [
+            {
+                "name": "sphere",
+                "shape": "sphere",
+                "radius": 0.004,
+                "contact": {"stiffness": 3e8, "eps": 5e-5},
+                "trajectory": {"type": "linear", "start": [0.01, 0.01, 0.014], "velocity": [0.0, 0.0, -speed], "t_end": t_end},
+            }
+        ],
         "solver": s,
         "output": {"xdmf": False, "plot": False, "hdf5": True, "probes": []},
     }
@@ -310,7 +335,9 @@ def case_inversion(model) -> Record:
             E, g = ev(X.at[3, 2].set(z))
             E, g = float(E), np.asarray(g)
             if not (math.isfinite(E) and np.all(np.isfinite(g))):
-                return Record("single_element_inversion", "node through face", model, "prescribed path", "SILENT NaN", f"non-finite energy or force at z = {z:.4g} m", float("nan"), time.perf_counter() - t0)
+                return Record(
+                    "single_element_inversion", "node through face", model, "prescribed path", "SILENT NaN", f"non-finite energy or force at z = {z:.4g} m", float("nan"), time.perf_counter() - t0
+                )
     except Exception as err:  # noqa: BLE001
         return Record("single_element_inversion", "node through face", model, "prescribed path", "clear error", f"{type(err).__name__}: {_first_line(err)}", float("nan"), time.perf_counter() - t0)
     fz = -g[3, 2]  # elastic force on the node; restoring = +z (back through the face)
@@ -332,7 +359,9 @@ def case_sliver(model, solver) -> Record:
     try:
         mesh = tmesh.Mesh.from_tets(X, base.tets)
     except Exception as err:  # noqa: BLE001
-        return Record("near_degenerate_element", "centre node 10 um from the top face", model, solver, "clear error", f"{type(err).__name__}: {_first_line(err)}", float("nan"), time.perf_counter() - t0)
+        return Record(
+            "near_degenerate_element", "centre node 10 um from the top face", model, solver, "clear error", f"{type(err).__name__}: {_first_line(err)}", float("nan"), time.perf_counter() - t0
+        )
     vol = mesh.volumes()
     term, p, m = _small_system(model, mesh)
     fixed = np.zeros((mesh.n_nodes, 3), bool)
@@ -347,7 +376,9 @@ def case_sliver(model, solver) -> Record:
             x = np.asarray(out.x)
             if not np.all(np.isfinite(x)):
                 return Record("near_degenerate_element", f"V_min/V_max = {ratio:.1e}", model, solver, "SILENT NaN", "", float("nan"), time.perf_counter() - t0)
-            return Record("near_degenerate_element", f"V_min/V_max = {ratio:.1e}", model, solver, "converged", f"{out.newton_iterations} Newton iterations", float(np.abs(x - X).max()), time.perf_counter() - t0)
+            return Record(
+                "near_degenerate_element", f"V_min/V_max = {ratio:.1e}", model, solver, "converged", f"{out.newton_iterations} Newton iterations", float(np.abs(x - X).max()), time.perf_counter() - t0
+            )
         h = float(dynamic.stable_time_step(system, params, x0))
         return Record("near_degenerate_element", f"V_min/V_max = {ratio:.1e}", model, solver, "bounded", f"stable explicit step {h:.2e} s (the sliver sets it)", h, time.perf_counter() - t0)
     except Exception as err:  # noqa: BLE001
@@ -374,12 +405,29 @@ def case_stiff_springs(model, solver) -> Record:
             x = np.asarray(out.x)
             if not np.all(np.isfinite(x)):
                 return Record("stiff_springs_1e6", "5 % of springs x1e6", model, solver, "SILENT NaN", "", float("nan"), time.perf_counter() - t0)
-            return Record("stiff_springs_1e6", "5 % of springs x1e6", model, solver, "converged", f"{out.newton_iterations} Newton / {out.inner_iterations} inner iterations",
-                          float(np.abs(x - mesh.nodes).max()), time.perf_counter() - t0)
+            return Record(
+                "stiff_springs_1e6",
+                "5 % of springs x1e6",
+                model,
+                solver,
+                "converged",
+                f"{out.newton_iterations} Newton / {out.inner_iterations} inner iterations",
+                float(np.abs(x - mesh.nodes).max()),
+                time.perf_counter() - t0,
+            )
         h = float(dynamic.stable_time_step(system, params, x0))
         p_soft = dict(p, k=p["k"] / jnp.asarray(scale))
         h_soft = float(dynamic.stable_time_step(system, {"tissue": p_soft, "gravity": params["gravity"]}, x0))
-        return Record("stiff_springs_1e6", "5 % of springs x1e6", model, solver, "bounded", f"stable explicit step {h:.2e} s vs {h_soft:.2e} s without the stiff springs ({h_soft / h:.0f}x smaller)", h, time.perf_counter() - t0)
+        return Record(
+            "stiff_springs_1e6",
+            "5 % of springs x1e6",
+            model,
+            solver,
+            "bounded",
+            f"stable explicit step {h:.2e} s vs {h_soft:.2e} s without the stiff springs ({h_soft / h:.0f}x smaller)",
+            h,
+            time.perf_counter() - t0,
+        )
     except Exception as err:  # noqa: BLE001
         return Record("stiff_springs_1e6", "5 % of springs x1e6", model, solver, "clear error", f"{type(err).__name__}: {_first_line(err)}", float("nan"), time.perf_counter() - t0)
 
@@ -426,7 +474,16 @@ def case_masses(model, solver, m_value: float) -> Record:
         x = np.asarray(s.x)
         if not np.all(np.isfinite(x)):
             return Record("masses", label, model, solver, "SILENT NaN", "", float("nan"), time.perf_counter() - t0)
-        return Record("masses", label, model, solver, "converged" if conv else "divergence detected", "10 implicit steps of 1/60 s" + ("" if conv else ": Newton did not converge (reported in info)"), float(x[node, 2] - mesh.nodes[node, 2]), time.perf_counter() - t0)
+        return Record(
+            "masses",
+            label,
+            model,
+            solver,
+            "converged" if conv else "divergence detected",
+            "10 implicit steps of 1/60 s" + ("" if conv else ": Newton did not converge (reported in info)"),
+            float(x[node, 2] - mesh.nodes[node, 2]),
+            time.perf_counter() - t0,
+        )
     except Exception as err:  # noqa: BLE001
         return Record("masses", label, model, solver, "clear error", f"{type(err).__name__}: {_first_line(err)}", float("nan"), time.perf_counter() - t0)
 
@@ -503,8 +560,11 @@ def review(rec: Record) -> Record:
     that model far outside its small-strain range — a model limit, reported as such, not a solver
     failure."""
     if rec.model == "fem_linear" and rec.outcome == "silently wrong" and rec.detail.startswith("completed but unbounded positions"):
-        return dataclasses.replace(rec, outcome="converged" if rec.solver in ("static", "implicit") else "bounded",
-                                   detail="displacements many times the body size: the linear law's exact answer far outside small strain (model limit)")
+        return dataclasses.replace(
+            rec,
+            outcome="converged" if rec.solver in ("static", "implicit") else "bounded",
+            detail="displacements many times the body size: the linear law's exact answer far outside small strain (model limit)",
+        )
     return rec
 
 
