@@ -190,6 +190,9 @@ FORBIDDEN = {
     "tissuejax.models": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.output", "tissuejax.batch", "tissuejax.haptics"),
     "tissuejax.solvers": ("tissuejax.models", "tissuejax.scene", "tissuejax.output", "tissuejax.lem", "tissuejax.identify",
                           "tissuejax.haptics", "tissuejax.batch", "tissuejax.studies"),
+    # the broad phase and distance kernels sit below the contact terms and the scenes that use them
+    "tissuejax.collision": ("tissuejax.solvers", "tissuejax.scene", "tissuejax.output", "tissuejax.batch", "tissuejax.haptics",
+                            "tissuejax.studies", "tissuejax.identify"),
 }
 
 

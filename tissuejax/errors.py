@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 __all__ = [
     "TissuejaxError",
-    "MeshError", "LEMError", "SceneError", "SweepError", "ToolError",
+    "MeshError", "LEMError", "SceneError", "SweepError", "ToolError", "CollisionError",
     "SolverError", "TimeStepError", "PrecisionError",
     "ResultsError", "OutputError", "RecordingError", "ModelError",
     "DeviceError", "HapticLoopError",
@@ -51,6 +51,12 @@ class SweepError(SceneError):
 
 class ToolError(TissuejaxError, ValueError):
     """A tool, trajectory or contact setting that cannot be used; the message names the fix."""
+
+
+class CollisionError(TissuejaxError, ValueError):
+    """A collision tree, query or buffer that cannot be used (malformed primitives, positions
+    of the wrong shape or not finite, a negative distance, a candidate buffer that overflowed);
+    the message names the fix."""
 
 
 class RecordingError(TissuejaxError, ValueError):
