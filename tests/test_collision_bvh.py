@@ -58,11 +58,13 @@ def _find(tree_a, x, d, tree_b=None, **kw):
 ALL_KINDS = (("point", "tri"), ("edge", None), ("tri", None))
 
 
-@pytest.fixture
-def kinds(request):
-    """The primitive kinds an adversarial mesh is checked with: point–triangle by default, all
-    three under ``-m slow``."""
-    return ALL_KINDS if "slow" in (request.config.getoption("markexpr") or "").replace("not slow", "") else ALL_KINDS[:1]
+#: one adversarial check per primitive kind: point–triangle by default, edge–edge and
+#: triangle–triangle self contact under ``-m slow`` (each kind compiles its own query)
+KINDS = [
+    pytest.param(ALL_KINDS[0], id="point-tri"),
+    pytest.param(ALL_KINDS[1], id="edge-edge", marks=pytest.mark.slow),
+    pytest.param(ALL_KINDS[2], id="tri-tri", marks=pytest.mark.slow),
+]
 
 
 def _check_all_kinds(x, tris, d, leaf_size=4, kinds=ALL_KINDS):
@@ -117,7 +119,8 @@ def test_two_spheres_every_kind_equals_brute_force():
     _check_all_kinds(x, tris, 0.3 * _mean_edge(x, tj.mesh.core.unique_edges(tris)))
 
 
-def test_coplanar_sheets_equal_brute_force(kinds):
+@pytest.mark.parametrize("kind", KINDS)
+def test_coplanar_sheets_equal_brute_force(kind):
     # two flat grids in the plane z = 0, the second shifted by exactly d in x, plus a copy of
     # the first lifted by d / 2: every box is flat and many boxes touch exactly
     n = 6
@@ -129,7 +132,7 @@ def test_coplanar_sheets_equal_brute_force(kinds):
     x1 = x0 + [n * 0.125 + d, 0.0, 0.0]
     x2 = x0 + [0.0, 0.0, d / 2]
     x, tris, _ = bvh.stack_meshes([(x0, sheet), (x1, sheet), (x2, sheet)])
-    trees = _check_all_kinds(x, tris, d, kinds=kinds)
+    trees = _check_all_kinds(x, tris, d, kinds=(kind,))
     # the sheets exactly d apart touch: the point at the left edge of sheet 1 and a triangle
     # of sheet 0 at its right edge are a candidate pair (box gap == d, not < d)
     got = _find(trees["point"], x, d, trees["tri"]).to_numpy()
@@ -141,7 +144,8 @@ def test_coplanar_sheets_equal_brute_force(kinds):
     assert not any((_find(trees["point"], x, d_less, trees["tri"]).to_numpy() == [p, t]).all(axis=1))
 
 
-def test_degenerate_triangles_equal_brute_force(kinds):
+@pytest.mark.parametrize("kind", KINDS)
+def test_degenerate_triangles_equal_brute_force(kind):
     s = tj.mesh.box(3, 3, 2).surface_mesh()
     x = s.nodes + RNG.normal(scale=0.02, size=s.nodes.shape)
     tris = s.triangles.copy()
@@ -155,10 +159,11 @@ def test_degenerate_triangles_equal_brute_force(kinds):
     for k in range(3, len(tris), 11):
         tris[k, 1] = tris[k, 0]
     x = np.concatenate([x, np.asarray(extra_x)])
-    _check_all_kinds(x, tris, 0.2 * _mean_edge(s.nodes, s.edges()), kinds=kinds)
+    _check_all_kinds(x, tris, 0.2 * _mean_edge(s.nodes, s.edges()), kinds=(kind,))
 
 
-def test_touching_boxes_at_exactly_d_are_candidates(kinds):
+@pytest.mark.parametrize("kind", KINDS)
+def test_touching_boxes_at_exactly_d_are_candidates(kind):
     # two box surfaces with a face-to-face gap of exactly d (dyadic coordinates: exact)
     a = tj.mesh.box(2, 2, 2, size=(1.0, 1.0, 1.0)).surface_mesh()
     b = tj.mesh.box(2, 2, 2, size=(1.0, 1.0, 1.0), origin=(1.25, 0.0, 0.0)).surface_mesh()
@@ -175,8 +180,8 @@ def test_touching_boxes_at_exactly_d_are_candidates(kinds):
     # every vertex of b's facing side (x = 1.25) is within d of a's face x = 1
     facing = np.nonzero(np.isclose(b.nodes[:, 0], 1.25))[0]
     assert set(facing) <= set(got[:, 0])
-    if len(kinds) > 1:
-        _check_all_kinds(x, tris, d, kinds=kinds)
+    if kind != ALL_KINDS[0]:  # point–triangle was checked above, on the two bodies' own trees
+        _check_all_kinds(x, tris, d, kinds=(kind,))
 
 
 def test_superset_of_ipctk_narrow_phase_pairs_within_d():

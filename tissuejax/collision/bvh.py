@@ -56,10 +56,22 @@ recompilation usually suffices), never truncating silently.  Inside a jitted sol
 sizes found on the host (:meth:`Candidates.fitted_sizes`) and check ``overflow``.  The work of
 a query follows its buffer sizes, not the true counts, so fitted sizes are also the fast ones.
 
-Why level-synchronous and not a stack per query (measured, ``experiments/bench_collision.py``,
-point–triangle, 2-core CPU, float64): see "Traversal choice" in that script's output and the
-table in the docstring of :func:`query_points_stack`, the per-query stack traversal kept for
-that comparison.
+Traversal choice, measured (``experiments/bench_collision.py``: box surface, point–triangle
+queries from every vertex against every triangle, d = 0.1 × mean edge, float64, leaf size 4,
+query with buffers fitted to the counts; 2-core CPU shared with another benchmark, load
+2.2–3.6, so ±30 %):
+
+    triangles   dual-tree frontier   stack per query   stack / frontier
+          972        0.62 ms              0.95 ms            1.5
+       10,092        7.5  ms             16.6  ms            2.2
+       99,372      154    ms            222    ms            1.4
+
+The stack traversal runs all query lanes in lock step until the longest one finishes, with a
+gather and two scatters on every lane each iteration; the dual-tree frontier descends the
+shared upper levels once for many queries and does work proportional to the node pairs that
+survive each level.  It also serves every pairing (points, edges, triangles, self or two trees)
+with one code path.  The cost that remains is the compaction of each level (prefix sums,
+scatters and gathers at ~5–10 ns per element on XLA:CPU): see :func:`_compact`.
 
 Everything works under ``jax.vmap`` over positions (a batch of configurations), tested.
 """
@@ -255,7 +267,7 @@ def build(primitives: np.ndarray, rest_positions: np.ndarray, *, leaf_size: int 
         n_primitives=P,
         n_vertices=n,
     )
-    return refit(tree, jnp.asarray(x, dt))
+    return _refit_jit(tree, jnp.asarray(x, dt))
 
 
 # -- refit (jit) ---------------------------------------------------------------------------
@@ -297,6 +309,9 @@ def refit(tree: BVH, x: jax.Array, inflate: float | jax.Array = 0.0, x_end: jax.
         levels.append(level)
     boxes = jnp.concatenate([jnp.zeros((1, 6), x.dtype)] + levels[::-1], axis=0)
     return dataclasses.replace(tree, boxes=boxes, slot_boxes=slot_boxes)
+
+
+_refit_jit = jax.jit(refit)
 
 
 # -- query (jit) ---------------------------------------------------------------------------
@@ -478,7 +493,8 @@ def query(tree_a: BVH, tree_b: BVH | None, d: float | jax.Array, *, capacity: in
 
 
 def query_points_stack(points: jax.Array, tree: BVH, d: float | jax.Array, *, capacity: int, per_query: int, point_ids: jax.Array | None = None, exclude_shared: bool = True) -> Candidates:
-    """The alternative traversal, kept for the measured comparison: each query point (Q, 3) [m]
+    """The alternative traversal, kept for the measured comparison (module docstring: 1.4–2.2×
+    slower than :func:`query` for point–triangle queries): each query point (Q, 3) [m]
     descends ``tree`` with its own fixed-size stack in one ``lax.while_loop`` (all queries in
     lock step, as ``vmap`` of a per-query loop runs), writing up to ``per_query`` hits into its
     row, then the rows are compacted into (capacity, 2) pairs (query index, primitive).
