@@ -146,20 +146,20 @@ def test_coplanar_sheets_equal_brute_force(kind):
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_degenerate_triangles_equal_brute_force(kind):
-    s = tj.mesh.box(3, 3, 2).surface_mesh()
-    x = s.nodes + RNG.normal(scale=0.02, size=s.nodes.shape)
-    tris = s.triangles.copy()
-    # zero-area triangles: collapse some triangles onto a vertex (repeated index) and some onto
-    # a line (third vertex moved onto the segment of the other two)
-    extra_x = []
+    # zero-area triangles on the shared box mesh (same sizes: its compiled queries are reused):
+    # some collapsed onto a line (the third vertex moved onto the segment of the other two),
+    # some onto an edge (a repeated index, which also makes zero-length edges)
+    x = _box_positions()
+    tris = BOX.triangles.copy()
     for k in range(0, len(tris), 7):
-        a, b, _ = tris[k]
-        extra_x.append(0.5 * (x[a] + x[b]))
-        tris[k, 2] = len(x) + len(extra_x) - 1
+        a, b, c = tris[k]
+        x[c] = 0.5 * (x[a] + x[b])
     for k in range(3, len(tris), 11):
         tris[k, 1] = tris[k, 0]
-    x = np.concatenate([x, np.asarray(extra_x)])
-    _check_all_kinds(x, tris, 0.2 * _mean_edge(s.nodes, s.edges()), kinds=(kind,))
+    assert len(np.unique(tris)) == len(BOX.nodes)
+    p = x[tris]
+    assert np.sum(np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1) < 1e-12) > 20
+    _check_all_kinds(x, tris, 0.2 * _mean_edge(BOX.nodes, BOX.edges()), kinds=(kind,))
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -303,5 +303,10 @@ def test_bad_input_raises_naming_the_fix():
     bad[5, 1] = np.nan
     with pytest.raises(CollisionError, match="not all finite"):
         bvh.find_candidates(tt, jnp.asarray(bad), 0.1)
+    # inside jit a NaN position cannot raise: the result says so, and refuses to be read
+    res = jax.jit(lambda x: bvh.query(bvh.refit(tt, x), None, 0.1, capacity=1024, frontier=1024))(jnp.asarray(bad))
+    assert not bool(res.finite)
+    with pytest.raises(CollisionError, match="not finite"):
+        res.to_numpy()
     with pytest.raises(CollisionError, match="frontier must be"):
         bvh.query(tt, None, 0.1, capacity=16, frontier=(4, 4))

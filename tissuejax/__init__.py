@@ -32,7 +32,7 @@ from .version import __version__
 
 #: subpackages imported on first use (``tissuejax.haptics`` etc.), so that ``import tissuejax``
 #: stays light: a user of the FEM energies never loads the haptic loop or the Dask sweep code
-LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "output", "recording")
+LAZY_SUBPACKAGES = ("lem", "identify", "haptics", "batch", "studies", "materials", "output", "recording", "collision")
 #: former names of subpackages, still reachable as attributes (``tissuejax.results`` is
 #: :mod:`tissuejax.output`; the module ``tissuejax.results`` itself is gone)
 LAZY_ALIASES = {"results": "output"}

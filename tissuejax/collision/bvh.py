@@ -53,7 +53,9 @@ result is incomplete and **must not be used** (:meth:`Candidates.to_numpy` refus
 its count, recompiles and warns naming the new sizes (a frontier step that overflowed
 under-counts the steps after it; their counts are scaled by its shortfall, so one
 recompilation usually suffices), never truncating silently.  Inside a jitted solver, pass the
-sizes found on the host (:meth:`Candidates.fitted_sizes`) and check ``overflow``.  The work of
+sizes found on the host (:meth:`Candidates.fitted_sizes`) and check ``overflow`` (and
+``finite``: a NaN position fails every box test, so the result flags it rather than miss
+pairs silently; :func:`find_candidates` rejects non-finite positions up front).  The work of
 a query follows its buffer sizes, not the true counts, so fitted sizes are also the fast ones.
 
 Traversal choice, measured (``experiments/bench_collision.py``: box surface, point–triangle
@@ -147,7 +149,8 @@ class Candidates:
     a self query), rows ≥ ``count`` are −1; ``count`` int32 true number of pairs;
     ``frontier_count`` (steps,) int32 the true number of node pairs at each traversal step;
     ``overflow`` bool: a buffer was too small and the pairs are incomplete (then counts after
-    the first overflowed step may be under-counts).  ``capacity`` and ``frontier`` (static, a
+    the first overflowed step may be under-counts); ``finite`` bool: every box was finite (a
+    NaN or infinite position fails every box test, so a False result is incomplete too).  ``capacity`` and ``frontier`` (static, a
     tuple per step) are the buffer sizes used.  Under ``vmap`` every array gains the batch axis.
     """
 
@@ -155,12 +158,16 @@ class Candidates:
     count: jax.Array
     frontier_count: jax.Array
     overflow: jax.Array
+    finite: jax.Array
     capacity: int = dataclasses.field(metadata=dict(static=True))
     frontier: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
 
     def to_numpy(self) -> np.ndarray:
         """The valid pairs (count, 2) as a NumPy array (host; not under ``vmap``).  Raises
-        :class:`CollisionError` on an overflowed result rather than return an incomplete set."""
+        :class:`CollisionError` on an overflowed or non-finite result rather than return an
+        incomplete set."""
+        if not bool(np.all(np.asarray(self.finite))):
+            raise CollisionError("a tree's boxes are not finite (NaN or infinite positions): the candidate set is incomplete; check the positions before the collision query")
         if bool(np.any(np.asarray(self.overflow))):
             raise CollisionError(
                 f"the candidate buffers overflowed ({int(np.max(self.count))} pairs for capacity {self.capacity}, "
@@ -282,8 +289,8 @@ def refit(tree: BVH, x: jax.Array, inflate: float | jax.Array = 0.0, x_end: jax.
     Slot box [min_v x_v − r, max_v x_v + r] over the primitive's vertices v (and over ``x_end``
     as well when given: the box swept by a linear motion x → x_end), r = ``inflate`` [m] ≥ 0;
     leaf boxes the min/max over their slots, then D levels upwards, node i the min/max of 2i and
-    2i + 1.  Non-finite positions are not checked here (a NaN box fails every test): the caller
-    checks x once per step.
+    2i + 1.  Non-finite positions are not rejected here (inside ``jit`` nothing can raise); a
+    NaN or infinite box propagates to the root, and :func:`query` reports it (``finite``).
     """
     x = jnp.asarray(x)
     _check_positions(tree, x)
@@ -318,12 +325,6 @@ _refit_jit = jax.jit(refit)
 def _near(a: jax.Array, b: jax.Array, d: jax.Array) -> jax.Array:
     """Box test (..., 6) × (..., 6): gap ≤ d on every axis."""
     return jnp.all((a[..., :3] - d <= b[..., 3:]) & (b[..., :3] - d <= a[..., 3:]), axis=-1)
-
-
-def _prefix(c: jax.Array, axis: int = 0) -> jax.Array:
-    """Inclusive prefix sum along ``axis`` (a log-depth associative scan: on XLA:CPU 3-4x faster
-    than ``jnp.cumsum``, measured 0.12 against 0.37 ms for 32768 int32)."""
-    return jax.lax.associative_scan(jnp.add, c, axis=axis)
 
 
 #: buffers above this many entries would make the float32 prefix sums of :func:`_prefix_sum` inexact
@@ -489,7 +490,8 @@ def query(tree_a: BVH, tree_b: BVH | None, d: float | jax.Array, *, capacity: in
     qa, qb = pa, pb
     counts = jnp.stack(counts)
     overflow = (count > capacity) | jnp.any(counts > jnp.asarray(caps))
-    return Candidates(pairs=jnp.stack([qa, qb], axis=1), count=count, frontier_count=counts, overflow=overflow, capacity=capacity, frontier=caps)
+    finite = jnp.all(jnp.isfinite(tree_a.boxes[1])) & jnp.all(jnp.isfinite(tb.boxes[1]))  # the roots: NaN propagates up
+    return Candidates(pairs=jnp.stack([qa, qb], axis=1), count=count, frontier_count=counts, overflow=overflow, finite=finite, capacity=capacity, frontier=caps)
 
 
 def query_points_stack(points: jax.Array, tree: BVH, d: float | jax.Array, *, capacity: int, per_query: int, point_ids: jax.Array | None = None, exclude_shared: bool = True) -> Candidates:
@@ -545,7 +547,15 @@ def query_points_stack(points: jax.Array, tree: BVH, d: float | jax.Array, *, ca
     qa = jnp.where(filled, row, -1)
     qb = jnp.where(filled, out[row, col], -1)
     peak = nout.max().astype(jnp.int32)
-    return Candidates(pairs=jnp.stack([qa, qb], axis=1), count=count, frontier_count=peak[None], overflow=(count > capacity) | (peak > per_query), capacity=int(capacity), frontier=(int(per_query),))
+    return Candidates(
+        pairs=jnp.stack([qa, qb], axis=1),
+        count=count,
+        frontier_count=peak[None],
+        finite=jnp.all(jnp.isfinite(points)) & jnp.all(jnp.isfinite(tree.boxes[1])),
+        overflow=(count > capacity) | (peak > per_query),
+        capacity=int(capacity),
+        frontier=(int(per_query),),
+    )
 
 
 # -- host wrapper ----------------------------------------------------------------------------
@@ -607,6 +617,8 @@ def find_candidates(
     fr = (int(frontier),) * steps if np.ndim(frontier) == 0 else tuple(int(f) for f in frontier)
     while True:
         res = _refit_query(tree_a, tree_b, x, d, inflate, capacity=cap, frontier=fr, exclude_shared=exclude_shared, batched=batched, self_query=tree_b is None, stride=stride)
+        if not bool(np.all(np.asarray(res.finite))):
+            raise CollisionError("a tree's boxes are not finite although the positions are: is inflate finite?")
         if not bool(np.any(np.asarray(res.overflow))):
             return res
         count = int(np.max(res.count))
