@@ -376,7 +376,7 @@ def _compact(mask: jax.Array, cap: int, carry: Sequence[jax.Array] = ()) -> tupl
     hist = jnp.zeros((cap,), jnp.int32).at[end].add(1, mode="drop")
     row = jnp.minimum(_prefix_sum(hist), R - 1)
     j = jnp.arange(cap, dtype=jnp.int32)
-    rank = j - (end[row] - per[row])
+    rank = j - (end - per)[row]
     col = jnp.sum(_prefix_sum(m[row], axis=1) <= rank[:, None], axis=1, dtype=jnp.int32) if K > 1 else jnp.zeros_like(j)
     return col, j < count, [c[row] for c in carry], count.astype(jnp.int32)
 
