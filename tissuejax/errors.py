@@ -23,6 +23,7 @@ __all__ = [
     "SceneError",
     "SweepError",
     "ToolError",
+    "CollisionError",
     "SolverError",
     "TimeStepError",
     "PrecisionError",
@@ -61,6 +62,12 @@ class SweepError(SceneError):
 
 class ToolError(TissuejaxError, ValueError):
     """A tool, trajectory or contact setting that cannot be used; the message names the fix."""
+
+
+class CollisionError(TissuejaxError, ValueError):
+    """A collision tree, query or buffer that cannot be used (malformed primitives, positions
+    of the wrong shape or not finite, a negative distance, a candidate buffer that overflowed);
+    the message names the fix."""
 
 
 class RecordingError(TissuejaxError, ValueError):
