@@ -106,6 +106,7 @@ def test_element_stiffness_is_hessian_of_linear_energy():
     np.testing.assert_allclose(Ke[idx], np.asarray(H), rtol=1e-12, atol=1e-12 * np.abs(Ke[idx]).max())
 
 
+@pytest.mark.slow  # 8-12 s (the r2 hierarchy); the V-cycle preconditioner is checked on the base mesh in the default run
 def test_pcg_converges_with_mesh_independent_iterations(base, r2):
     its = {}
     for name, (_, A, fixed, h) in {"base": base, "r2": r2}.items():

@@ -264,6 +264,7 @@ def small_thigh():
     return rec, m, I.Problem(m, I.pack(rec), smooth=0.1)
 
 
+@pytest.mark.slow  # 18 s; the grouped Jacobian against the dense one is also checked (slow) and loss gradients against FD in the default run
 def test_grouped_warm_jacobian_matches_central_differences_and_warm_trials_equal_cold_solves(small_thigh):
     """The LM Jacobian (parameter groups, equilibria warm-started from a cold state) matches
     central differences of the cold residual column by column, prior rows included (a wrong

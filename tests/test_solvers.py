@@ -697,6 +697,7 @@ def test_composed_options_equal_the_flat_keywords_and_map_back():
         NewtonOptions(linear="direct", operator="matrix_free")
 
 
+@pytest.mark.slow  # 9 s (two compiled solves); the option objects and their TOML mapping are checked in the default run
 def test_a_new_preconditioner_is_one_registered_class():
     """A preconditioner class registered under a new name drives CG through the solver and
     the scene keys, with nothing else changed; the answer equals the built-in one's."""

@@ -129,7 +129,7 @@ def _deformed(beam, kind: str, seed: int = 3):
     return jnp.asarray(0.6 * X + 0.004 * rng.standard_normal(X.shape))  # 38 of 96 elements inverted
 
 
-@pytest.mark.parametrize("law", ["linear", "corotational", "stable_neohookean"])
+@pytest.mark.parametrize("law", ["linear", pytest.param("corotational", marks=pytest.mark.slow), "stable_neohookean"])  # corotational: 7 s
 def test_projection_is_identity_on_a_psd_state(law, beam, fem_setup):
     """A⁺ = A − K D Kᵀ with D = 0 when no eigenvalue is negative: the property does not
     depend on the law (the other laws are covered at moduli level below; the compiled
@@ -399,6 +399,7 @@ def test_diagonal_blocks(fem_setup):
 
 # ----------------------------------------------------------------------------------------
 # precision, jit, vmap
+@pytest.mark.slow  # 6-10 s; float32 bodies of every law stay float32 (tests/test_precision.py) in the default run
 def test_float32_bodies(beam, fem_setup):
     x, v, params, pattern, slots = fem_setup
     p32 = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), params)
