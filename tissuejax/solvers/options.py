@@ -164,7 +164,9 @@ class LinearSolver:
         return None, None
 
     def solve(self, system, values, matvec, b, amg, plan, rtol, P=None):
-        raise NotImplementedError
+        """Δ with K Δ = b on the free DOFs to relative residual ``rtol``; every registered
+        solver (:class:`CG`, :class:`SOR`, :class:`Direct`) defines it — this base is abstract."""
+        raise NotImplementedError(f"{type(self).__name__} is a LinearSolver without a solve method; define solve() (see CG, SOR, Direct)")
 
     def flat(self) -> dict[str, Any]:
         """The flat solver keys (``linear = ...``, ``lin_rtol``, ...) of this solver."""
