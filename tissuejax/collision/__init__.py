@@ -1,7 +1,7 @@
 r"""Collision detection between deformable bodies, self-contact and mesh tools (issue 24).
 
-What is here (step 1: the broad phase and the distance kernels)
-----------------------------------------------------------------
+What is here (the broad phase, the distance kernels and continuous collision detection)
+----------------------------------------------------------------------------------------
 * :mod:`~tissuejax.collision.bvh` — an axis-aligned bounding-box hierarchy over points, edges
   or triangles of one or several meshes (stacked vertex arrays, :func:`stack_meshes`).  Built
   once on the host (balanced median split into a perfect binary tree, implicit heap topology),
@@ -20,6 +20,15 @@ What is here (step 1: the broad phase and the distance kernels)
   parallel and zero-length cases) and point–edge, in the IPC formulation (the least admissible
   of point–point, point–line, point–plane and line–line squared distances), type codes numbered
   as the IPC Toolkit's; jittable, vmappable, differentiable.
+* :mod:`~tissuejax.collision.ccd` — continuous collision detection for linear motions x → x + Δx:
+  Additive CCD (Li, Kaufman, Jiang 2021; ``ipc::AdditiveCCD`` reproduced to 1e-15) for
+  point–triangle and edge–edge pairs, vectorised over all pairs in one ``lax.while_loop`` with
+  an iteration cap (capped pairs keep a safe, short toi and are counted): a conservative time of
+  impact t ∈ [0, tmax] on which the distance stays above ξ (at t itself ≥ ξ + (1 − s)(d₀ − ξ),
+  rescaling s = 0.8).  :func:`max_step` bounds a step over padded candidate buffers,
+  :func:`step_bound` runs the swept broad phase (``refit(x_end=x + Δx)`` + ``query``) and the
+  bound inside ``jit`` (overflow reported, α = 0), :func:`find_step_bound` grows the buffers on
+  the host.  The step bound of an IPC line search; not differentiated (stop_gradient).
 
 What comes next (not built yet)
 -------------------------------
@@ -27,9 +36,8 @@ What comes next (not built yet)
   in time proportional to its size (the seed's contour / inner / outer search), for the haptic
   topological model and run reports (contact area, zone size);
 * response as energy terms (``tissuejax.terms``): the seed's penalty on interpenetration and an
-  IPC log barrier b(d²; d̂) over the candidate point–triangle and edge–edge pairs, with a
-  continuous-collision-detection bound on each Newton line-search step (the swept boxes of
-  :func:`refit`'s ``x_end``), lagged friction, self-contact;
+  IPC log barrier b(d²; d̂) over the candidate point–triangle and edge–edge pairs, with
+  :func:`step_bound` bounding each Newton line-search step, lagged friction, self-contact;
 * rigid mesh tools (OBJ/STL), multi-body scenes with ``[[contact]]`` tables.
 
 Layering: this package imports only ``errors`` (NumPy and JAX otherwise); it never imports
@@ -38,7 +46,7 @@ solvers, scene, output, batch, haptics, studies or identify (``tests/test_struct
 
 from __future__ import annotations
 
-from . import bvh, distance
+from . import bvh, ccd, distance
 from .bvh import (
     BVH,
     Candidates,
@@ -50,6 +58,17 @@ from .bvh import (
     refit,
     stack_meshes,
     traversal_steps,
+)
+from .ccd import (
+    CCDInfo,
+    StepBound,
+    edge_edge_ccd,
+    find_step_bound,
+    max_step,
+    max_step_jit,
+    point_triangle_ccd,
+    step_bound,
+    step_bound_jit,
 )
 from .distance import (
     edge_edge_distance,
@@ -66,6 +85,7 @@ from .distance import (
 
 __all__ = [
     "bvh",
+    "ccd",
     "distance",
     "BVH",
     "Candidates",
@@ -87,4 +107,13 @@ __all__ = [
     "point_triangle_distance_type",
     "edge_edge_distance",
     "edge_edge_distance_type",
+    "CCDInfo",
+    "StepBound",
+    "point_triangle_ccd",
+    "edge_edge_ccd",
+    "max_step",
+    "max_step_jit",
+    "step_bound",
+    "step_bound_jit",
+    "find_step_bound",
 ]

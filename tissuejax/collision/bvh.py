@@ -564,13 +564,13 @@ def _next_pow2_above(n: int) -> int:
 
 
 @functools.partial(jax.jit, static_argnames=("capacity", "frontier", "exclude_shared", "batched", "self_query", "stride"))
-def _refit_query(tree_a, tree_b, x, d, inflate, *, capacity, frontier, exclude_shared, batched, self_query, stride):
-    def one(xi):
-        ta = refit(tree_a, xi, inflate)
-        tb = None if self_query else refit(tree_b, xi, inflate)
+def _refit_query(tree_a, tree_b, x, d, inflate, x_end, *, capacity, frontier, exclude_shared, batched, self_query, stride):
+    def one(xi, xe):
+        ta = refit(tree_a, xi, inflate, x_end=xe)
+        tb = None if self_query else refit(tree_b, xi, inflate, x_end=xe)
         return query(ta, tb, d, capacity=capacity, frontier=frontier, exclude_shared=exclude_shared, stride=stride)
 
-    return jax.vmap(one)(x) if batched else one(x)
+    return jax.vmap(one)(x, x_end) if batched else one(x, x_end)
 
 
 def find_candidates(
@@ -580,6 +580,7 @@ def find_candidates(
     tree_b: BVH | None = None,
     *,
     inflate: float = 0.0,
+    x_end: jax.Array | None = None,
     capacity: int | None = None,
     frontier: int | Sequence[int] | None = None,
     exclude_shared: bool = True,
@@ -588,7 +589,9 @@ def find_candidates(
 ) -> Candidates:
     """Host-side broad phase: refit ``tree_a`` (and ``tree_b``; None = self query) at positions
     x (N, 3) [m] — or a batch (B, N, 3), vmapped — inflating every box by ``inflate`` [m], and
-    :func:`query` within ``d`` [m], growing the buffers until nothing overflows.
+    :func:`query` within ``d`` [m], growing the buffers until nothing overflows.  ``x_end``
+    (same shape as x): the boxes swept by x → x_end (:func:`refit`; the candidates of a step,
+    for continuous collision detection).
 
     Each growth sets an overflowed buffer to the next power of two above its true count (the
     largest over a batch), recompiles and warns (``UserWarning`` naming the new ``capacity`` and
@@ -608,6 +611,12 @@ def find_candidates(
     if not bool(jnp.all(jnp.isfinite(x))):
         bad = np.argwhere(~np.isfinite(np.asarray(x)))[0].tolist()
         raise CollisionError(f"positions are not all finite (first at index {bad}); a NaN box would silently miss contacts: fix the state before the collision query")
+    if x_end is not None:
+        x_end = jnp.asarray(x_end, x.dtype)
+        if x_end.shape != x.shape:
+            raise CollisionError(f"x_end has shape {tuple(x_end.shape)}, x {tuple(x.shape)}: the end positions of the sweep must match the start positions")
+        if not bool(jnp.all(jnp.isfinite(x_end))):
+            raise CollisionError("end positions x_end are not all finite; a NaN box would silently miss contacts: check the step")
     batched = x.ndim == 3
     tb = tree_a if tree_b is None else tree_b
     steps = traversal_steps(tree_a, tree_b, stride)
@@ -616,7 +625,7 @@ def find_candidates(
         frontier = _next_pow2_above(16 * max(tree_a.n_leaves, tb.n_leaves) - 1)
     fr = (int(frontier),) * steps if np.ndim(frontier) == 0 else tuple(int(f) for f in frontier)
     while True:
-        res = _refit_query(tree_a, tree_b, x, d, inflate, capacity=cap, frontier=fr, exclude_shared=exclude_shared, batched=batched, self_query=tree_b is None, stride=stride)
+        res = _refit_query(tree_a, tree_b, x, d, inflate, x_end, capacity=cap, frontier=fr, exclude_shared=exclude_shared, batched=batched, self_query=tree_b is None, stride=stride)
         if not bool(np.all(np.asarray(res.finite))):
             raise CollisionError("a tree's boxes are not finite although the positions are: is inflate finite?")
         if not bool(np.any(np.asarray(res.overflow))):
