@@ -205,6 +205,9 @@ def _results_kwargs(mesh):
         tool_forces=rng.normal(size=(f, 2, 3)),
         tool_positions=rng.normal(size=(f, 2, 3)),
         tool_names=["probe", "grasper"],
+        tool_contact_facets=rng.integers(0, 40, size=(f, 2)),
+        tool_contact_area=rng.random((f, 2)) * 1e-4,
+        tool_contact_zones=rng.integers(0, 3, size=(f, 2)),
         solver_stats={
             "iterations": np.arange(f, dtype=np.int64),
             "residual": np.logspace(-3, -9, f),
@@ -231,7 +234,7 @@ def test_results_round_trip(mesh, tmp_path):
     p = write_results(tmp_path / "sub" / "run.h5", **kw)
     assert _leftovers(p.parent) == []
     r = read_results(p)
-    for key in ("times", "positions", "tool_forces", "tool_positions"):
+    for key in ("times", "positions", "tool_forces", "tool_positions", "tool_contact_facets", "tool_contact_area", "tool_contact_zones"):
         np.testing.assert_array_equal(r[key], kw[key])
     assert r["tool_names"] == ["probe", "grasper"]
     assert set(r["solver_stats"]) == set(kw["solver_stats"])
@@ -269,6 +272,7 @@ def test_results_minimal_and_namedtuple_params(tmp_path):
     p = write_results(tmp_path / "m.h5", times=np.array([0.0, 1.0]), params={"fem": P(np.ones(3), np.zeros(3))})
     r = read_results(p)
     assert r["positions"] is None and r["tool_forces"] is None and r["tool_names"] == []
+    assert r["tool_contact_facets"] is None and r["tool_contact_area"] is None and r["tool_contact_zones"] is None  # files without them read
     assert r["solver_stats"] == {} and r["outputs"] == {} and r["scene_text"] == ""
     assert r["status"] == "completed"
     np.testing.assert_array_equal(r["params"]["fem"]["mu"], np.ones(3))
@@ -288,6 +292,8 @@ def test_results_write_validation(mesh, tmp_path):
         ({"positions": kw["positions"][:-1]}, "positions has shape"),
         ({"tool_forces": np.zeros((6, 3, 3))}, "disagree on the number of tools"),
         ({"tool_names": ["one"]}, "1 tool_names for 2 tools"),
+        ({"tool_contact_area": np.zeros((6, 3))}, "disagree on the number of tools"),
+        ({"tool_contact_facets": np.zeros((6, 2, 1))}, r"expected \(F, n_tools\)"),
         ({"outputs": {"x": np.zeros(5)}}, r"outputs\['x'\] has shape"),
         ({"solver_stats": {"a/b": np.zeros(6)}}, "cannot name an HDF5 member"),
         ({"params": {"p": object()}}, "not numeric"),

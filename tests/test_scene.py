@@ -324,6 +324,15 @@ def test_quasistatic_indentation_end_to_end(tmp_path):
     assert np.allclose(force[5:], force[5::-1], rtol=1e-5, atol=1e-9)  # elastic: unloading retraces loading
     assert np.allclose(res["tool_forces"][:, 0, 2], force)  # the tissue pushes the tool up (+z)
     assert np.allclose(res["tool_positions"][:, 0, 2], 0.025 - depth)
+    # the contact zone per frame (facets with a penetrating vertex, their area, connected zones)
+    nf, area, nz = res["tool_contact_facets"][:, 0], res["tool_contact_area"][:, 0], res["tool_contact_zones"][:, 0]
+    assert res["tool_contact_facets"].shape == res["tool_contact_area"].shape == (11, 1)
+    assert nf[0] == 0 and area[0] == 0.0 and nz[0] == 0 and np.all(nf[1:10] > 0) and np.all(nz[1:10] == 1)
+    # this coarse slab: the node under the sphere penetrates from the first step, so the zone is its
+    # star of 6 facets throughout (about 42 mm²), the same on unloading (at depth 0 again, frame 10,
+    # g ≤ 0 may hold by round-off: not asserted)
+    assert np.all(nf[1:10] >= 6) and np.all(np.diff(nf[:6]) >= 0) and np.array_equal(nf[5:10], nf[5:0:-1])
+    assert np.all((area[1:10] > 3e-5) & (area[1:10] < 0.05**2)) and np.allclose(area[5:10], area[5:0:-1], rtol=1e-4)
     stats = res["solver_stats"]
     assert stats["converged"].all() and stats["iterations"][1:].min() >= 1 and set(stats) >= {"residual", "inner_iterations", "substeps"}
     assert res["outputs"]["surface_sink"][5] < -1e-3

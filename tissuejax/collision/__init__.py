@@ -1,7 +1,7 @@
 r"""Collision detection between deformable bodies, self-contact and mesh tools (issue 24).
 
-What is here (step 1: the broad phase and the distance kernels)
-----------------------------------------------------------------
+What is here (steps 1–2: the broad phase, the distance kernels, contact localisation)
+-------------------------------------------------------------------------------------
 * :mod:`~tissuejax.collision.bvh` — an axis-aligned bounding-box hierarchy over points, edges
   or triangles of one or several meshes (stacked vertex arrays, :func:`stack_meshes`).  Built
   once on the host (balanced median split into a perfect binary tree, implicit heap topology),
@@ -21,11 +21,20 @@ What is here (step 1: the broad phase and the distance kernels)
   of point–point, point–line, point–plane and line–line squared distances), type codes numbered
   as the IPC Toolkit's; jittable, vmappable, differentiable.
 
+* :mod:`~tissuejax.collision.zone` — contact localisation: the edge adjacency of a triangle
+  surface (host, once), and from one colliding facet (or several seeds: broad-phase
+  candidates, colliding vertices) the connected contact zone(s) of a caller-supplied per-facet
+  predicate, their contour (boundary edges) and area, by a breadth-first flood fill in one
+  ``lax.while_loop`` whose iterations are the zone's facets plus the seeds (its border facets
+  are classified, nothing else of the surface is visited); fixed-capacity buffers with
+  ``overflow`` (:func:`find_zones` grows them and warns); rigid-tool predicates (a facet is in
+  contact when a vertex, or its centroid, has signed distance ≤ tol); a SciPy
+  connected-components reference.  Used by the haptic topological model (the colliding
+  facet's neighbourhood) and by scene runs (per-frame zone size and contact area in
+  results.h5).
+
 What comes next (not built yet)
 -------------------------------
-* contact localisation: from one colliding pair, the connected contact zone and its boundary
-  in time proportional to its size (the seed's contour / inner / outer search), for the haptic
-  topological model and run reports (contact area, zone size);
 * response as energy terms (``tissuejax.terms``): the seed's penalty on interpenetration and an
   IPC log barrier b(d²; d̂) over the candidate point–triangle and edge–edge pairs, with a
   continuous-collision-detection bound on each Newton line-search step (the swept boxes of
@@ -38,7 +47,7 @@ solvers, scene, output, batch, haptics, studies or identify (``tests/test_struct
 
 from __future__ import annotations
 
-from . import bvh, distance
+from . import bvh, distance, zone
 from .bvh import (
     BVH,
     Candidates,
@@ -50,6 +59,21 @@ from .bvh import (
     refit,
     stack_meshes,
     traversal_steps,
+)
+from .zone import (
+    Adjacency,
+    Zone,
+    adjacency,
+    contact_zone,
+    contact_zones,
+    facet_areas,
+    find_zones,
+    reference_zones,
+    tool_contact,
+    tool_contact_facets,
+    tool_contact_zones,
+    zone_area,
+    zone_areas,
 )
 from .distance import (
     edge_edge_distance,
@@ -67,6 +91,7 @@ from .distance import (
 __all__ = [
     "bvh",
     "distance",
+    "zone",
     "BVH",
     "Candidates",
     "build",
@@ -87,4 +112,17 @@ __all__ = [
     "point_triangle_distance_type",
     "edge_edge_distance",
     "edge_edge_distance_type",
+    "Adjacency",
+    "Zone",
+    "adjacency",
+    "contact_zone",
+    "contact_zones",
+    "find_zones",
+    "zone_area",
+    "zone_areas",
+    "facet_areas",
+    "tool_contact",
+    "tool_contact_facets",
+    "tool_contact_zones",
+    "reference_zones",
 ]

@@ -58,7 +58,10 @@ import dataclasses
 import math
 from typing import Any
 
+import jax
 import numpy as np
+
+from ..collision import bvh, zone
 
 __all__ = [
     "ContactReport",
@@ -650,11 +653,18 @@ class Renderer:
 @dataclasses.dataclass(frozen=True, eq=False)
 class SurfaceTopology:
     """Static surface data for the topological model: triangles (F,3) into the surface vertex
-    array of :attr:`ContactReport.surface_x`, and the one-ring of every facet (facets sharing
-    a vertex), as a padded (F, R) array (−1 = none)."""
+    array of :attr:`ContactReport.surface_x`, the one-ring of every facet (facets sharing
+    a vertex), as a padded (F, R) array (−1 = none), and the facets' edge adjacency
+    (:func:`tissuejax.collision.zone.adjacency`, for the contact zone).
+
+    The colliding-facet search keeps its state here (physics side only): the AABB trees over
+    the facets and the query point (built at the first snapshot's positions, refitted at each
+    one's), the buffer sizes that fitted, and the last search radius."""
 
     triangles: np.ndarray
     ring: np.ndarray
+    adjacency: zone.Adjacency | None = None
+    search: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @classmethod
     def from_triangles(cls, triangles: np.ndarray) -> "SurfaceTopology":
@@ -673,7 +683,7 @@ class SurfaceTopology:
         for f, r in enumerate(rings):
             r = [f] + [g for g in r if g != f]  # the facet itself first
             ring[f, : len(r)] = r
-        return cls(tri, ring)
+        return cls(tri, ring, zone.adjacency(tri, nv))
 
 
 def _point_triangle_distance(p: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -700,6 +710,94 @@ def _point_triangle_distance(p: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.
     return np.where(inside, dist, edge)
 
 
+def _query_near_impl(tri_tree, pt_tree, X, r, *, capacity, frontier):
+    return bvh.query(bvh.refit(pt_tree, X), bvh.refit(tri_tree, X), r, capacity=capacity, frontier=frontier, exclude_shared=False)
+
+
+_query_near = jax.jit(_query_near_impl, static_argnames=("capacity", "frontier"))
+
+
+def _near_facets(topology: SurfaceTopology, X: np.ndarray, x0: np.ndarray, r: float) -> np.ndarray:
+    """Facet ids (sorted) whose boxes are within r [m] of x₀ on every axis (a superset of the
+    facets at distance ≤ r): :func:`tissuejax.collision.bvh.query` of a one-point tree
+    against the facet tree, both refitted at (X, x₀); buffers kept on the topology, grown
+    (doubled past the true counts) until nothing overflows."""
+    st = topology.search
+    Xe = np.concatenate([X, x0[None, :]])
+    if "tri_tree" not in st:
+        V = X.shape[0]
+        st["tri_tree"] = bvh.build(topology.triangles, Xe)
+        st["pt_tree"] = bvh.build(np.array([[V]]), Xe)
+        st["capacity"] = 64
+        st["frontier"] = (16,) * bvh.traversal_steps(st["pt_tree"], st["tri_tree"])
+    while True:
+        c = _query_near(st["tri_tree"], st["pt_tree"], Xe, r, capacity=st["capacity"], frontier=st["frontier"])
+        pairs, count, fcount, overflow = jax.device_get((c.pairs, c.count, c.frontier_count, c.overflow))
+        if not overflow:
+            return np.sort(pairs[: int(count), 1].astype(np.int64))
+        st["capacity"] = max(st["capacity"], 1 << (2 * int(count)).bit_length())
+        st["frontier"] = tuple(max(f, 1 << (2 * int(n)).bit_length()) for f, n in zip(st["frontier"], fcount))
+
+
+def _colliding_facet(topology: SurfaceTopology, X: np.ndarray, x0: np.ndarray, n_obj: np.ndarray, reach: float) -> tuple[int, np.ndarray, np.ndarray]:
+    """The colliding facet (build_snapshot's rule) and the candidate facets within at least
+    its distance + ``reach`` [m] of x₀ with their distances: (facet, candidates, distances).
+
+    The pick among the candidates within r is the global one when its distance is ≤ r (any
+    facet nearer lies within r on every axis, so it is a candidate; ties go to the lowest
+    facet id, as an argmin over the whole surface); otherwise r doubles, until every facet
+    is a candidate (then the whole-surface rule applies as it is).  r starts at 1.25 × the last snapshot's d* + reach
+    (or the mean facet size), so one query usually suffices."""
+    tri = topology.triangles
+    st = topology.search
+    if "h" not in st:
+        st["h"] = float(np.mean(np.linalg.norm(X[tri[:, 1]] - X[tri[:, 0]], axis=1)))
+    r = st.get("r", st["h"])
+    while True:
+        cand = _near_facets(topology, X, x0, r)
+        if cand.size:
+            t = tri[cand]
+            dist = _point_triangle_distance(x0, X[t[:, 0]], X[t[:, 1]], X[t[:, 2]])
+            nrm, _ = _facet_planes(X, t)
+            facing = nrm @ n_obj > 0.2
+            j = int(np.argmin(np.where(facing, dist, np.inf))) if facing.any() else -1
+            if cand.size == tri.shape[0]:  # every facet is a candidate: the whole-surface rule
+                j = j if j >= 0 else int(np.argmin(dist))
+                st["r"] = 1.25 * (float(dist[j]) + reach) + 1e-12
+                return int(cand[j]), cand, dist
+            if j >= 0 and dist[j] <= r:
+                if dist[j] + reach <= r:
+                    st["r"] = 1.25 * (float(dist[j]) + reach) + 1e-12
+                    return int(cand[j]), cand, dist
+                r = float(dist[j]) + reach  # the pick is final; widen the query for the zone
+                continue
+        r = 2.0 * r
+
+
+def _neighbourhood(topology: SurfaceTopology, X: np.ndarray, x0: np.ndarray, n_obj: np.ndarray, zone_margin: float, max_planes: int) -> tuple[int, np.ndarray]:
+    """(colliding facet, planes' facet ids: the facet, its one-ring, then its contact zone)."""
+    tri = topology.triangles
+    # the margin is relative to the facet size: take it from the mean facet size before the
+    # pick, then check that the query reached d* + margin of the picked facet's own size
+    st = topology.search
+    if "h" not in st:
+        st["h"] = float(np.mean(np.linalg.norm(X[tri[:, 1]] - X[tri[:, 0]], axis=1)))
+    reach = float(zone_margin) * st["h"]
+    fc, cand, dist = _colliding_facet(topology, X, x0, n_obj, reach)
+    ring = topology.ring[fc]
+    ring = ring[ring >= 0]
+    planes = list(ring.tolist())
+    if topology.adjacency is not None and zone_margin > 0:
+        inside = cand[dist <= dist[np.searchsorted(cand, fc)] + reach]
+        pred = np.zeros(tri.shape[0], bool)
+        pred[inside] = True
+        z = zone.find_zones(topology.adjacency, pred, np.array([fc]), capacity=max(8, 1 << int(inside.size).bit_length()))
+        zf, _, _, _ = z.to_numpy()
+        seen = set(planes)
+        planes += [int(f) for f in zf.tolist() if f not in seen]
+    return fc, np.asarray(planes[: max(1, int(max_planes))], dtype=np.int64)
+
+
 def _facet_planes(X: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     A, B, C = X[tri[:, 0]], X[tri[:, 1]], X[tri[:, 2]]
     n = np.cross(B - A, C - A)
@@ -709,14 +807,36 @@ def _facet_planes(X: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def build_snapshot(
-    kind: str, report: ContactReport, *, seq: int, t_wall: float, rate: float, k: float, prev: _Snapshot | None = None, topology: SurfaceTopology | None = None, sphere_radius: float = 0.1
+    kind: str,
+    report: ContactReport,
+    *,
+    seq: int,
+    t_wall: float,
+    rate: float,
+    k: float,
+    prev: _Snapshot | None = None,
+    topology: SurfaceTopology | None = None,
+    sphere_radius: float = 0.1,
+    zone_margin: float = 0.25,
+    max_planes: int = 64,
 ) -> _Snapshot:
     """The local model of ``kind`` (one of :data:`MODEL_KINDS`) for a physics report, with
     target stiffness k [N/m] (already chosen by the caller: the report's effective stiffness,
     or the previous one out of contact).  ``prev``: the previous snapshot of the same kind
     (warm start of the J⁺ update); ``topology``: needed for ``"topological"``;
     ``sphere_radius``: initial radius of the sphere model [m] (the local radius of curvature
-    of the tissue surface plus the tool's)."""
+    of the tissue surface plus the tool's).
+
+    Topological model: the colliding facet is the facet nearest to the tool point x₀ among
+    those whose outward normal faces the contact normal (nᵢ·n > 0.2; the nearest facet of
+    all when none does), found by the broad phase (:func:`_colliding_facet`: facets whose
+    boxes are within r of x₀, r doubled until the pick is provably the global one) — the
+    same facet as a search over the whole surface.  Its planes are those of the colliding
+    facet, its one-ring and its **contact zone**: the edge-connected facets around it at
+    distance ≤ d* + ``zone_margin`` · h from x₀ (d* the colliding facet's distance, h its
+    size; :func:`tissuejax.collision.zone.contact_zones`), in that order, at most
+    ``max_planes`` of them before the concavity filter (the zone's nearest facets in
+    breadth-first order are kept)."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"local model kind must be one of {MODEL_KINDS}, got {kind!r}")
     if not (k > 0 and math.isfinite(k)):
@@ -743,13 +863,7 @@ def build_snapshot(
         raise ValueError("the topological local model needs the deformed surface (the physics adapter's surface and topology)")
     X = np.asarray(report.surface_x, float)
     tri = topology.triangles
-    dist = _point_triangle_distance(x0, X[tri[:, 0]], X[tri[:, 1]], X[tri[:, 2]])
-    # the colliding facet: nearest facet whose outward normal faces the tool
-    nrm, _ = _facet_planes(X, tri)
-    facing = nrm @ n_obj > 0.2
-    fc = int(np.argmin(np.where(facing, dist, np.inf))) if facing.any() else int(np.argmin(dist))
-    ring = topology.ring[fc]
-    ring = ring[ring >= 0]
+    fc, ring = _neighbourhood(topology, X, x0, n_obj, zone_margin, max_planes)
     N, d = _facet_planes(X, tri[ring])
     # keep the colliding facet and the neighbours that are concave with respect to it (their
     # barycentre on or in front of its plane): those form the edges and corners that bound the

@@ -76,6 +76,12 @@ path                           shape / type                unit      meaning
 ``/tools/names``               (n_tools,) str                        tool names (always present, may be empty)
 ``/tools/forces``              (F, n_tools, 3) float64     N         force each tool feels per frame (optional)
 ``/tools/positions``           (F, n_tools, 3) float64     m         tool positions per frame (optional)
+``/tools/contact_facets``      (F, n_tools) int64                    surface facets in each tool's contact zones per frame:
+                                                                     a facet with a penetrating (g ≤ 0) contact-candidate
+                                                                     vertex (optional; scene runs with tools write it)
+``/tools/contact_area``        (F, n_tools) float64        m²        area of those facets per frame (optional)
+``/tools/contact_zones``       (F, n_tools) int64                    connected contact zones (edge-adjacent facets) per
+                                                                     frame (optional)
 ``/solver/<name>``             (F,) any dtype                        per-frame solver statistics: ``iterations``,
                                                                      ``residual``, ``inner_iterations``, ``converged``, ...
 ``/outputs/<name>``            (F, ...) any dtype          SI        named per-frame outputs (e.g. ``tip_deflection`` [m])

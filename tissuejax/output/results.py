@@ -51,6 +51,9 @@ def write_results(
     tool_forces: Any | None = None,
     tool_positions: Any | None = None,
     tool_names: Sequence[str] | None = None,
+    tool_contact_facets: Any | None = None,
+    tool_contact_area: Any | None = None,
+    tool_contact_zones: Any | None = None,
     solver_stats: Mapping[str, Any] | None = None,
     outputs: Mapping[str, Any] | None = None,
     params: Any | None = None,
@@ -65,7 +68,9 @@ def write_results(
 
     ``times`` (F,) [s]; ``positions`` (F, N, 3) [m]; ``tool_forces`` (F, n_tools, 3) [N];
     ``tool_positions`` (F, n_tools, 3) [m]; ``tool_names`` n_tools names (default
-    ``tool0``, ``tool1``, ...); ``solver_stats`` and ``outputs``: name -> (F, ...) arrays;
+    ``tool0``, ``tool1``, ...); ``tool_contact_facets`` (F, n_tools) int: surface facets in
+    each tool's contact zones, ``tool_contact_area`` (F, n_tools) [m²]: their area,
+    ``tool_contact_zones`` (F, n_tools) int: connected zones (each optional); ``solver_stats`` and ``outputs``: name -> (F, ...) arrays;
     ``params``: nested dict (or NamedTuple such as ``FEMParams``) of arrays / strings, one
     HDF5 group per level (``None`` leaves are skipped); ``scene_text``: the scene's TOML;
     ``status``: one of :data:`STATUSES`; ``message``: free text.  ``run_id``: the run's id
@@ -92,9 +97,15 @@ def write_results(
             if a.ndim != 3 or a.shape[2] != 3:
                 raise ResultsError(f"tool_{key} has shape {a.shape}; expected (F, n_tools, 3)")
             tools[key] = a
+    for key, value, dt in (("contact_facets", tool_contact_facets, np.int64), ("contact_area", tool_contact_area, np.float64), ("contact_zones", tool_contact_zones, np.int64)):
+        if value is not None:
+            a = _per_frame(f"tool_{key}", np.asarray(value, dtype=dt), f)
+            if a.ndim != 2:
+                raise ResultsError(f"tool_{key} has shape {a.shape}; expected (F, n_tools)")
+            tools[key] = a
     n_tools = {a.shape[1] for a in tools.values()}
     if len(n_tools) > 1:
-        raise ResultsError(f"tool_forces and tool_positions disagree on the number of tools: {sorted(n_tools)}")
+        raise ResultsError(f"the tool arrays ({', '.join('tool_' + k for k in tools)}) disagree on the number of tools: {sorted(n_tools)}")
     if tool_names is None:
         names = [f"tool{i}" for i in range(n_tools.pop())] if n_tools else []
     else:
@@ -142,7 +153,9 @@ def read_results(path: PathLike, *, load_positions: bool = True, check_run: bool
 
     Returns a dict with the keyword names of :func:`write_results` (``times``,
     ``positions`` (``None`` if absent or ``load_positions=False``), ``tool_forces``,
-    ``tool_positions``, ``tool_names`` (list), ``solver_stats``, ``outputs``, ``params``
+    ``tool_positions``, ``tool_names`` (list), ``tool_contact_facets``,
+    ``tool_contact_area``, ``tool_contact_zones`` (each ``None`` if absent, e.g. in files
+    written before they existed), ``solver_stats``, ``outputs``, ``params``
     (nested dicts), ``scene_text``, ``status``, ``message``) plus ``attrs`` (all root
     attributes: versions, platform, creation time, ``run_id``, ...).  Raises
     ``FileNotFoundError`` for a missing file (naming an interrupted write when temporaries
@@ -225,6 +238,9 @@ def _read_results_file(h: h5py.File, path: Path, load_positions: bool) -> dict[s
             "tool_forces": frames("tools/forces", (len(names), 3)),
             "tool_positions": frames("tools/positions", (len(names), 3)),
             "tool_names": names,
+            "tool_contact_facets": frames("tools/contact_facets", (len(names),)),
+            "tool_contact_area": frames("tools/contact_area", (len(names),)),
+            "tool_contact_zones": frames("tools/contact_zones", (len(names),)),
             "solver_stats": {k: frames(f"solver/{k}") for k in h["solver"]},
             "outputs": {k: frames(f"outputs/{k}") for k in h["outputs"]},
             "params": read_tree(h["params"]),

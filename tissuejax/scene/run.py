@@ -4,6 +4,7 @@ folder published as a unit.  See :mod:`tissuejax.scene` for the outputs."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 import warnings
@@ -17,6 +18,7 @@ import numpy as np
 from .. import interrupts
 from .. import atomic
 from .. import output, tools
+from ..collision import zone as czone
 from ..solvers import dynamic, newton
 from ..solvers.static import SolverError
 from .spec import FILES, RUN_FILES, Scene, SolverSpec
@@ -71,17 +73,33 @@ class _Stats:
         return {"iterations": self.iterations, "residual": self.residual, "inner_iterations": self.inner, "converged": self.converged, "substeps": self.substeps}
 
 
+@functools.partial(jax.jit, static_argnames=("capacity",))
+def _tool_zone(adj, tool, x, nodes, *, capacity):
+    """(facets in contact, contact area [m²], zones) of one tool: every contact zone seeded by
+    its penetrating candidate nodes (:func:`tissuejax.collision.zone.tool_contact_zones`)."""
+    z = czone.tool_contact_zones(adj, tool, x, nodes, capacity)
+    return z.count, czone.zone_area(x, adj.triangles, z), z.n_zones, z.overflow
+
+
 class Recorder:
     """Collects frames (and streams them to the XDMF series) during a run."""
 
-    def __init__(self, built: Built, folder: output.RunFolder | None):
-        """``folder`` None: frames are only collected in memory (no XDMF stream; batch)."""
+    def __init__(self, built: Built, folder: output.RunFolder | None, *, contact_zones: bool | None = None):
+        """``folder`` None: frames are only collected in memory (no XDMF stream; batch).
+        ``contact_zones``: record each tool's contact zone per frame (facets of the body's
+        surface with a penetrating candidate vertex, g ≤ 0: their number, area [m²] and
+        connected zones; default: when there is a folder, i.e. results.h5 is written)."""
         self.built, self.folder = built, folder
         self.times: list[float] = []
         self.loads: list[float] = []
         self.positions: list[np.ndarray] = []
         self.tool_forces: list[np.ndarray] = []
         self.tool_positions: list[np.ndarray] = []
+        self.contact_zones = bool(folder is not None if contact_zones is None else contact_zones) and bool(built.tools)
+        self.tool_contact_facets: list[np.ndarray] = []
+        self.tool_contact_area: list[np.ndarray] = []
+        self.tool_contact_zones: list[np.ndarray] = []
+        self._adj = czone.adjacency(built.mesh.surface, built.mesh.n_nodes) if self.contact_zones else None
         self.probes: dict[str, list[np.ndarray]] = {p.name: [] for p in built.probes}
         self.stats: dict[str, list[Any]] = {}
         self.last: dict[str, Any] | None = None
@@ -95,12 +113,17 @@ class Recorder:
         p = _jit_params_at(b.drive, b.params, jnp.asarray(t, dt), jnp.asarray(s, dt))
         xj = jnp.asarray(x)
         xn = np.asarray(x, dtype=np.float64)
-        forces, poss, contact = [], [], np.zeros_like(xn)
+        forces, poss, contact, zones = [], [], np.zeros_like(xn), []
         for bt in b.tools:
             tool, tp = p[bt.name]["tool"], p[bt.name]
             forces.append(np.asarray(tools.reaction_force(xj, tool, tp, nodes=bt.nodes, weights=bt.weights), dtype=np.float64))
             poss.append(np.asarray(tool.position, dtype=np.float64))
             contact += np.asarray(tools.contact_forces(xj, tool, tp, nodes=bt.nodes, weights=bt.weights), dtype=np.float64)
+            if self.contact_zones:  # capacity = every facet: the zone can never overflow
+                n, area, nz, over = jax.device_get(_tool_zone(self._adj, tool, xj, bt.nodes, capacity=self._adj.n_facets))
+                if over:  # cannot happen (capacity = every facet); never record a truncated zone
+                    raise RuntimeError(f"tool {bt.name!r}: the contact-zone buffer overflowed at t = {t:.4g} s")
+                zones.append((int(n), float(area), int(nz)))
         ctx = FrameContext(b, p, xj)
         for pr in b.probes:
             self.probes[pr.name].append(pr.evaluate(xn, self.X, ctx))
@@ -109,6 +132,10 @@ class Recorder:
         self.positions.append(xn)
         self.tool_forces.append(np.asarray(forces).reshape(len(b.tools), 3))
         self.tool_positions.append(np.asarray(poss).reshape(len(b.tools), 3))
+        if self.contact_zones:
+            self.tool_contact_facets.append(np.array([z[0] for z in zones], np.int64))
+            self.tool_contact_area.append(np.array([z[1] for z in zones], np.float64))
+            self.tool_contact_zones.append(np.array([z[2] for z in zones], np.int64))
         for k, val in (stats or {}).items():
             self.stats.setdefault(k, []).append(val)
         self.good(t, s, x, v, step)
@@ -645,6 +672,9 @@ def _write_outputs(
             tool_forces=_stack(rec.tool_forces, (nt, 3)),
             tool_positions=_stack(rec.tool_positions, (nt, 3)),
             tool_names=[t.name for t in built.tools],
+            tool_contact_facets=_stack(rec.tool_contact_facets, (nt,)) if rec.contact_zones else None,
+            tool_contact_area=_stack(rec.tool_contact_area, (nt,)) if rec.contact_zones else None,
+            tool_contact_zones=_stack(rec.tool_contact_zones, (nt,)) if rec.contact_zones else None,
             solver_stats={k: np.asarray(v) for k, v in rec.stats.items()},
             outputs=outputs,
             params=_params_tree(built.params),
