@@ -1,7 +1,7 @@
 r"""Collision detection between deformable bodies, self-contact and mesh tools (issue 24).
 
-What is here (the broad phase, the distance kernels and continuous collision detection)
-----------------------------------------------------------------------------------------
+What is here (the broad phase, distance kernels, CCD, contact localisation, contact energies)
+-------------------------------------------------------------------------------------------------
 * :mod:`~tissuejax.collision.bvh` — an axis-aligned bounding-box hierarchy over points, edges
   or triangles of one or several meshes (stacked vertex arrays, :func:`stack_meshes`).  Built
   once on the host (balanced median split into a perfect binary tree, implicit heap topology),
@@ -30,11 +30,20 @@ What is here (the broad phase, the distance kernels and continuous collision det
   bound inside ``jit`` (overflow reported, α = 0), :func:`find_step_bound` grows the buffers on
   the host.  The step bound of an IPC line search; not differentiated (stop_gradient).
 
+* :mod:`~tissuejax.collision.zone` — contact localisation: the edge adjacency of a triangle
+  surface (host, once), and from one colliding facet (or several seeds: broad-phase
+  candidates, colliding vertices) the connected contact zone(s) of a caller-supplied per-facet
+  predicate, their contour (boundary edges) and area, by a breadth-first flood fill in one
+  ``lax.while_loop`` whose iterations are the zone's facets plus the seeds (its border facets
+  are classified, nothing else of the surface is visited); fixed-capacity buffers with
+  ``overflow`` (:func:`find_zones` grows them and warns); rigid-tool predicates (a facet is in
+  contact when a vertex, or its centroid, has signed distance ≤ tol); a SciPy
+  connected-components reference.  Used by the haptic topological model (the colliding
+  facet's neighbourhood) and by scene runs (per-frame zone size and contact area in
+  results.h5).
+
 What comes next (not built yet)
 -------------------------------
-* contact localisation: from one colliding pair, the connected contact zone and its boundary
-  in time proportional to its size (the seed's contour / inner / outer search), for the haptic
-  topological model and run reports (contact area, zone size);
 * response as energy terms (``tissuejax.terms``): the seed's penalty on interpenetration and an
   IPC log barrier b(d²; d̂) over the candidate point–triangle and edge–edge pairs, with
   :func:`step_bound` bounding each Newton line-search step, lagged friction, self-contact;
@@ -46,7 +55,7 @@ solvers, scene, output, batch, haptics, studies or identify (``tests/test_struct
 
 from __future__ import annotations
 
-from . import bvh, ccd, distance
+from . import bvh, ccd, contact, distance, zone
 from .bvh import (
     BVH,
     Candidates,
@@ -70,6 +79,21 @@ from .ccd import (
     step_bound,
     step_bound_jit,
 )
+from .zone import (
+    Adjacency,
+    Zone,
+    adjacency,
+    contact_zone,
+    contact_zones,
+    facet_areas,
+    find_zones,
+    reference_zones,
+    tool_contact,
+    tool_contact_facets,
+    tool_contact_zones,
+    zone_area,
+    zone_areas,
+)
 from .distance import (
     edge_edge_distance,
     edge_edge_distance_type,
@@ -86,7 +110,9 @@ from .distance import (
 __all__ = [
     "bvh",
     "ccd",
+    "contact",
     "distance",
+    "zone",
     "BVH",
     "Candidates",
     "build",
@@ -116,4 +142,17 @@ __all__ = [
     "step_bound",
     "step_bound_jit",
     "find_step_bound",
+    "Adjacency",
+    "Zone",
+    "adjacency",
+    "contact_zone",
+    "contact_zones",
+    "find_zones",
+    "zone_area",
+    "zone_areas",
+    "facet_areas",
+    "tool_contact",
+    "tool_contact_facets",
+    "tool_contact_zones",
+    "reference_zones",
 ]
