@@ -11,17 +11,23 @@ Parameters of each term (what ``params[name]`` holds):
   parameter, so trajectories just update it and ``jax.grad`` with respect to it is the
   reaction force); body = candidate nodes and nodal area weights.  With linear contact
   kinematics (``tool_term(..., reference=X)``) also ``"axis"``: the tool's approach direction.
+* :func:`contact_term` — contact between two bodies' surfaces or a body and itself
+  (:mod:`tissuejax.collision.contact`): barrier ``{"kappa": Pa, "dhat": m}``, penalty
+  ``{"stiffness": Pa/m, "depth": m}``; body = a :class:`~tissuejax.collision.contact.ContactBody`.
+  A *dynamic* term (its pairs are found at each configuration); the barrier bounds every
+  line-search step by continuous collision detection.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .collision import contact as _contact
 from .models import external, fem, springs
 from .solvers.system import Term
 from . import tools
 
-__all__ = ["fem_term", "spring_term", "gravity_term", "force_term", "tool_term", "contact_positions", "pressure_forces"]
+__all__ = ["fem_term", "spring_term", "gravity_term", "force_term", "tool_term", "contact_term", "contact_positions", "pressure_forces"]
 
 
 def fem_term(name: str, body: fem.TetBody) -> Term:
@@ -114,6 +120,18 @@ def tool_term(name: str, nodes, n_nodes: int, weights=None, *, reference=None) -
             raise ValueError(f"tool {name!r}: reference positions must be finite with shape ({int(n_nodes)}, 3), got {ref.shape}")
         body["reference"] = jnp.asarray(ref)
     return Term(name, _tool_energy, body, hessian=_tool_hessian, conn=tools.contact_conn(nodes, n_nodes))
+
+
+def contact_term(name: str, body: _contact.ContactBody) -> Term:
+    """Contact between surfaces (penalty or barrier, :mod:`tissuejax.collision.contact`): a
+    dynamic term whose 12 × 12 pair Hessians are found at each configuration, with the
+    continuous-collision step bound for the barrier."""
+    bound = _contact.max_step if body.method == "barrier" else None
+    return Term(name, _contact.energy, body, hessian=_contact.hessian_blocks, dynamic=True, max_step=bound, prepare=_prepare_contact)
+
+
+def _prepare_contact(x, x_end, body, params):
+    return _contact.with_cache(body, _contact.prepare(x, x_end, body, params))
 
 
 def pressure_forces(nodes: np.ndarray, faces: np.ndarray, pressure: float) -> np.ndarray:

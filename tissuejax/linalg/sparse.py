@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,9 @@ __all__ = [
     "matvec",
     "operator",
     "Operator",
+    "ElementBlocks",
+    "element_block_diagonal",
+    "element_block_product",
     "diagonal_blocks",
     "apply_dirichlet",
     "to_scipy",
@@ -315,27 +318,87 @@ def matvec(pattern: BlockPattern, values, v) -> jax.Array:
     return jax.ops.segment_sum(prod, pattern.row, num_segments=pattern.n_nodes, indices_are_sorted=True)
 
 
+class ElementBlocks(NamedTuple):
+    """Element Hessian blocks whose connectivity is data, not pattern: the contact pairs of a
+    step (:mod:`tissuejax.collision.contact`), found anew at every configuration.
+
+    ``conn`` (C, k) int32 node ids (−1: an unused row of a fixed-capacity buffer; such rows must
+    have zero blocks), ``blocks`` (C, 3k, 3k) [N/m], row/column 3a + c for local node a, and
+    ``free`` (N, 3) 1.0 on free DOFs, 0.0 on prescribed ones (Dirichlet elimination, as
+    :func:`apply_dirichlet`).  Their node-diagonal 3×3 blocks go into the assembled values
+    (:func:`element_block_diagonal`, so every preconditioner sees them); the off-diagonal rest
+    is applied by :func:`element_block_product` inside :class:`Operator`."""
+
+    conn: jax.Array
+    blocks: jax.Array
+    free: jax.Array
+
+
+def element_block_diagonal(n_nodes: int, eb: ElementBlocks) -> jax.Array:
+    """Σ over elements of the node-diagonal blocks H_e[3a:3a+3, 3a:3a+3] at node conn[e, a]:
+    (N, 3, 3) [N/m], with the Dirichlet rows and columns of prescribed DOFs zeroed (the
+    assembled values put 1 on their diagonal)."""
+    C, k = eb.conn.shape
+    H = eb.blocks.reshape(C, k, 3, k, 3)
+    d = jnp.stack([H[:, a, :, a, :] for a in range(k)], axis=1)  # (C, k, 3, 3)
+    valid = eb.conn >= 0
+    d = jnp.where(valid[..., None, None], d, 0.0)
+    out = jnp.zeros((n_nodes, 3, 3), eb.blocks.dtype).at[jnp.where(valid, eb.conn, 0)].add(d)
+    return out * eb.free[:, :, None] * eb.free[:, None, :]
+
+
+def element_block_product(eb: ElementBlocks, v: jax.Array) -> jax.Array:
+    """(Σ_e off-diagonal node blocks of H_e) v for v (N, 3): the part of the element blocks
+    that :func:`element_block_diagonal` leaves out, gathered, multiplied and scatter-added over
+    the C rows; prescribed DOFs masked on both sides."""
+    C, k = eb.conn.shape
+    valid = eb.conn >= 0
+    idx = jnp.where(valid, eb.conn, 0)
+    vf = v * eb.free
+    ve = jnp.where(valid[..., None], vf[idx], 0.0).reshape(C, 3 * k)
+    off = 1.0 - jnp.kron(jnp.eye(k, dtype=eb.blocks.dtype), jnp.ones((3, 3), eb.blocks.dtype))
+    y = jnp.einsum("cij,cj->ci", eb.blocks * off, ve).reshape(C, k, 3)
+    y = jnp.where(valid[..., None], y, 0.0)
+    return jnp.zeros_like(v).at[idx].add(y) * eb.free
+
+
 class Operator:
     """K as a product for many right-hand sides with the same values (see :func:`operator`):
     ``op(v)`` for node-major (N,3) vectors, ``op.components(u)`` for component-major (3,N)
     vectors u[c, i] = v[i, c] (the layout in which block-DIA reads contiguous rows; CG runs in
-    it, :func:`tissuejax.solvers.newton.minimize`)."""
+    it, :func:`tissuejax.solvers.newton.minimize`).  ``extra``: :class:`ElementBlocks` whose
+    off-diagonal part is added to every product (their diagonal is already in the values), or
+    functions v (N,3) ↦ (N,3) added as they are (an exact Hessian–vector product)."""
 
-    def __init__(self, pattern: BlockPattern, op: Any, dtype):
-        self.pattern, self.op, self.dtype = pattern, op, dtype
+    def __init__(self, pattern: BlockPattern, op: Any, dtype, extra: tuple = ()):
+        self.pattern, self.op, self.dtype, self.extra = pattern, op, dtype, tuple(extra)
+
+    def with_extra(self, extra: Sequence[ElementBlocks]) -> "Operator":
+        """The same product plus the off-diagonal parts of ``extra``."""
+        return Operator(self.pattern, self.op, self.dtype, self.extra + tuple(extra))
+
+    def _extra(self, v: jax.Array) -> jax.Array:
+        y = jnp.zeros_like(v)
+        for eb in self.extra:
+            y = y + (eb(v) if callable(eb) else element_block_product(eb, v))
+        return y
 
     def __call__(self, v: jax.Array) -> jax.Array:
         from . import amg
 
         _check_vector(self.pattern, v)
-        return amg.block_matvec(self.op, v.astype(jnp.result_type(self.dtype, v.dtype)).reshape(-1)).reshape(v.shape)
+        v = v.astype(jnp.result_type(self.dtype, v.dtype))
+        y = amg.block_matvec(self.op, v.reshape(-1)).reshape(v.shape)
+        return y + self._extra(v) if self.extra else y
 
     def components(self, u: jax.Array) -> jax.Array:
         from . import amg
 
         if u.shape != (3, self.pattern.n_nodes):
             raise ValueError(f"u must have shape (3, {self.pattern.n_nodes}) (component-major), got {tuple(u.shape)}")
-        return amg.block_matvec(self.op, u.astype(jnp.result_type(self.dtype, u.dtype)))
+        u = u.astype(jnp.result_type(self.dtype, u.dtype))
+        y = amg.block_matvec(self.op, u)
+        return y + self._extra(u.T).T if self.extra else y
 
 
 def operator(pattern: BlockPattern, values) -> Operator:

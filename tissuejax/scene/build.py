@@ -14,9 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import SceneError
+from ..errors import CollisionError, SceneError
 from .. import atomic
 from .. import terms, tools
+from ..collision import contact
 from ..mesh import Mesh, MeshError
 from ..mesh import io as tio
 from ..models import fem, springs
@@ -24,7 +25,7 @@ from ..solvers import dynamic, newton, static
 from ..solvers import system as sysm
 from .kinds import kind_of_scene
 from .keys import closest as _closest
-from .spec import GENERATORS, BodySpec, LoadSpec, MaterialSpec, MeshSpec, ProbeSpec, Scene, Selector, ToolSpec
+from .spec import GENERATORS, BodyContactSpec, BodySpec, LoadSpec, MaterialSpec, MeshSpec, ProbeSpec, Scene, Selector, ToolSpec
 
 
 # ========================================================================================
@@ -375,6 +376,70 @@ def _tool_term(spec: ToolSpec, bodies: Sequence[BuiltBody], mesh: Mesh, dtype) -
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class BuiltContact:
+    """A ``[[contact]]`` in the system: its term name, the bodies it joins (one: self-contact),
+    their surfaces (global node ids) and the nodes of the last body (the recorded contact force
+    acts on them)."""
+
+    name: str
+    bodies: tuple[str, ...]
+    surfaces: tuple
+    nodes: np.ndarray
+    method: str
+
+
+def _body_moduli(spec: BodySpec) -> list[float]:
+    m = spec.material
+    vals = [m.E] if m.E is not None else []
+    vals += [v for _, kv in m.regions for k, v in kv if k == "E"]
+    return [float(v) for v in vals if v is not None]
+
+
+def _contact_term(spec: BodyContactSpec, scene: Scene, bodies: Sequence[BuiltBody], mesh: Mesh, dtype) -> tuple[terms.Term, dict, BuiltContact]:
+    """The contact term of a ``[[contact]]`` entry with its defaults (scene reference), after
+    checking the start: bodies that intersect refuse the barrier (it needs an
+    intersection-free start), a self-contact whose d̂ exceeds the rest gaps is refused."""
+    by_name = {b.name: b for b in bodies}
+    specs = {b.name: b for b in scene.bodies}
+    X = mesh.nodes
+    surfaces = tuple(contact.surface_of(n, by_name[n].mesh.surface + by_name[n].offset, X) for n in spec.bodies)
+    h = float(np.mean([np.linalg.norm(X[s.edges[:, 1]] - X[s.edges[:, 0]], axis=1).mean() for s in surfaces]))
+    moduli = [E for n in spec.bodies for E in _body_moduli(specs[n])]
+    if not moduli:
+        raise SceneError(f"{spec.path}.stiffness is required: the bodies {list(spec.bodies)} give no Young's modulus to default it from")
+    E_min = min(moduli)
+    label = f"bodies {spec.bodies[0]!r} and {spec.bodies[1]!r}" if len(spec.bodies) == 2 else f"body {spec.bodies[0]!r}"
+    try:
+        cb = contact.make_contact(surfaces, X, method=spec.method, capacity=spec.capacity, dtype=dtype)
+    except CollisionError as err:
+        raise SceneError(f"{spec.path}: {err}") from None
+    if spec.method == "barrier":
+        dhat = spec.dhat if spec.dhat is not None else 0.1 * h
+        params = {"kappa": spec.stiffness if spec.stiffness is not None else E_min, "dhat": dhat}
+    else:
+        params = {"stiffness": spec.stiffness if spec.stiffness is not None else 10.0 * E_min / h, "depth": spec.depth if spec.depth is not None else 2.0 * h}
+    hit = contact.intersections(X, surfaces)
+    if len(hit) and spec.method == "barrier":
+        where = np.round(X[hit[0, :2]].mean(axis=0), 6).tolist()
+        raise SceneError(
+            f"{spec.path}: {label} intersect at the start ({len(hit)} surface edges cross triangles, the first near {where} m); "
+            'the barrier needs an intersection-free start: move them apart, or use method = "penalty" (which pushes an interpenetration out)'
+        )
+    params = _cast({k: float(v) for k, v in params.items()}, dtype)
+    if spec.method == "barrier":
+        d0 = float(_jit_min_distance(jnp.asarray(X, dtype), cb, params))
+        if d0 < float(params["dhat"]):
+            if len(spec.bodies) == 1:
+                raise SceneError(
+                    f"{spec.path}.dhat = {float(params['dhat']):.4g} m is larger than the rest distance {d0:.4g} m between surface features of {label} that share no node: "
+                    f"the barrier would push the body apart at rest; use dhat < {d0:.3g} m"
+                )
+            warnings.warn(f"{spec.path}: {label} start {d0:.3g} m apart, within dhat = {float(params['dhat']):.3g} m: the barrier repels them from the first step", UserWarning, stacklevel=3)
+    last = by_name[spec.bodies[-1]]
+    return terms.contact_term(spec.name, cb), params, BuiltContact(spec.name, tuple(spec.bodies), surfaces, last.nodes, spec.method)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Probe:
     """A named per-frame output (see ``output.probes``): ``evaluate(x, X, ctx)`` → value."""
 
@@ -440,6 +505,7 @@ class Built:
     probes: tuple[Probe, ...]
     x_rest: jax.Array
     state0: Any
+    contacts: tuple = ()
     solve: Callable | None = None
     step: Callable | None = None
     h_stable: float | None = None
@@ -464,6 +530,7 @@ def _jit_params_at(drive, params, t, s):
 
 
 _jit_stable_time_step = jax.jit(dynamic.stable_time_step)
+_jit_min_distance = jax.jit(contact.min_distance)
 
 
 @functools.lru_cache(maxsize=32)
@@ -548,6 +615,12 @@ def build(scene: Scene) -> Built:
         term_list.append(term)
         params[ts.name] = p
         built_tools.append(bt)
+    built_contacts = []
+    for cs in scene.contacts:
+        term, p, bc = _contact_term(cs, scene, bodies, mesh, dtype)
+        term_list.append(term)
+        params[cs.name] = p
+        built_contacts.append(bc)
     fixed, owner, table, disp_ramps = _fixed_and_targets(scene, bodies, mesh.nodes)
     try:
         system = sysm.make_system(term_list, mass, fixed)
@@ -564,7 +637,7 @@ def build(scene: Scene) -> Built:
         tool_names=tuple(bt.name for bt in built_tools),
     )
     probes = tuple(_make_probe(p, bodies, mesh.nodes) for p in scene.output.probes)
-    common = dict(scene=scene, mesh=mesh, bodies=tuple(bodies), system=system, params=params, drive=drive, tools=tuple(built_tools), probes=probes, x_rest=x_rest)
+    common = dict(scene=scene, mesh=mesh, bodies=tuple(bodies), system=system, params=params, drive=drive, tools=tuple(built_tools), probes=probes, x_rest=x_rest, contacts=tuple(built_contacts))
     return _build_solver(scene, common)
 
 
@@ -584,7 +657,11 @@ def _build_solver(scene: Scene, common: dict) -> Built:
         amg, plan = static.prepare(system, _jit_params_at(drive, params, jnp.zeros((), dtype), jnp.ones((), dtype)), x_rest, s.newton)
         solve = _bind(_solve_fn(s.newton), system, drive, amg, plan)
         return Built(**common, state0=x_rest, solve=solve, amg=amg, plan=plan)
-    state0 = dynamic.State(x_rest, jnp.zeros_like(x_rest), jnp.zeros((), dtype))
+    v0 = np.zeros(x_rest.shape)
+    for spec, b in zip(scene.bodies, common["bodies"]):
+        v0[b.offset : b.offset + b.n_nodes] = spec.velocity
+    v0[np.asarray(system.fixed)] = 0.0
+    state0 = dynamic.State(x_rest, jnp.asarray(v0, dtype), jnp.zeros((), dtype))
     if s.type == "implicit":
         _check_assembled(scene, system, s.newton)
         opts = dynamic.ImplicitOptions(alpha=s.alpha, beta=s.beta, baraff_witkin=s.baraff_witkin, newton=s.newton)

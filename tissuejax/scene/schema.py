@@ -288,7 +288,7 @@ class Table(BaseModel, metaclass=_TableMeta):
     def to_toml(self) -> str:
         """The table as TOML text (keys left at None and empty tables omitted); validating the
         text again gives an equal model."""
-        return to_toml(self.model_dump(exclude_none=True))
+        return to_toml(self.model_dump(exclude_none=True, by_alias=True))
 
 
 _KIND_KEYS = ("type", "shape", "generator")
@@ -491,6 +491,7 @@ class _Body(Table):
     name: Name | None = None
     mesh: MeshTable
     material: Material
+    velocity: Vector(3) = Field((0.0, 0.0, 0.0), description="initial velocity of every node [m/s] (dynamic scenes)")
     dtype: Choice(("float64", "float32")) = "float64"
 
 
@@ -719,6 +720,49 @@ class BoxPunchShape(Table):
     shape: Literal["box_punch"] = "box_punch"
     half_extents: Vector(3, _POS)
     axes: Annotated[list[Vector(3)], BeforeValidator(_checked(lambda v, p: keys.sequence(v, p, 3, "rows [3]"))), Field(min_length=3, max_length=3)] | None = None
+
+
+class BodyContact(Table):
+    """``[[contact]]``: contact between two bodies' surfaces (``bodies = ["a", "b"]``) or of one
+    body with itself (``bodies = ["a"]``, ``self = true``), as an energy term
+    (:mod:`tissuejax.collision.contact`).  ``method`` barrier (IPC log barrier, intersection-free,
+    every Newton step bounded by continuous collision detection) or penalty (the seed's: the
+    interpenetration depth of each node, stiffness in Pa/m).  Barrier: ``dhat`` [m] the
+    activation distance (default a tenth of the bodies' mean surface edge), ``stiffness`` κ [Pa]
+    its pressure scale (default the smallest Young's modulus of the bodies).  Penalty:
+    ``stiffness`` [Pa/m] (default 10 E_min / the mean surface edge: a pressure E_min at a tenth
+    of an edge of interpenetration), ``depth`` [m] the deepest interpenetration it measures
+    (default twice the mean surface edge).  ``capacity``: candidate pairs per buffer (default
+    from the surface sizes; grown with a warning when a run needs more).  ``friction``: the
+    Coulomb coefficient — only 0 (frictionless) is implemented."""
+
+    name: Name | None = None
+    bodies: Annotated[list[Name], Field(min_length=1, max_length=2)]
+    self_: Bool = Field(False, alias="self")
+    method: Choice(("barrier", "penalty")) = "barrier"
+    dhat: Real(_POS) | None = None
+    stiffness: Real(_POS) | None = None
+    depth: Real(_POS) | None = None
+    friction: Real(_NONNEG) = 0.0
+    capacity: Integer(1) | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "BodyContact":
+        if self.self_ and len(self.bodies) != 1:
+            raise refuse(f"{_PATH}: self = true names one body, got bodies = {list(self.bodies)}")
+        if not self.self_ and len(self.bodies) != 2:
+            raise refuse(f'{_PATH}: a contact names two bodies (bodies = ["a", "b"]) or one with self = true, got bodies = {list(self.bodies)}')
+        if len(self.bodies) == 2 and self.bodies[0] == self.bodies[1]:
+            raise refuse(f"{_PATH}: bodies names {self.bodies[0]!r} twice; for contact of a body with itself write bodies = [{self.bodies[0]!r}] and self = true")
+        if self.method == "penalty" and self.self_:
+            raise refuse(f'{_PATH}: self-contact needs method = "barrier" (the penalty measures how deep a node is inside the other body; a surface node is never inside its own)')
+        if self.method == "barrier" and self.depth is not None:
+            raise refuse(f"{_PATH}.depth is a penalty setting; the barrier uses dhat")
+        if self.method == "penalty" and self.dhat is not None:
+            raise refuse(f"{_PATH}.dhat is a barrier setting; the penalty uses depth")
+        if self.friction > 0:
+            raise refuse(f"{_PATH}.friction = {self.friction}: friction between bodies is not implemented yet (frictionless contact only); set friction = 0 or leave it out")
+        return self
 
 
 SHAPE_TABLES: dict[str, type[Table]] = {"sphere": SphereShape, "plane": PlaneShape, "capsule": CapsuleShape, "flat_punch": FlatPunchShape, "box_punch": BoxPunchShape}
@@ -1044,6 +1088,7 @@ class SceneFile(Table):
     gravity: Gravity | None = None
     load: Tables(Load) = []
     tool: Tables(Tool) = []
+    contact: Tables(BodyContact) = []
     solver: Solver = Field(None, description="the solver (default: from scene.kind)")
     output: Output = Output()
 

@@ -48,6 +48,7 @@ LOAD_KEYS = {"force": _k(schema.Force), "pressure": _k(schema.Pressure)}
 TOOL_KEYS = ("name", "shape", "contact", "trajectory")
 SHAPE_KEYS = {name: tuple(k for k in _k(m) if k != "shape") for name, m in schema.SHAPE_TABLES.items()}
 CONTACT_KEYS = _k(schema.Contact)
+BODY_CONTACT_KEYS = _k(schema.BodyContact)
 TRAJECTORY_KEYS = {"indent": _k(schema.Indent), "linear": _k(schema.LinearMove), "constant": _k(schema.Constant), "keyframes": _k(schema.Keyframes)}
 NEWTON_KEYS = _k(schema._Newton)
 SOLVER_KEYS = {
@@ -158,6 +159,7 @@ class BodySpec:
     springs: SpringSpec | None = None
     dtype: str = "float64"
     path: str = ""
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,6 +206,22 @@ class ContactSpec:
     eps: float = 1e-4
     area_weighted: bool = True
     nodes: Selector = Selector(name="surface")
+
+
+@dataclasses.dataclass(frozen=True)
+class BodyContactSpec:
+    """``[[contact]]``: contact between bodies ``bodies`` (one: self-contact), ``method``, the
+    barrier's ``dhat`` [m] / the penalty's ``depth`` [m], ``stiffness`` (barrier κ [Pa], penalty
+    [Pa/m]; None: the defaults of the scene reference), buffer ``capacity``."""
+
+    name: str
+    bodies: tuple[str, ...]
+    method: str = "barrier"
+    dhat: float | None = None
+    stiffness: float | None = None
+    depth: float | None = None
+    capacity: int | None = None
+    path: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -331,6 +349,7 @@ class Scene:
     gravity: GravitySpec | None = None
     loads: tuple[LoadSpec, ...] = ()
     tools: tuple[ToolSpec, ...] = ()
+    contacts: tuple[BodyContactSpec, ...] = ()
     solver: SolverSpec = SolverSpec("static")
     output: OutputSpec = OutputSpec()
     text: str = ""
@@ -360,7 +379,7 @@ class Scene:
         names = [b.name for b in self.bodies]
         if self.gravity is not None:
             names.append("gravity")
-        return tuple(names + [ld.name for ld in self.loads] + [t.name for t in self.tools])
+        return tuple(names + [ld.name for ld in self.loads] + [t.name for t in self.tools] + [c.name for c in self.contacts])
 
 
 # ========================================================================================
@@ -415,6 +434,7 @@ def _body_spec(b: Any, i: int) -> BodySpec:
         springs=spr,
         dtype=b.dtype,
         path=path,
+        velocity=tuple(float(v) for v in b.velocity),
     )
 
 
@@ -465,6 +485,10 @@ def _tool_spec(t: Any, i: int) -> ToolSpec:
     return ToolSpec(name=t.name or f"tool{i}", shape=t.shape, contact=contact, trajectory=traj, path=path, **kw)
 
 
+def _contact_spec(c: Any, i: int) -> BodyContactSpec:
+    return BodyContactSpec(name=c.name or f"contact{i}", bodies=tuple(c.bodies), method=c.method, dhat=c.dhat, stiffness=c.stiffness, depth=c.depth, capacity=c.capacity, path=f"contact[{i}]")
+
+
 def _solver_spec(s: Any, kind: str) -> SolverSpec:
     if s.type == "static":
         out = dict(type="static", newton=s.newton_options(), load_steps=s.load_steps)
@@ -507,11 +531,20 @@ def _unique(names: Iterable[tuple[str, str]], what: str) -> None:
 def _cross_check(scene: Scene) -> None:
     """Checks across sections that need no mesh: unique names, body references, the
     quasistatic time range, what an ODE scene can drive."""
-    named = [(b.name, b.path) for b in scene.bodies] + [(ld.name, ld.path) for ld in scene.loads] + [(t.name, t.path) for t in scene.tools]
+    named = [(b.name, b.path) for b in scene.bodies] + [(ld.name, ld.path) for ld in scene.loads] + [(t.name, t.path) for t in scene.tools] + [(c.name, c.path) for c in scene.contacts]
     if scene.gravity is not None:
         named.insert(len(scene.bodies), ("gravity", "[gravity]"))
-    _unique(named, "bodies, loads and tools (they name the energy terms)")
+    _unique(named, "bodies, loads, tools and contacts (they name the energy terms)")
     bodies = [b.name for b in scene.bodies]
+    if scene.kind != "dynamic":
+        for b in scene.bodies:
+            if any(b.velocity):
+                raise SceneError(f'{b.path}.velocity is an initial velocity: only a dynamic scene uses it (scene.kind = "dynamic"); remove it or change the kind')
+    for c in scene.contacts:
+        for name in c.bodies:
+            if name not in bodies:
+                close = _closest(name, bodies)
+                raise SceneError(f"{c.path}.bodies: unknown body {name!r}{f' (did you mean {close!r}?)' if close else ''}; bodies: {', '.join(bodies)}")
 
     def check_body(sel: Selector | None) -> None:
         if sel is not None and sel.body is not None and sel.body not in bodies:
@@ -566,6 +599,7 @@ def from_model(m: schema.SceneFile, *, text: str = "", base_dir: str | os.PathLi
         gravity=gravity,
         loads=tuple(_load_spec(ld, i) for i, ld in enumerate(m.load)),
         tools=tools_,
+        contacts=tuple(_contact_spec(c, i) for i, c in enumerate(m.contact)),
         solver=solver,
         output=output_spec(m.output),
         text=text or m.to_toml(),

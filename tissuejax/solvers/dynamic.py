@@ -109,11 +109,15 @@ def implicit_step(opts: ImplicitOptions, system, params, state: State, h, x_fixe
     if opts.beta > 0:
         if not system.assembled:
             raise ValueError("stiffness-proportional damping (beta > 0) needs Hessian hooks on every non-linear term")
-        k0 = sysm.hessian_values(system, params, x0, project=True)
+        k0 = sysm.hessian_values(system, params, x0, project=True, include_dynamic=False)  # contact is not damped
         kappa = opts.beta / h
     quad = newton.Quadratic(cm=c * m, y=y, x0=x0, kappa=kappa, k0=k0)
     xf = x_fixed if x_fixed is not None else x0
     x_start = x0 if opts.baraff_witkin else x_tilde
+    if sysm.has_step_bound(system) and not opts.baraff_witkin:
+        # a barrier needs an intersection-free start: the predictor pulled back along x0 → x̃
+        # to the continuous-collision bound (x0 itself is intersection-free)
+        x_start = x0 + sysm.step_bound(system, params, x0, x_tilde - x0) * (x_tilde - x0)
     x1, info = newton.minimize(opts.newton_options, system, params, xf, x_start, quad=quad, amg=amg, plan=plan, factor=factor)
     v1 = (x1 - x0) / h
     return State(x1, v1, t0 + h), info

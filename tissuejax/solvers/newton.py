@@ -249,18 +249,40 @@ def _grad(system, params, load, quad, x):
     return jax.grad(lambda y: _phi(system, params, load, quad, y))(x)
 
 
-def _values(system, params, quad, x, project):
+def _values(system, params, quad, x, project, exact=False, blocks=None):
+    """Assembled, Dirichlet-applied tangent values of Φ at x, with the node-diagonal blocks of
+    the contact (dynamic) terms' Gauss–Newton Hessians — without them when ``exact`` (the
+    implicit-function-theorem tangent adds their exact product, :func:`_assembled_operator`)."""
     diag = None if quad is None else quad.cm
-    v = sysm.hessian_values(system, params, x, project=project, diag=diag)
+    v = sysm.hessian_values(system, params, x, project=project, diag=diag, include_dynamic=not exact, dynamic_blocks=blocks)
     if quad is not None and quad.k0 is not None:
         v = v + quad.kappa * quad.k0
     return sparse.apply_dirichlet(system.pattern, v, system.fixed)
 
 
-def _operator(opts, system, params, load, quad, x, values):
+def _assembled_operator(system, params, x, values, exact=False, blocks=None):
+    """The product of the assembled ``values`` plus the contact (dynamic) terms at x: their
+    off-diagonal Gauss–Newton blocks (``blocks``, or found here), or with ``exact`` their exact
+    Hessian–vector product."""
+    op = sparse.operator(system.pattern, values)
+    if not sysm.has_dynamic(system):
+        return op
+    if not exact:
+        return op.with_extra(sysm.element_blocks(system, params, x) if blocks is None else blocks)
+    free = sysm.free_mask(system, x.dtype)
+    dyn = [(spec, body) for spec, body in zip(system.specs, system.bodies) if spec.dynamic]
+
+    def hv(v):
+        g = lambda y: sum(jax.grad(lambda z, spec=spec, body=body: spec.energy(z, body, params[spec.name]))(y) for spec, body in dyn)  # noqa: E731
+        return free * jax.jvp(g, (x,), (free * v,))[1]
+
+    return op.with_extra([hv])
+
+
+def _operator(opts, system, params, load, quad, x, values, blocks=None):
     free = sysm.free_mask(system, x.dtype)
     if opts.operator == "assembled":
-        return sparse.operator(system.pattern, values)
+        return _assembled_operator(system, params, x, values, blocks=blocks)
 
     def mv(v):
         hv = jax.jvp(lambda y: _grad(system, params, load, quad, y), (x,), (free * v,))[1]
@@ -293,6 +315,7 @@ class _State(NamedTuple):
     g: jax.Array
     phi: jax.Array
     x_ref: Any  # positions the lagged LU factor was assembled at (corotated LU), else None
+    prepared: Any = None  # the prepared bodies of the terms sharing a broad phase, else None
 
 
 def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, amg, plan, factor=None, f_ref=None):
@@ -301,6 +324,13 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
     free = sysm.free_mask(system, dt)
     x = sysm.apply_fixed(system, x_start, x_fixed)
     assembled = opts.operator == "assembled"
+    # terms that share a broad phase along a segment (contact): prepared at x0 here, then once
+    # per iteration over the swept step x → x + ω d, which covers every line-search trial point
+    # and the next iteration's x (one candidate query per iteration, not one per evaluation)
+    shared = sysm.has_prepare(system)
+    prepared0 = sysm.prepare(system, params, x, x) if shared else None
+    system_full = system
+    system = sysm.with_prepared(system_full, prepared0) if shared else system_full
     g0 = free * _grad(system, params, load, quad, x)
     # force scale: the larger of the initial residual and the external (load-term) forces
     gl = jnp.zeros_like(x)
@@ -336,6 +366,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         g=g0,
         phi=_phi(system, params, load, quad, x),
         x_ref=None,
+        prepared=prepared0,
     )
     lagged = opts.lagged
     use_lu = lagged is not None
@@ -349,19 +380,25 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
 
     def body(s: _State):
         x = s.x
+        system = sysm.with_prepared(system_full, s.prepared) if shared else system_full
         g = s.g  # projected gradient and Φ at x are carried from the previous iteration
         # ``idle``: this member already stopped.  Unbatched the body never runs then; under
         # ``vmap`` it runs for every member while any is active (and its result is discarded),
         # so an idle member must not keep the batched inner loops (CG, line search) iterating.
         idle = s.done
+        # the contact (dynamic) terms' Gauss–Newton blocks at x, once per iteration (PSD: every
+        # use below, projected or not, shares them)
+        blocks = sysm.element_blocks(system, params, x) if assembled and sysm.has_dynamic(system) else None
         if assembled:
             refresh = ((opts.method == "newton") | (s.k % opts.refresh == 0)) & ~idle
             values = (
-                _lazy_cond(refresh, lambda: _values(system, params, quad, x, opts.project is True), s.values) if opts.method == "modified" else _values(system, params, quad, x, opts.project is True)
+                _lazy_cond(refresh, lambda: _values(system, params, quad, x, opts.project is True, blocks=blocks), s.values)
+                if opts.method == "modified"
+                else _values(system, params, quad, x, opts.project is True, blocks=blocks)
             )
         else:
             values = s.values
-        matvec = _operator(opts, system, params, load, quad, x, values)
+        matvec = _operator(opts, system, params, load, quad, x, values, blocks)
         if opts.forcing:
             eta = jnp.clip(0.9 * (s.res / s.res_prev) ** 2, opts.lin_rtol, 0.1)
             eta = jnp.where(s.k == 0, 0.1, eta)
@@ -390,8 +427,8 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             # the exact tangent was indefinite (CG met negative curvature, or the step is not a
             # descent direction): redo this iteration with PSD-projected element Hessians
             def projected():
-                vp = _values(system, params, quad, x, True)
-                dp, ip = _inner_solve(opts, system, vp, sparse.operator(system.pattern, vp), -g, amg, plan, eta, P)
+                vp = _values(system, params, quad, x, True, blocks=blocks)
+                dp, ip = _inner_solve(opts, system, vp, _assembled_operator(system, params, x, vp, blocks=blocks), -g, amg, plan, eta, P)
                 return free * dp, ip
 
             redo = (info.negative_curvature | bad_dir) & ~idle
@@ -406,38 +443,62 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         phi0 = s.phi
         tolE = 64 * jnp.finfo(dt).eps * jnp.abs(phi0)
 
+        # backtracking from a0: the first pass evaluates a0 itself, so Φ is traced once
         def ls_cond(c):
-            a, phi_a = c
+            a, phi_a, _, k = c
             ok = phi_a <= phi0 + opts.armijo * a * slope + tolE
-            return ~ok & (a > opts.omega_min * 1.0000001) & ~idle
+            return ((k == 0) | (~ok & (a > opts.omega_min * 1.0000001))) & ~idle
 
         def ls_body(c):
-            a, _ = c
-            a = a * 0.5
+            a, _, pa0, k = c
+            a = jnp.where(k == 0, a, a * 0.5)
             with trial.trial_points():  # undefined energies read +inf here (rejected), not an error
                 pa = _phi(system, params, load, quad, x + a * d)
-            return a, jnp.where(jnp.isfinite(pa), pa, jnp.inf)
+            pa = jnp.where(jnp.isfinite(pa), pa, jnp.inf)
+            return a, pa, jnp.where(k == 0, pa, pa0), k + 1
 
         a0 = jnp.asarray(opts.omega, dt)
+        if shared:  # the candidates of every point of the swept step [x, x + ω d]; a step whose
+            # swept candidates overflow their buffers is cut by 4 until they fit (at most 8 times)
+            def sweep(a):
+                return sysm.prepare(system_full, params, x, x + a * d)
+
+            def too_long(c):
+                a, prep, k = c
+                return ~sysm.prepared_valid(prep) & (k < 8) & ~idle
+
+            def shorten(c):
+                a, _, k = c
+                return a * 0.25, sweep(a * 0.25), k + 1
+
+            a0, prepared, _ = jax.lax.while_loop(too_long, shorten, (a0, sweep(a0), jnp.asarray(0, jnp.int32)))
+            system = sysm.with_prepared(system_full, prepared)
+        else:
+            prepared = s.prepared
+        if sysm.has_step_bound(system):  # a barrier: no trial point may cross (CCD step bound)
+            a0 = a0 * _lazy_cond(~idle, lambda: sysm.step_bound(system, params, x, d).astype(dt), jnp.ones((), dt))
         if opts.line_search:
-            with trial.trial_points():
-                pa0 = _phi(system, params, load, quad, x + a0 * d)
-            a, phi_a = jax.lax.while_loop(ls_cond, ls_body, (a0, jnp.where(jnp.isfinite(pa0), pa0, jnp.inf)))
+            inf = jnp.asarray(jnp.inf, dt)
+            a, phi_a, pa0, _ = jax.lax.while_loop(ls_cond, ls_body, (a0, inf, inf, jnp.asarray(0, jnp.int32)))
             ls_ok = jnp.isfinite(phi_a) & (phi_a <= phi0 + opts.armijo * a * slope + tolE)
-            # near convergence the energy decrease drowns in round-off (Φ sums terms much larger
-            # than their difference): then accept the full step if it reduces the residual force
-            with trial.trial_points():
-                r_full = _lazy_cond(~ls_ok & ~idle, lambda: jnp.linalg.norm(free * _grad(system, params, load, quad, x + a0 * d)), jnp.asarray(jnp.inf, dt))
-            rescue = ~ls_ok & jnp.isfinite(r_full) & (r_full < s.res)
-            a = jnp.where(rescue, a0, a)
-            phi_a = jnp.where(rescue, pa0, phi_a)
-            ls_ok = ls_ok | rescue
         else:
             a, ls_ok = a0, jnp.asarray(True)
-            phi_a = _phi(system, params, load, quad, x + a0 * d)
-        x_new = jnp.where(ls_ok, x + a * d, x)
-        phi_new = jnp.where(ls_ok, phi_a, phi0)
-        g_new = free * _grad(system, params, load, quad, x_new)
+            phi_a = pa0 = _phi(system, params, load, quad, x + a0 * d)
+        # the gradient at the accepted point — or, when the line search failed, at the full step:
+        # near convergence the energy decrease drowns in round-off (Φ sums terms much larger than
+        # their difference), so the full step is taken if it reduces the residual force (one
+        # gradient traced for both cases)
+        x_try = jnp.where(ls_ok, x + a * d, x + a0 * d)
+        with trial.trial_points():
+            g_try = free * _grad(system, params, load, quad, x_try)
+        r_try = jnp.linalg.norm(g_try)
+        rescue = ~ls_ok & jnp.isfinite(r_try) & (r_try < s.res) if opts.line_search else jnp.asarray(False)
+        accepted = ls_ok | rescue
+        x_new = jnp.where(accepted, x_try, x)
+        phi_new = jnp.where(ls_ok, phi_a, jnp.where(rescue, pa0, phi0))
+        g_new = jnp.where(accepted, g_try, g)
+        a = jnp.where(rescue, a0, a)
+        ls_ok = accepted
         r_new = jnp.linalg.norm(g_new)
         finite = jnp.isfinite(r_new) & jnp.all(jnp.isfinite(x_new))
         conv = finite & (r_new <= tol)
@@ -463,6 +524,7 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             g=g_keep,
             phi=phi_keep,
             x_ref=x_ref,
+            prepared=prepared,
         )
 
     s = jax.lax.while_loop(cond, body, st)
@@ -493,7 +555,13 @@ def _attach_jvp(opts, primals, tangents):
     # (second order: e.g. d/dθ of a contact stiffness dF/dδ) sees x*'s own dependence on θ
     x = _attach(opts, x_star, system, params, x_fixed, load, quad, factor)
     free = sysm.free_mask(system, x.dtype)
-    _, rhs = jax.jvp(lambda s, p, xf, l, q: _residual(s, p, xf, l, q, x), (system, params, x_fixed, load, quad), (d_sys, d_params, d_xf, d_load, d_quad))
+    if sysm.has_prepare(system):  # one broad-phase query at x* for every product below
+        prepared = sysm.prepare(system, params, x, x)
+        share = lambda s: sysm.with_prepared(s, prepared)  # noqa: E731
+    else:
+        share = lambda s: s  # noqa: E731
+    _, rhs = jax.jvp(lambda s, p, xf, l, q: _residual(share(s), p, xf, l, q, x), (system, params, x_fixed, load, quad), (d_sys, d_params, d_xf, d_load, d_quad))
+    system = share(system)
     # with x_fixed None the prescribed DOFs stay where they are (_residual is 0 there): no
     # target tangent, and no Hessian–vector product of it per direction
     dx_fixed = None if x_fixed is None else -(1.0 - free) * rhs
@@ -506,8 +574,8 @@ def _attach_jvp(opts, primals, tangents):
     if opts.operator == "assembled":
         # not stop-gradient: custom_linear_solve differentiates the matvec (the tangent's own
         # dependence on x* and θ) for higher-order derivatives; the solve itself is never unrolled
-        values = _values(system, params, quad, x, project=False)
-        matvec = sparse.operator(system.pattern, values)
+        values = _values(system, params, quad, x, project=False, exact=True)
+        matvec = _assembled_operator(system, params, x, values, exact=True)
     else:
         values = None
 

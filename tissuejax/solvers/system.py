@@ -13,6 +13,15 @@ precondition it, relax it by SOR or factor it.  Terms declared ``linear`` (gravi
 have zero Hessian.  Without hooks the solvers fall back to matrix-free Hessian–vector products
 (``jax.jvp`` of the gradient).
 
+Terms whose pairs of nodes change with x (contact: the candidate pairs found at each
+configuration) are ``dynamic``: their Hessian hook returns ``(blocks (C, 3k, 3k), conn (C, k))``
+computed at x, outside the static pattern.  Their node-diagonal blocks join the assembled values
+(every preconditioner sees them) and the rest joins every product
+(:class:`~tissuejax.linalg.sparse.ElementBlocks`).  A term may also bound the step of a line
+search (``max_step(x, dx, body, params) -> α ∈ [0, 1]``): no point of [x, x + α dx] leaves
+the term's domain (the barrier's: no surface crosses another, by continuous collision
+detection).
+
 Dirichlet constraints: ``fixed`` (N,3) bool marks prescribed DOFs; their values come per solve
 (``x_fixed``), so time-varying targets need no recompilation.
 """
@@ -28,7 +37,27 @@ import numpy as np
 
 from ..linalg import sparse
 
-__all__ = ["Term", "TermSpec", "System", "make_system", "energy", "gradient", "hvp", "hessian_values", "term_gradient", "apply_fixed", "free_mask"]
+__all__ = [
+    "Term",
+    "TermSpec",
+    "System",
+    "make_system",
+    "energy",
+    "gradient",
+    "hvp",
+    "hessian_values",
+    "element_blocks",
+    "step_bound",
+    "has_dynamic",
+    "has_step_bound",
+    "prepare",
+    "with_prepared",
+    "prepared_valid",
+    "has_prepare",
+    "term_gradient",
+    "apply_fixed",
+    "free_mask",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,20 +66,29 @@ class TermSpec:
 
     energy(x, body, params) -> J; hessian(x, body, params, project) -> (E, 3k, 3k) element
     blocks (PSD when ``project``); linear: the energy is affine in x (zero Hessian); load: the
-    term is an external load, scaled by the load factor during load stepping."""
+    term is an external load, scaled by the load factor during load stepping; dynamic: the
+    hook returns (blocks (C, 3k, 3k), conn (C, k)) found at x (module docstring); max_step:
+    the step bound hook (module docstring) or None; prepare(x, x_end, body, params) -> body:
+    the body with what every evaluation on the segment x → x_end can share (a dynamic term's
+    candidate pairs, one broad-phase query per Newton iteration) or None."""
 
     name: str
     energy: Callable
     hessian: Callable | None = None
     linear: bool = False
     load: bool = False
+    dynamic: bool = False
+    max_step: Callable | None = None
+    prepare: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class Term:
     """User-facing term: a :class:`TermSpec` plus its body (any PyTree of arrays passed to the
     energy as its second argument) and, with a Hessian hook, the connectivity ``conn (E, k)``
-    of the element blocks (node indices; −1 = a point that is not a node, e.g. an anchor)."""
+    of the element blocks (node indices; −1 = a point that is not a node, e.g. an anchor).
+    ``dynamic``, ``max_step`` and ``prepare``: as :class:`TermSpec` (a dynamic term has no
+    ``conn``)."""
 
     name: str
     energy: Callable
@@ -59,6 +97,9 @@ class Term:
     conn: np.ndarray | None = None
     linear: bool = False
     load: bool = False
+    dynamic: bool = False
+    max_step: Callable | None = None
+    prepare: Callable | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -112,8 +153,8 @@ def make_system(terms: Sequence[Term], mass, fixed=None) -> System:
         raise ValueError(f"energy term names must be unique, got {names}")
     if not terms:
         raise ValueError("a system needs at least one energy term")
-    hooked = [t for t in terms if not t.linear]
-    can_assemble = all(t.hessian is not None and t.conn is not None for t in hooked)
+    hooked = [t for t in terms if not t.linear and not t.dynamic]
+    can_assemble = all(t.hessian is not None and t.conn is not None for t in hooked) and all(t.hessian is not None for t in terms if t.dynamic)
     pattern, slots = None, tuple(None for _ in terms)
     if can_assemble and hooked:
         conns = [np.asarray(t.conn) for t in hooked]
@@ -122,8 +163,8 @@ def make_system(terms: Sequence[Term], mass, fixed=None) -> System:
                 raise ValueError(f"term {t.name!r}: conn must be (E, k) node indices in -1..{N - 1}")
         pattern, hslots = sparse.make_pattern(N, conns)
         it = iter(hslots)
-        slots = tuple(None if t.linear else next(it) for t in terms)
-    specs = tuple(TermSpec(t.name, t.energy, t.hessian, t.linear, t.load) for t in terms)
+        slots = tuple(None if (t.linear or t.dynamic) else next(it) for t in terms)
+    specs = tuple(TermSpec(t.name, t.energy, t.hessian, t.linear, t.load, t.dynamic, t.max_step, t.prepare) for t in terms)
     return System(
         bodies=tuple(t.body for t in terms),
         mass=jnp.asarray(mass_np),
@@ -172,21 +213,93 @@ def hvp(system: System, params: Mapping, x, v, load=1.0) -> jax.Array:
     return jax.jvp(lambda y: gradient(system, params, y, load), (x,), (v,))[1]
 
 
-def hessian_values(system: System, params: Mapping, x, project: bool = True, diag=None) -> jax.Array:
+def hessian_values(
+    system: System, params: Mapping, x, project: bool = True, diag=None, dynamic_project: bool | None = None, include_dynamic: bool = True, dynamic_blocks: tuple | None = None
+) -> jax.Array:
     """Assembled tangent stiffness ∂²E/∂x² as 3×3 blocks (B,3,3) [N/m] on ``system.pattern``
     (element Hessians PSD-projected when ``project``), plus ``diag`` ((N,) or (N,3,3)) on the
-    diagonal blocks.  Load terms are linear and contribute nothing."""
+    diagonal blocks.  Load terms are linear and contribute nothing.  The node-diagonal blocks of
+    the dynamic terms (contact) are included, projected when ``dynamic_project`` (default:
+    ``project``) unless ``include_dynamic`` is False; ``dynamic_blocks``: those of :func:`element_blocks`
+    at x when the caller has them already."""
     if not system.assembled:
         raise ValueError("this system cannot assemble its Hessian: a non-linear term has no Hessian hook; use a matrix-free solver (linear='cg', operator='matrix_free')")
     slots, blocks = [], []
     for spec, body, sl in zip(system.specs, system.bodies, system.slots):
-        if spec.linear:
+        if spec.linear or spec.dynamic:
             continue
         slots.append(sl)
         blocks.append(spec.hessian(x, body, params[spec.name], project))
     if diag is not None and jnp.ndim(diag) == 1:
         diag = diag[:, None, None] * jnp.eye(3, dtype=x.dtype)
+    if include_dynamic and has_dynamic(system) and dynamic_blocks is None:
+        dynamic_blocks = element_blocks(system, params, x, project if dynamic_project is None else dynamic_project)
+    for eb in dynamic_blocks if include_dynamic and has_dynamic(system) else ():
+        d = sparse.element_block_diagonal(system.n_nodes, eb)
+        diag = d if diag is None else diag + d
     return sparse.assemble(system.pattern, slots, blocks, diag=diag)
+
+
+def has_dynamic(system: System) -> bool:
+    """True when a term's pairs are found at each configuration (contact)."""
+    return any(s.dynamic for s in system.specs)
+
+
+def element_blocks(system: System, params: Mapping, x, project: bool = True) -> tuple:
+    """The dynamic terms' element blocks at x, one :class:`~tissuejax.linalg.sparse.ElementBlocks`
+    per term (Dirichlet mask included): their diagonal is part of :func:`hessian_values`, their
+    off-diagonal part is added to the tangent's products (``Operator.with_extra``)."""
+    out = []
+    free = free_mask(system, x.dtype)
+    for spec, body in zip(system.specs, system.bodies):
+        if spec.dynamic:
+            blocks, conn = spec.hessian(x, body, params[spec.name], project)
+            out.append(sparse.ElementBlocks(jnp.asarray(conn, jnp.int32), blocks, free))
+    return tuple(out)
+
+
+def step_bound(system: System, params: Mapping, x, dx) -> jax.Array:
+    """The largest α ∈ [0, 1] such that every term with a step bound stays in its domain on
+    [x, x + α dx] (1 when no term has one)."""
+    a = jnp.ones((), x.dtype)
+    for spec, body in zip(system.specs, system.bodies):
+        if spec.max_step is not None:
+            a = jnp.minimum(a, spec.max_step(x, dx, body, params[spec.name]))
+    return a
+
+
+def prepare(system: System, params: Mapping, x, x_end) -> tuple:
+    """The bodies of the terms with a ``prepare`` hook, prepared for every evaluation on the
+    segment x → x_end (None for the others): pass them to :func:`with_prepared`.  Not
+    differentiated (the candidate pairs are piecewise constant in x)."""
+    sg = jax.lax.stop_gradient
+    return tuple(None if spec.prepare is None else spec.prepare(sg(x), sg(x_end), body, params[spec.name]) for spec, body in zip(system.specs, system.bodies))
+
+
+def prepared_valid(prepared: tuple) -> jax.Array:
+    """False when a prepared body says its shared data is incomplete (``cache_valid()``: a
+    contact's candidate buffer overflowed over the segment): evaluate a shorter segment."""
+    ok = jnp.asarray(True)
+    for p in prepared:
+        if p is not None and hasattr(p, "cache_valid"):
+            ok = ok & p.cache_valid()
+    return ok
+
+
+def with_prepared(system: System, prepared: tuple) -> System:
+    """``system`` with the prepared bodies of :func:`prepare` in place of its own."""
+    bodies = tuple(b if p is None else p for b, p in zip(system.bodies, prepared))
+    return dataclasses.replace(system, bodies=bodies)
+
+
+def has_prepare(system: System) -> bool:
+    """True when a term shares work along a segment (a contact's broad phase)."""
+    return any(s.prepare is not None for s in system.specs)
+
+
+def has_step_bound(system: System) -> bool:
+    """True when a term bounds line-search steps (a barrier)."""
+    return any(s.max_step is not None for s in system.specs)
 
 
 def free_mask(system: System, dtype=None) -> jax.Array:
