@@ -20,7 +20,7 @@ from tissuejax import tools as T  # noqa: E402
 
 RNG = np.random.default_rng(42)
 PARAMS = {"stiffness": 2.0e3, "eps": 2.0e-4}
-TOOL_NAMES = ["plane", "sphere", "capsule", "punch", "box"]
+TOOL_NAMES = ["plane", "sphere", "capsule", "punch", "box", "pressed_box"]
 
 
 def _rotation(seed):
@@ -39,6 +39,8 @@ def _tools():
         "capsule": T.Capsule([-0.004, 0.0, 0.003], [0.005, 0.002, 0.004], 0.003),
         "punch": T.FlatPunch([0.0005, 0.0, 0.0], [0.2, 0.1, -1.0], 0.004, 0.006),
         "box": T.BoxPunch([0.0, 0.001, 0.003], _rotation(3), [0.004, 0.003, 0.0025]),
+        # pressing along its third axis: the contact gap is axial over that face (not the SDF)
+        "pressed_box": T.BoxPunch([0.0, 0.001, 0.003], _rotation(3), [0.004, 0.003, 0.0025], axis=-_rotation(3)[2]),
     }
 
 
@@ -178,6 +180,7 @@ def _medial_points(name, tool):
         "capsule": lambda: [tool.a, tool.position, tool.b],
         "punch": lambda: [tool.center - 0.5 * tool.height * tool.axis],
         "box": lambda: [tool.center],
+        "pressed_box": lambda: [tool.center],
         "plane": lambda: [tool.point],
     }
     return pick[name]()
@@ -210,6 +213,9 @@ def _everything(tool, x, nodes, w, V):
     return dict(
         g=tool.signed_distance(x),
         n=tool.normals(x),
+        # the gap the penalty uses (the SDF except under a punch face) and its gradient
+        gc=tool.contact_gap(x),
+        nc=jax.vmap(jax.grad(tool.contact_gap))(x),
         E=E(x),
         dE=jax.grad(E)(x),
         f=T.contact_forces(x, tool, PARAMS, nodes, w),
@@ -244,14 +250,20 @@ def test_sdf_is_eikonal_and_medial_derivatives_finite(name):
     r = _report(name)
     nb = r["nb"]
     np.testing.assert_allclose(np.linalg.norm(r["n"][:nb], axis=1), 1.0, atol=1e-12)
-    for key in ("g", "n", "E", "dE", "f", "R", "Hn", "HV", "Hb", "Hp"):
+    np.testing.assert_allclose(np.linalg.norm(r["nc"][:nb], axis=1), 1.0, atol=1e-12)
+    for key in ("g", "n", "gc", "nc", "E", "dE", "f", "R", "Hn", "HV", "Hb", "Hp"):
         assert np.all(np.isfinite(r[key])), key
+    if name in ("plane", "sphere", "capsule", "box"):  # smooth tools and the axis-less box: the SDF
+        np.testing.assert_array_equal(r["gc"], r["g"])
+        np.testing.assert_array_equal(r["nc"], r["n"])
+    else:  # punches: deeper (axial) wherever the SDF measured the way out through a side wall
+        assert np.all(r["gc"] <= r["g"]) and np.any(r["gc"] < r["g"] - 0.1 * PARAMS["eps"])
 
 
 @pytest.mark.parametrize("name", TOOL_NAMES)
 def test_energy_gradient_vs_central_differences(name):
     r = _report(name)
-    g = r["g"][r["nodes"]]
+    g = r["gc"][r["nodes"]]
     eps = PARAMS["eps"]
     assert np.any(g < -eps) and np.any((g < 0) & (g > -eps)) and np.any(g > 0)
     np.testing.assert_allclose(r["f"], -r["dE"], rtol=1e-12, atol=1e-15)
@@ -264,7 +276,7 @@ def test_energy_gradient_vs_central_differences(name):
 @pytest.mark.parametrize("name", TOOL_NAMES)
 def test_reaction_force_identities_and_frictionless(name):
     r = _report(name)
-    R, f, n, nodes = r["R"], r["f"], r["n"], r["nodes"]
+    R, f, n, nodes = r["R"], r["f"], r["nc"], r["nodes"]
     np.testing.assert_allclose(R, r["dE"].sum(axis=0), rtol=1e-12, atol=1e-14)  # Σ ∂E/∂x_i
     np.testing.assert_allclose(R, -r["dE_dd"], rtol=1e-10, atol=1e-14)  # −∂E/∂(translation)
     np.testing.assert_allclose(R, -f.sum(axis=0), rtol=1e-12, atol=1e-14)  # Newton's third law
@@ -274,7 +286,7 @@ def test_reaction_force_identities_and_frictionless(name):
     mag = np.linalg.norm(f, axis=1)
     assert np.all(np.linalg.norm(np.cross(f, n), axis=1) <= 1e-12 * np.maximum(mag, 1e-30))  # frictionless
     assert np.all(np.einsum("ij,ij->i", f, n) >= 0)  # pushes out of the tool
-    assert np.all(mag[r["g"] >= 0] == 0.0)  # nodes outside the tool feel nothing
+    assert np.all(mag[r["gc"] >= 0] == 0.0)  # nodes outside the tool feel nothing
 
 
 @pytest.mark.parametrize("name", TOOL_NAMES)
@@ -316,7 +328,7 @@ def test_projected_hessian_blocks_are_psd(name):
     if name in ("sphere", "capsule"):
         assert not np.all(psd)  # convex curved tool: the curvature term is indefinite
     body = r["nodes"] < r["nb"]
-    n = r["n"][r["nodes"]][body]
+    n = r["nc"][r["nodes"]][body]
     nHn = lambda A: np.einsum("ci,cij,cj->c", n, A[body], n)  # noqa: E731
     np.testing.assert_allclose(nHn(Hp), nHn(H), atol=1e-9 * k)  # the normal stiffness is kept
 

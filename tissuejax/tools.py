@@ -18,8 +18,15 @@ returns the exact signed distance g [m] of points ``x`` (..., 3) to the tool sur
   occupies −height ≤ (x − center)·axis ≤ 0.  Sharp edge.  Exact cylinder SDF with
   d = (ρ − R, |ζ| − H/2) in cylinder coordinates about the mid-point:
   g = min(max(d₁, d₂), 0) + ‖max(d, 0)‖.
-* :class:`BoxPunch` ``(center, axes, half_extents)``: oriented box, axes (3,3) orthonormal rows;
-  exact box SDF with q = |A(x − c)| − h: g = ‖max(q, 0)‖ + min(max_k q_k, 0).
+* :class:`BoxPunch` ``(center, axes, half_extents, axis=None)``: oriented box, axes (3,3)
+  orthonormal rows; exact box SDF with q = |A(x − c)| − h: g = ‖max(q, 0)‖ + min(max_k q_k, 0);
+  ``axis`` the optional pressing direction (a box axis).
+
+``contact_gap(x)`` is the gap g_c the penalty contact below uses: the exact SDF, except for the
+sharp-edged punches (:class:`FlatPunch`, :class:`BoxPunch` with an ``axis``), which measure a
+point whose projection onto the face plane lies on the face (rim included) by its depth along
+the axis, so the nodes under the rim, which carry a flat punch's singular edge pressure, are
+not lost to the side wall (see their docstrings).
 
 Norms are "safe" (value and all derivatives 0 at the zero vector), so the gradient and
 Hessian of g are finite everywhere, including on medial axes (sphere centre, capsule and
@@ -33,7 +40,7 @@ Penalty contact
 ---------------
 Contact energy over candidate nodes i ∈ C (e.g. the body's surface nodes) with weights w_i:
 
-    E(x) = Σ_{i∈C} w_i ψ(g_i),     g_i = g(x_i)                                   [J]
+    E(x) = Σ_{i∈C} w_i ψ(g_i),     g_i = g_c(x_i)  (the contact gap, ``contact_gap``) [J]
 
 with stiffness k and smoothing width ε > 0, the contact pressure p(g) = −ψ'(g) is
 
@@ -57,9 +64,9 @@ E [J] either way.
 
 Sign conventions
 ----------------
-* ``contact_forces`` f_i = −∂E/∂x_i = w_i p(g_i) ∇g(x_i) [N]: the force the tool exerts ON
-  tissue node i; it pushes the node out of the tool along the SDF gradient (frictionless:
-  f_i ∥ ∇g).
+* ``contact_forces`` f_i = −∂E/∂x_i = w_i p(g_i) ∇g_c(x_i) [N]: the force the tool exerts ON
+  tissue node i; it pushes the node out of the tool along the gap gradient (frictionless:
+  f_i ∥ ∇g_c; the SDF gradient, or the punch axis for a node under a punch face).
 * ``reaction_force`` R = Σ_i ∂E/∂x_i = −Σ_i f_i = −∂E/∂δ [N] (δ a rigid translation of the
   tool): the force exerted BY the tissue ON the tool (Newton's third law).  A tool pushed
   along −z into tissue below it feels R_z > 0; the indentation force along a unit direction d
@@ -247,6 +254,16 @@ def _normals_jit(tool, x):
     return jax.vmap(jax.grad(tool._sdf))(x)
 
 
+@jax.jit
+def _gap_jit(tool, x):
+    return tool._gap(x)
+
+
+@jax.jit
+def _gap_normals_jit(tool, x):
+    return jax.vmap(jax.grad(tool._gap))(x)
+
+
 class Tool:
     """Base class of the analytic rigid tools (see the module docstring)."""
 
@@ -255,10 +272,23 @@ class Tool:
     def _sdf(self, x: jax.Array) -> jax.Array:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _gap(self, x: jax.Array) -> jax.Array:
+        """The contact gap the penalty energy uses: the exact SDF unless a tool overrides it
+        (the punches measure nodes under their face along the axis, see their docstrings)."""
+        return self._sdf(x)
+
     def signed_distance(self, points: ArrayLike) -> jax.Array:
         """Signed distance g (...,) [m] of ``points`` (..., 3) [m]: > 0 outside the tool,
         < 0 inside (exact SDF; computed in the dtype of ``points``)."""
         return _sdf_jit(self, _points(points))
+
+    def contact_gap(self, points: ArrayLike) -> jax.Array:
+        """Contact gap g_c (...,) [m] of ``points`` (..., 3) [m], the g of the penalty energy
+        (:func:`contact_energy`): the exact signed distance for the plane, sphere and capsule;
+        for :class:`FlatPunch` and an ``axis``-ed :class:`BoxPunch` the gap along the pressing
+        axis for points whose projection onto the face plane lies on the face (its rim
+        included), the exact SDF elsewhere."""
+        return _gap_jit(self, _points(points))
 
     @property
     def position(self) -> jax.Array:  # pragma: no cover - abstract
@@ -287,6 +317,12 @@ class Tool:
         choice)."""
         x = _points(points)
         return _normals_jit(self, x.reshape(-1, 3)).reshape(x.shape)
+
+    def contact_normals(self, points: ArrayLike) -> jax.Array:
+        """Gradient ∇g_c (N,3) of :meth:`contact_gap` at ``points`` (N,3): the direction the
+        penalty pushes a node (:meth:`normals` except under a punch face, where it is the axis)."""
+        x = _points(points)
+        return _gap_normals_jit(self, x.reshape(-1, 3)).reshape(x.shape)
 
     def astype(self, dtype):
         """The same tool with every leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""
@@ -373,12 +409,40 @@ class Capsule(Tool):
 @_register
 @dataclasses.dataclass(frozen=True, eq=False)
 class FlatPunch(Tool):
-    """Flat cylindrical punch (a solid finite cylinder with a sharp edge).
+    r"""Flat cylindrical punch (a solid finite cylinder with a sharp edge).
 
     center c (3,) [m]: centre of the pressing face; axis a (3,): outward normal of that face,
     the pressing direction (normalised); radius R > 0 [m]; height H > 0 [m].  The solid is
     {x : −H ≤ (x − c)·a ≤ 0, ‖radial part‖ ≤ R}.  With m = c − (H/2) a, ζ = (x − m)·a,
-    ρ = ‖(x − m) − ζ a‖ and d = (ρ − R, |ζ| − H/2):  g = min(max(d₁, d₂), 0) + ‖max(d, 0)‖."""
+    ρ = ‖(x − m) − ζ a‖ and d = (ρ − R, |ζ| − H/2) [m]:
+
+    * ``signed_distance``, the exact SDF:  g = min(max(d₁, d₂), 0) + ‖max(d, 0)‖.
+    * ``contact_gap``, the g of the penalty energy (and of its forces and Hessian blocks):
+
+          g_c = d₂ = |ζ| − H/2      where ρ ≤ R (1 + √ε_mach)   (the face disc, rim included)
+          g_c = g                   elsewhere
+
+      A node whose projection onto the face plane falls on the face disc is measured by its
+      depth below the face along the axis (behind the mid-plane, ζ < 0, by its distance to the
+      back face, as the exact SDF there), so it is pushed along a, never sideways.
+      Why: near the rim the exact SDF measures the way out through the side wall, R − ρ, not
+      the depth −d₂ below the face, and a node exactly on the rim (ρ = R) has g = 0 at any
+      depth.  A flat punch carries its largest, singular pressure at that rim, so those nodes
+      matter: on a bonded layer (h = a, ν = 0.45, linear contact kinematics, graded quarter
+      cylinder, 4 / 8 / 16 cells across a) the exact SDF carried 0.59 / 0.77 / 0.88 of the force
+      of the same mesh with the punch displacement prescribed on the nodes r ≤ a; with g_c the
+      ratio is 1 to the penalty compliance (tests/test_punch_edge.py).  The relative rim
+      tolerance √ε_mach (1.5e-8 in float64, 3.5e-4 in float32) only absorbs the round-off of ρ
+      for nodes placed on the rim.
+
+      Smoothness: inside the face column g_c = d₂ is smooth (∇g_c = ±a, ∇²g_c = 0) away from
+      the mid-plane ζ = 0, and outside it g_c is the exact SDF, so the energy Σ w ψ(g_c) is C²
+      wherever it was, except across the side wall behind the face plane (ρ = R with d₂ < 0),
+      where g_c jumps from d₂ (inside) to 0 (outside): a node entering the side wall from
+      outside meets a wall, not a growing penalty.  Side-wall contact (tissue pressed against
+      the side wall behind the face, e.g. wrapping a deeply sunk punch) is therefore not
+      modelled; in indentation the surface beside the punch stays ahead of its face (Sneddon:
+      u_z(r > a) < δ), so it does not arise."""
 
     center: jax.Array
     axis: jax.Array
@@ -396,31 +460,65 @@ class FlatPunch(Tool):
     def position(self) -> jax.Array:
         return self.center
 
-    def _sdf(self, x: jax.Array) -> jax.Array:
+    def _cylinder(self, x: jax.Array):
+        """(ρ, d₁, d₂, R) of the docstring, in the dtype of x."""
         ax = _unit(self.axis.astype(x.dtype))
         half = 0.5 * self.height.astype(x.dtype)
         rel = x - (self.center.astype(x.dtype) - half * ax)
         zeta = _dot3(rel, ax)
         rho = _safe_norm(rel - zeta[..., None] * ax)
-        d1 = rho - self.radius.astype(x.dtype)
-        d2 = jnp.abs(zeta) - half
+        R = self.radius.astype(x.dtype)
+        return rho, rho - R, jnp.abs(zeta) - half, R
+
+    def _sdf(self, x: jax.Array) -> jax.Array:
+        _, d1, d2, _ = self._cylinder(x)
         inside = jnp.minimum(jnp.maximum(d1, d2), 0.0)
         return inside + _safe_hypot(jnp.maximum(d1, 0.0), jnp.maximum(d2, 0.0))
+
+    def _gap(self, x: jax.Array) -> jax.Array:
+        rho, d1, d2, R = self._cylinder(x)
+        exact = jnp.minimum(jnp.maximum(d1, d2), 0.0) + _safe_hypot(jnp.maximum(d1, 0.0), jnp.maximum(d2, 0.0))
+        on_face = rho <= R * (1.0 + _rim_tolerance(x.dtype))
+        return jnp.where(on_face, d2, exact)
+
+
+def _rim_tolerance(dtype) -> float:
+    """Relative tolerance √ε_mach of the punches' "projection on the face" test (rim included)."""
+    return float(np.sqrt(jnp.finfo(dtype).eps))
 
 
 @_register
 @dataclasses.dataclass(frozen=True, eq=False)
 class BoxPunch(Tool):
-    """Oriented rigid box.  center c (3,) [m]; axes A (3,3) whose orthonormal ROWS are the box
-    axes (default identity); half_extents h (3,) > 0 [m] along those axes.  Exact SDF with
-    q = |A(x − c)| − h:  g = ‖max(q, 0)‖ + min(max_k q_k, 0)."""
+    r"""Oriented rigid box.  center c (3,) [m]; axes A (3,3) whose orthonormal ROWS are the box
+    axes (default identity); half_extents h (3,) > 0 [m] along those axes; ``axis`` (3,)
+    optional: the pressing direction, the outward normal of the pressing face (normalised; it
+    must be ± one of the rows of A).  With ℓ = A(x − c) and q = |ℓ| − h [m]:
+
+    * ``signed_distance``, the exact SDF:  g = ‖max(q, 0)‖ + min(max_k q_k, 0).
+    * ``contact_gap``, the g of the penalty energy (and of its forces and Hessian blocks): with
+      ``axis`` given and k the box axis it lies along,
+
+          g_c = q_k = |ℓ_k| − h_k      where q_j ≤ √ε_mach h_j for both j ≠ k
+                                       (the projection onto the face plane lies on the face)
+          g_c = g                      elsewhere;
+
+      without ``axis`` (the default) g_c = g.  As for :class:`FlatPunch` (see there for the
+      measurement and the smoothness): near a face edge the exact SDF measures the way out
+      through the side face (h_j − |ℓ_j|) instead of the depth −q_k below the pressing face, and
+      a node on a face edge has g = 0 at any depth, so the edge nodes, which carry the largest
+      pressure of a flat probe, are lost.  g_c measures every node over the face along the
+      axis (∇g_c = ±A_k, ∇²g_c = 0 there); it jumps across the four side faces behind the face
+      plane (side contact is not modelled).  ``axis`` is a leaf like the pose (rotate it with
+      the axes)."""
 
     center: jax.Array
     axes: jax.Array
     half_extents: jax.Array
+    axis: jax.Array | None = None
     _positional = ("center",)
 
-    def __init__(self, center: ArrayLike, axes: ArrayLike | None = None, half_extents: ArrayLike | None = None):
+    def __init__(self, center: ArrayLike, axes: ArrayLike | None = None, half_extents: ArrayLike | None = None, axis: ArrayLike | None = None):
         if half_extents is None:
             raise ToolError("BoxPunch needs half_extents (3,) [m] (half the box side lengths)")
         if axes is None:
@@ -428,6 +526,7 @@ class BoxPunch(Tool):
         object.__setattr__(self, "center", center)
         object.__setattr__(self, "axes", axes)
         object.__setattr__(self, "half_extents", half_extents)
+        object.__setattr__(self, "axis", axis)
         self.__post_init__()
 
     def __post_init__(self):
@@ -454,6 +553,15 @@ class BoxPunch(Tool):
         if hv is not None and np.any(hv <= 0):
             raise ToolError(f"BoxPunch: half_extents must all be > 0, got {hv.tolist()}; give positive half side lengths in metres")
         object.__setattr__(self, "half_extents", h)
+        if self.axis is not None:
+            ax = _unit_vec3(self.axis, "axis", "BoxPunch")
+            av, Av = _concrete(ax), _concrete(A)
+            if av is not None and Av is not None:
+                tol = 1e-4 if ax.dtype == jnp.float32 else 1e-6
+                c = np.abs(Av @ av)
+                if abs(float(c.max()) - 1.0) > tol:
+                    raise ToolError(f"BoxPunch: axis {av.tolist()} is not along a box axis (|A·axis| = {c.round(6).tolist()}); give the outward normal of the pressing face, ± one row of axes")
+            object.__setattr__(self, "axis", ax)
 
     @property
     def position(self) -> jax.Array:
@@ -464,6 +572,18 @@ class BoxPunch(Tool):
         q = jnp.abs(local) - self.half_extents.astype(x.dtype)
         qmax = jnp.max(q, axis=-1)
         return _safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(qmax, 0.0)
+
+    def _gap(self, x: jax.Array) -> jax.Array:
+        exact = self._sdf(x)
+        if self.axis is None:
+            return exact
+        A = self.axes.astype(x.dtype)
+        h = self.half_extents.astype(x.dtype)
+        q = jnp.abs(jnp.einsum("...j,kj->...k", x - self.center.astype(x.dtype), A)) - h
+        press = jnp.arange(3) == jnp.argmax(jnp.abs(A @ self.axis.astype(x.dtype)))  # one-hot k
+        qk = jnp.sum(jnp.where(press, q, 0.0), axis=-1)
+        lateral = jnp.max(jnp.where(press, -jnp.inf, q - _rim_tolerance(x.dtype) * h), axis=-1)
+        return jnp.where(lateral <= 0.0, qk, exact)
 
 
 # ----------------------------------------------------------------------------------------
@@ -734,12 +854,12 @@ def contact_energy(x: ArrayLike, tool: Tool, params: Mapping, nodes: ArrayLike |
 @functools.partial(jax.jit, static_argnums=6)
 def _energy_core(tool, x, idx, w, k, eps, per_node):
     xc, w, k, eps = _gather(x, idx, w, k, eps, per_node)
-    return jnp.sum(w * penalty_potential(tool._sdf(xc), k, eps))
+    return jnp.sum(w * penalty_potential(tool._gap(xc), k, eps))
 
 
 def _candidate_forces(tool, x, idx, w, k, eps, per_node):
     xc, w, k, eps = _gather(x, idx, w, k, eps, per_node)
-    g, n = jax.vmap(jax.value_and_grad(tool._sdf))(xc)
+    g, n = jax.vmap(jax.value_and_grad(tool._gap))(xc)
     return (w * penalty_pressure(g, k, eps))[:, None] * n
 
 
@@ -756,7 +876,7 @@ def _reaction_core(tool, x, idx, w, k, eps, per_node):
 
 def contact_forces(x: ArrayLike, tool: Tool, params: Mapping, nodes: ArrayLike | None = None, weights: ArrayLike | None = None) -> jax.Array:
     """Nodal contact forces f = −∂E/∂x (N,3) [N]: f_i = w_i p(g_i) ∇g(x_i), the force the tool
-    exerts on node i, along the SDF gradient (frictionless) and out of the tool; zero at
+    exerts on node i, along the gap gradient ∇g_c (frictionless) and out of the tool; zero at
     non-candidate nodes.  Arguments as :func:`contact_energy`."""
     args, per_node = _setup(x, tool, params, nodes, weights)
     return _forces_core(tool, *args, per_node)
@@ -781,7 +901,10 @@ def contact_hessian_blocks(
     """Per-candidate-node Hessian blocks (n_c, 3, 3) [N/m] of E (E is a sum of one-node
     terms, so its Hessian is block diagonal over the candidates):
 
-        H_i = w_i [ ψ''(g_i) n_i n_iᵀ + ψ'(g_i) ∇²g(x_i) ],   n_i = ∇g(x_i),  ψ' = −p ≤ 0.
+        H_i = w_i [ ψ''(g_i) n_i n_iᵀ + ψ'(g_i) ∇²g(x_i) ],   n_i = ∇g(x_i),  ψ' = −p ≤ 0,
+
+    g the contact gap g_c (:meth:`Tool.contact_gap`, autodiffed: under a punch face n = ±axis
+    and ∇²g = 0, so the block is w ψ'' n nᵀ).
 
     The first term is PSD; the curvature term is not for convex tools (a sphere: ∇²g =
     (I − n nᵀ)/‖x − c‖ ≥ 0, times ψ' ≤ 0).  ``project=True`` clamps the eigenvalues of each
@@ -798,7 +921,7 @@ def _hessian_core(tool, x, idx, w, k, eps, per_node, project):
     xc, w, k, eps = _gather(x, idx, w, k, eps, per_node)
 
     def grad_aux(p):
-        g, n = jax.value_and_grad(tool._sdf)(p)
+        g, n = jax.value_and_grad(tool._gap)(p)
         return n, (g, n)
 
     hess, (g, n) = jax.vmap(jax.jacfwd(grad_aux, has_aux=True))(xc)

@@ -98,7 +98,7 @@ def _step_fns(kind: str, opts: Any, tool_name: str):
             st = x
         tool = tp["tool"]
         F = tools.reaction_force(x, tool, tp, nodes, weights)
-        g = tool.signed_distance(x[nodes])
+        g = tool.contact_gap(x[nodes])  # the gap the contact force acts on
         return st, F, g, info
 
     def with_k(system, params, state, p, n, h, targets, nodes, weights, factor):

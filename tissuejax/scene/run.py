@@ -205,9 +205,10 @@ def _run_static(built: Built, rec: Recorder, bar: output.Progress) -> None:
 
 def contact_predictor(pa: Mapping[str, Any], pb: Mapping[str, Any], x: Any, names: Sequence[str], nodes: Sequence[Any]) -> Any:
     """Warm start for the solve at load/time point b from the equilibrium ``x`` (N, 3) [m] at
-    point a: a node in contact with a tool (g < 0) that the tool's translation δ from a to b
-    moves away from (δ·∇g < 0, a retracting tool) moves with the tool, so the compressed tissue
-    stays on the tool instead of Newton first rebounding it through the tool.  Nodes the tool
+    point a: a node in contact with a tool (contact gap g < 0, ``Tool.contact_gap``) that the
+    tool's translation δ from a to b moves away from (δ·∇g < 0, a retracting tool) moves with
+    the tool, so the compressed tissue stays on the tool instead of Newton first rebounding it
+    through the tool.  Nodes the tool
     advances into stay where they are (the penalty pushes them).  ``pa`` / ``pb``: the
     parameters at a and b (``params[name]["tool"]`` the posed tool); ``names`` the tools'
     term names and ``nodes`` their candidate node indices (unique).  Pure JAX: jittable and
@@ -216,7 +217,7 @@ def contact_predictor(pa: Mapping[str, Any], pb: Mapping[str, Any], x: Any, name
         ta, tb = pa[name]["tool"], pb[name]["tool"]
         shift = (tb.position - ta.position).astype(x.dtype)
         xc = x[idx]
-        follow = (ta.signed_distance(xc) < 0) & (ta.normals(xc) @ shift < 0)
+        follow = (ta.contact_gap(xc) < 0) & (ta.contact_normals(xc) @ shift < 0)
         x = x.at[idx].add(jnp.where(follow[:, None], shift[None, :], 0.0))
     return x
 
