@@ -90,6 +90,26 @@ Ramps (``ramp = ...``, for displacements, gravity and loads)
     [s]}`` | ``{type = "constant", position}`` | ``{type = "keyframes", times [s], positions
     [[3], ...]}``.
 
+``[[contact]]`` (contact between bodies, or of a body with itself, as an energy term:
+:mod:`tissuejax.collision.contact`)
+    ``name`` (default ``"contact<i>"``; its term name), ``bodies`` = ["a", "b"] (two bodies)
+    or ["a"] with ``self = true`` (self-contact), ``method`` = ``"barrier"`` (default: IPC log
+    barrier on point–triangle and edge–edge distances below ``dhat`` [m], default a tenth of
+    the bodies' mean surface edge; ``stiffness`` κ [Pa], default the smallest Young's modulus
+    of the bodies; intersection-free: every Newton step is bounded by continuous collision
+    detection, so the bodies must start apart and a self-contact's ``dhat`` must stay below
+    the rest distance between surface features sharing no node — both are checked) |
+    ``"penalty"`` (the seed's: ½ k A δ² on each node's interpenetration depth δ below the
+    other surface; ``stiffness`` k [Pa/m], default 10 E_min / the mean surface edge;
+    ``depth`` [m], the deepest interpenetration measured, default twice the mean surface
+    edge; not for self-contact), ``capacity`` (candidate pairs per buffer; default from the
+    surface sizes, grown with a warning when a run fills half of it), ``friction`` = 0 (only
+    frictionless contact is implemented: a positive value is refused).  Each contact records
+    per frame, in the results' outputs, ``<name>_force`` (the contact force on the last body
+    named, (3,) [N]) and ``<name>_gap`` (the smallest distance between the surfaces within the
+    activation distance [m], +∞ beyond it); the XDMF ``contact_force`` field includes it.
+    ``body.velocity`` [m/s] (dynamic scenes) gives a body an initial velocity.
+
 ``[solver]``
     ``type`` = ``"static"`` (kinds static and quasistatic) | ``"implicit"`` (default for
     dynamic) | ``"explicit"`` | ``"ode"``.  Newton settings (static, implicit): ``method``

@@ -641,6 +641,42 @@ def build(scene: Scene) -> Built:
     return _build_solver(scene, common)
 
 
+@jax.jit
+def _contact_fill(x, body, params):
+    return contact.fill(x, body, params)[0]
+
+
+def grow_contacts(built: Built, x: Any) -> Built:
+    """``built`` with every ``[[contact]]`` candidate buffer that the configuration x fills
+    past half grown (twice its count, a power of two) and the solver re-bound to the new
+    sizes, with a warning (:func:`tissuejax.collision.contact.grow`; the next solve
+    recompiles); ``built`` itself when every buffer has room.  The runners call it after each
+    accepted step, so a buffer grows before it can overflow (an overflow would make the
+    energy NaN and stop the solve, never drop a contact)."""
+    if not built.contacts:
+        return built
+    bodies = list(built.system.bodies)
+    changed = False
+    for bc in built.contacts:
+        i = built.system.names.index(bc.name)
+        counts = np.asarray(_contact_fill(jnp.asarray(x), bodies[i], built.params[bc.name]))
+        grown = contact.grow(bodies[i], counts)
+        if grown is not bodies[i]:
+            bodies[i], changed = grown, True
+    if not changed:
+        return built
+    system = dataclasses.replace(built.system, bodies=tuple(bodies))
+    s = built.scene.solver
+    if s.type == "static":
+        return dataclasses.replace(built, system=system, solve=_bind(_solve_fn(s.newton), system, built.drive, built.amg, built.plan))
+    if s.type == "implicit":
+        opts = dynamic.ImplicitOptions(alpha=s.alpha, beta=s.beta, baraff_witkin=s.baraff_witkin, newton=s.newton)
+        return dataclasses.replace(built, system=system, step=_bind(_implicit_fn(opts), system, built.drive, built.amg, built.plan))
+    if s.type == "explicit":
+        return dataclasses.replace(built, system=system, step=_bind(_explicit_fn(s.scheme, s.alpha, s.beta), system, built.drive))
+    return dataclasses.replace(built, system=system)
+
+
 def _check_assembled(scene: Scene, system: sysm.System, options: newton.Newton | None) -> None:
     if options is not None and options.precond == "lu" and not system.assembled:
         raise SceneError('solver: precond = "lu" factors the assembled tangent, but a term has no Hessian hook; use another preconditioner (e.g. "none" with operator = "matrix_free")')

@@ -18,12 +18,13 @@ import numpy as np
 from .. import interrupts
 from .. import atomic
 from .. import output, tools
+from ..collision import contact as ccontact
 from ..collision import zone as czone
 from ..solvers import dynamic, newton
 from ..solvers.static import SolverError
 from .spec import FILES, RUN_FILES, Scene, SolverSpec
 from .kinds import kind_of_built, kind_of_scene
-from .build import Built, FrameContext, _jit_params_at, build
+from .build import Built, FrameContext, _jit_params_at, build, grow_contacts
 
 
 # ========================================================================================
@@ -81,6 +82,14 @@ def _tool_zone(adj, tool, x, nodes, *, capacity):
     return z.count, czone.zone_area(x, adj.triangles, z), z.n_zones, z.overflow
 
 
+@jax.jit
+def _body_contact(x, body, params, nodes):
+    """(contact forces (N, 3) [N] of one [[contact]] term, the force on ``nodes`` (3,) [N],
+    the smallest distance between its surfaces [m] (+∞ beyond the activation distance))."""
+    g = jax.grad(ccontact.energy)(x, ccontact.with_cache(body, None), params)
+    return -g, -jnp.sum(g[nodes], axis=0), ccontact.min_distance(x, body, params)
+
+
 class Recorder:
     """Collects frames (and streams them to the XDMF series) during a run."""
 
@@ -101,6 +110,8 @@ class Recorder:
         self.tool_contact_zones: list[np.ndarray] = []
         self._adj = czone.adjacency(built.mesh.surface, built.mesh.n_nodes) if self.contact_zones else None
         self.probes: dict[str, list[np.ndarray]] = {p.name: [] for p in built.probes}
+        # each [[contact]]: the force on its last body and the smallest gap, per frame
+        self.body_contacts: dict[str, list[np.ndarray]] = {f"{c.name}_{k}": [] for c in getattr(built, "contacts", ()) for k in ("force", "gap")}
         self.stats: dict[str, list[Any]] = {}
         self.last: dict[str, Any] | None = None
         self.xdmf_error: OSError | None = None
@@ -124,6 +135,12 @@ class Recorder:
                 if over:  # cannot happen (capacity = every facet); never record a truncated zone
                     raise RuntimeError(f"tool {bt.name!r}: the contact-zone buffer overflowed at t = {t:.4g} s")
                 zones.append((int(n), float(area), int(nz)))
+        for bc in getattr(b, "contacts", ()):
+            i = b.system.names.index(bc.name)
+            cf, f_last, gap = jax.device_get(_body_contact(xj, b.system.bodies[i], p[bc.name], jnp.asarray(bc.nodes)))
+            contact += np.asarray(cf, np.float64)
+            self.body_contacts[f"{bc.name}_force"].append(np.asarray(f_last, np.float64) + 0.0)  # + 0.0: never "-0 N"
+            self.body_contacts[f"{bc.name}_gap"].append(np.asarray(gap, np.float64))
         ctx = FrameContext(b, p, xj)
         for pr in b.probes:
             self.probes[pr.name].append(pr.evaluate(xn, self.X, ctx))
@@ -141,7 +158,7 @@ class Recorder:
         self.good(t, s, x, v, step)
         if self.xdmf is not None:  # an OSError here (disk full, a file-size limit) stops the run
             try:
-                self.xdmf.write(t, xn, **({"contact_force": contact} if b.tools else {}))
+                self.xdmf.write(t, xn, **({"contact_force": contact} if b.tools or getattr(b, "contacts", ()) else {}))
             except OSError as err:
                 self.xdmf_error = _blame(err, self.xdmf.h5_path)
                 raise
@@ -220,6 +237,7 @@ def _run_static(built: Built, rec: Recorder, bar: output.Progress) -> None:
         except _Failure as f:
             raise _static_error(scene, f) from None
         stats.add(infos)
+        built = rec.built = grow_contacts(built, x)  # contact buffers grow before they overflow
         rec.good(pt[0], pt[1], x, step=k)
         a = pt
         if rec_it:
@@ -353,6 +371,7 @@ def _run_implicit(built: Built, rec: Recorder, bar: output.Progress) -> None:
             )
             raise SolverError(msg, state={"t": float(good.t), "x": np.asarray(good.x), "v": np.asarray(good.v), "step": k - 1}, info=f.info) from None
         stats.add(infos)
+        built = rec.built = grow_contacts(built, state.x)  # contact buffers grow before they overflow
         rec.good(float(state.t), 1.0, state.x, state.v, k)
         if k % scene.output.every == 0 or k == built.n_steps:
             rec.frame(float(state.t), 1.0, state.x, state.v, stats=stats.row(), step=k)
@@ -662,6 +681,7 @@ def _write_outputs(
         return True
 
     outputs: dict[str, Any] = {name: _stack(v) for name, v in rec.probes.items()}
+    outputs.update({name: _stack(v) for name, v in rec.body_contacts.items()})
     if built.scene.kind == "static":
         outputs["load_factor"] = np.asarray(rec.loads)
     for name, (depth, force) in rec.tool_curves().items() if rec.n_frames else []:

@@ -561,7 +561,7 @@ def _cross_check(scene: Scene) -> None:
         for _, sel in b.mesh.node_sets:
             check_body(sel)
     probes = scene.output.probes
-    reserved = {"load_factor"} | {f"{t.name}_{s}" for t in scene.tools for s in ("depth", "force")}
+    reserved = {"load_factor"} | {f"{t.name}_{s}" for t in scene.tools for s in ("depth", "force")} | {f"{c.name}_{s}" for c in scene.contacts for s in ("force", "gap")}
     _unique([(p.name, p.path) for p in probes], "probes")
     for p in probes:
         check_body(p.nodes)
