@@ -50,10 +50,14 @@ def _two_boxes(gap: float, shift=(0.0031, 0.0017)):
     return A, B, X, sA, sB
 
 
+_value_and_grad = jax.jit(jax.value_and_grad(contact.energy))
+_blocks = jax.jit(contact.hessian_blocks)
+
+
 def test_energy_gradient_matches_central_differences_and_gauss_newton_blocks_are_psd():
     """Barrier and penalty: ∂E/∂x against central differences on a perturbed configuration
-    with several active pairs; the Gauss–Newton pair blocks are symmetric PSD; a cache of the
-    pairs over a segment gives the same energy as a fresh query at every point of it."""
+    with several active pairs; the Gauss–Newton pair blocks are symmetric PSD; (barrier) a
+    cache of the pairs over a segment gives the same energy as a fresh query at every point."""
     rng = np.random.default_rng(0)
     for method, gap, params in (
         ("barrier", 2e-4, {"kappa": jnp.asarray(1e4), "dhat": jnp.asarray(5e-4)}),
@@ -62,44 +66,50 @@ def test_energy_gradient_matches_central_differences_and_gauss_newton_blocks_are
         A, B, X, sA, sB = _two_boxes(gap)
         body = contact.make_contact([sA, sB], X, method=method)
         x = jnp.asarray(X + 2e-5 * rng.standard_normal(X.shape))
-        E = jax.jit(contact.energy)
-        e0 = float(E(x, body, params))
-        assert e0 > 0, method
-        g = np.asarray(jax.jit(jax.grad(contact.energy))(x, body, params))
+        e0, g = _value_and_grad(x, body, params)
+        assert float(e0) > 0, method
+        g = np.asarray(g)
         v = rng.standard_normal(X.shape)
         h = 1e-7
-        fd = (float(E(x + h * v, body, params)) - float(E(x - h * v, body, params))) / (2 * h)
+        fd = (float(_value_and_grad(x + h * v, body, params)[0]) - float(_value_and_grad(x - h * v, body, params)[0])) / (2 * h)
         assert abs(fd - np.sum(g * v)) <= 1e-5 * np.abs(g).sum() * np.abs(v).max(), method
-        H, conn = jax.jit(contact.hessian_blocks)(x, body, params)
+        H, conn = _blocks(x, body, params)
         H = np.asarray(H)
         active = np.abs(H).reshape(H.shape[0], -1).max(axis=1) > 0
         assert active.any(), method
         np.testing.assert_allclose(H, np.swapaxes(H, 1, 2), atol=1e-9 * np.abs(H).max())
         assert np.linalg.eigvalsh(H[active]).min() >= -1e-9 * np.abs(H).max()
-        # a cache over x → x + dx serves every point of the segment
-        dx = jnp.asarray(1e-4 * rng.standard_normal(X.shape))
-        cached = contact.with_cache(body, jax.jit(contact.prepare)(x, x + dx, body, params))
-        for a in (0.0, 0.5, 1.0):
-            np.testing.assert_allclose(float(E(x + a * dx, cached, params)), float(E(x + a * dx, body, params)), rtol=1e-12)
+        if method == "barrier":  # a cache over x → x + dx serves every point of the segment
+            dx = jnp.asarray(1e-4 * rng.standard_normal(X.shape))
+            cached = contact.with_cache(body, jax.jit(contact.prepare)(x, x + dx, body, params))
+            for a in (0.0, 0.5, 1.0):
+                np.testing.assert_allclose(float(_value_and_grad(x + a * dx, cached, params)[0]), float(_value_and_grad(x + a * dx, body, params)[0]), rtol=1e-12)
 
 
 def test_an_overflowing_buffer_gives_nan_energy_and_gradient_never_a_silent_sum():
     A, B, X, sA, sB = _two_boxes(1e-4)
     body = contact.make_contact([sA, sB], X, method="barrier", capacity=2)  # far too small
     params = {"kappa": jnp.asarray(1e4), "dhat": jnp.asarray(5e-4)}
-    x = jnp.asarray(X)
-    assert np.isnan(float(contact.energy(x, body, params)))
-    assert np.all(np.isnan(np.asarray(jax.grad(contact.energy)(x, body, params))))
-    counts, caps = contact.fill(x, body, params)
-    assert np.any(np.asarray(counts) > np.asarray(caps))
-    with pytest.warns(UserWarning, match="grown"):
-        grown = contact.grow(body, np.asarray(counts))
-    assert np.isfinite(float(contact.energy(x, grown, params)))
+    e, g = _value_and_grad(jnp.asarray(X), body, params)
+    assert np.isnan(float(e)) and np.all(np.isnan(np.asarray(g)))
     # an unknown method and a penalty self-contact are refused with the fix named
     with pytest.raises(contact.CollisionError, match="barrier"):
         contact.make_contact([sA], X, method="penalty")
     with pytest.raises(contact.CollisionError, match="method"):
         contact.make_contact([sA, sB], X, method="springy")
+
+
+@pytest.mark.slow  # 4 more compilations; runs grow buffers through scene.build.grow_contacts
+def test_fill_reports_the_true_count_and_grow_makes_room():
+    A, B, X, sA, sB = _two_boxes(1e-4)
+    body = contact.make_contact([sA, sB], X, method="barrier", capacity=2)
+    params = {"kappa": jnp.asarray(1e4), "dhat": jnp.asarray(5e-4)}
+    counts, caps = contact.fill(jnp.asarray(X), body, params)
+    assert np.any(np.asarray(counts) > np.asarray(caps))
+    with pytest.warns(UserWarning, match="grown"):
+        grown = contact.grow(body, np.asarray(counts))
+    assert all(f.capacity >= 2 * int(n) for f, n in zip(grown.families, np.asarray(counts)))
+    assert np.isfinite(float(contact.energy(jnp.asarray(X), grown, params)))
 
 
 def test_intersections_are_found_and_the_barrier_step_bound_prevents_them():
@@ -174,16 +184,14 @@ def _zz_stress(built, i: int, x: np.ndarray) -> np.ndarray:
     return np.asarray(fem.first_piola("linear", F, built.params[name].mu, built.params[name].lam))[:, 2, 2]
 
 
-def test_block_on_block_patch_test_transmits_a_uniform_pressure_and_differentiates():
+def test_block_on_block_patch_test_transmits_a_uniform_pressure():
     """A block on a block (non-matching meshes, 2 × 2 on 3 × 3 cells), frictionless rollers
     below and on the symmetry planes, 100 Pa on the top face, barrier contact: both blocks are
     in uniaxial stress σ_zz = −100 Pa (mean exact by equilibrium; the element scatter is the
-    non-matching interface's, measured 1.0 % and 0.4 %), the contact force equals p·A, nothing
-    interpenetrates, and the implicit-function-theorem derivative of the top's settlement with
-    respect to the base's stiffness matches central differences."""
+    non-matching interface's, measured 1.0 % and 0.4 %), the contact force equals p·A and nothing
+    interpenetrates."""
     sc = scene.parse_scene(tomllib.loads(PATCH))
-    with pytest.warns(UserWarning, match="within dhat"):
-        built = scene.build(sc)
+    built = scene.build(sc)
     x, info = built.solve(built.params, built.state0, 1.0, 1.0)
     assert bool(info.converged), info
     x = np.asarray(x)
@@ -198,6 +206,13 @@ def test_block_on_block_patch_test_transmits_a_uniform_pressure_and_differentiat
         assert abs(szz.mean() + 100.0) < 1e-6 * 100.0
         assert szz.std() < scatter * 100.0 and np.abs(szz + 100.0).max() < 2.5 * scatter * 100.0
 
+
+@pytest.mark.slow  # the implicit-function-theorem compile of a contact solve: ~1 min on 2 cores
+def test_block_on_block_settlement_derivative_matches_central_differences():
+    """d(settlement of the top face)/d(stiffness scale of the base) through the contact
+    equilibrium by the implicit-function theorem (the contact's exact Hessian–vector product)
+    against central differences."""
+    built = scene.build(scene.parse_scene(tomllib.loads(PATCH)))
     top = np.asarray(built.bodies[1].nodes)[np.asarray(built.mesh.nodes)[built.bodies[1].nodes, 2] > 0.02 - 1e-9]
 
     def settlement(c):

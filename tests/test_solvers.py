@@ -439,11 +439,13 @@ def _reaches_the_direct_answer(*options):
         np.testing.assert_allclose(np.asarray(out.x), np.asarray(ref), atol=1e-7)
 
 
-def test_matrix_free_and_sor_newton_reach_the_direct_answer():
-    _reaches_the_direct_answer(
-        NewtonOptions(operator="matrix_free", precond="none", rtol=1e-9, max_iter=40),
-        NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60),
-    )
+def test_matrix_free_newton_reaches_the_direct_answer():
+    _reaches_the_direct_answer(NewtonOptions(operator="matrix_free", precond="none", rtol=1e-9, max_iter=40))
+
+
+@pytest.mark.slow  # 20–40 s on 2 cores; the SOR inner solve itself is checked by test_sor_cg_direct_equal_dense_solve
+def test_sor_newton_reaches_the_direct_answer():
+    _reaches_the_direct_answer(NewtonOptions(linear="sor", sor_omega=1.7, lin_rtol=1e-3, lin_maxiter=3000, rtol=1e-9, max_iter=60))
 
 
 @pytest.mark.slow

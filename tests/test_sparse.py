@@ -144,7 +144,7 @@ def test_projection_is_identity_on_a_psd_state(law, beam, fem_setup):
         np.testing.assert_allclose(Hp, H, rtol=0, atol=1e-12 * float(jnp.abs(H).max()))
 
 
-@pytest.mark.parametrize("law", ["corotational", "stable_neohookean"])
+@pytest.mark.parametrize("law", [pytest.param("corotational", marks=pytest.mark.slow), "stable_neohookean"])  # corotational: 27 s (compile-bound)
 def test_projection_of_inverted_elements(law, beam, fem_setup):
     """(St Venant–Kirchhoff and the classic neo-Hookean: at moduli level below.)"""
     _, _, params, pattern, slots = fem_setup

@@ -42,12 +42,20 @@ What is here (the broad phase, distance kernels, CCD, contact localisation, cont
   facet's neighbourhood) and by scene runs (per-frame zone size and contact area in
   results.h5).
 
+* :mod:`~tissuejax.collision.contact` — contact between two bodies' surfaces or of one body
+  with itself as an energy term the existing solvers minimise (``terms.contact_term``, scene
+  ``[[contact]]``): an IPC log barrier κ d̂ Σ w b(d²/d̂²) over point–triangle and edge–edge
+  (mollified) pairs below d̂, intersection-free through the additive-CCD bound on every Newton
+  step, or the seed's penalty ½ k Σ A δ² on each node's interpenetration depth; Gauss–Newton PSD
+  pair blocks (a *dynamic* term: its pairs are found at each configuration), envelope-theorem
+  distance derivatives (exact to second order), one swept broad-phase query per Newton
+  iteration (:func:`~tissuejax.collision.contact.prepare`), buffers that poison the energy
+  when they overflow and grow in runs before they do, a segment–triangle intersection check.
+
 What comes next (not built yet)
 -------------------------------
-* response as energy terms (``tissuejax.terms``): the seed's penalty on interpenetration and an
-  IPC log barrier b(d²; d̂) over the candidate point–triangle and edge–edge pairs, with
-  :func:`step_bound` bounding each Newton line-search step, lagged friction, self-contact;
-* rigid mesh tools (OBJ/STL), multi-body scenes with ``[[contact]]`` tables.
+* lagged Coulomb friction between bodies (a positive ``friction`` is refused today);
+* rigid mesh tools (OBJ/STL) next to the analytic tools.
 
 Layering: this package imports only ``errors`` (NumPy and JAX otherwise); it never imports
 solvers, scene, output, batch, haptics, studies or identify (``tests/test_structure.py``).

@@ -426,15 +426,13 @@ def _contact_term(spec: BodyContactSpec, scene: Scene, bodies: Sequence[BuiltBod
             'the barrier needs an intersection-free start: move them apart, or use method = "penalty" (which pushes an interpenetration out)'
         )
     params = _cast({k: float(v) for k, v in params.items()}, dtype)
-    if spec.method == "barrier":
+    if spec.method == "barrier" and len(spec.bodies) == 1:  # (two bodies closer than d̂ are pushed apart from the first step)
         d0 = float(_jit_min_distance(jnp.asarray(X, dtype), cb, params))
         if d0 < float(params["dhat"]):
-            if len(spec.bodies) == 1:
-                raise SceneError(
-                    f"{spec.path}.dhat = {float(params['dhat']):.4g} m is larger than the rest distance {d0:.4g} m between surface features of {label} that share no node: "
-                    f"the barrier would push the body apart at rest; use dhat < {d0:.3g} m"
-                )
-            warnings.warn(f"{spec.path}: {label} start {d0:.3g} m apart, within dhat = {float(params['dhat']):.3g} m: the barrier repels them from the first step", UserWarning, stacklevel=3)
+            raise SceneError(
+                f"{spec.path}.dhat = {float(params['dhat']):.4g} m is larger than the rest distance {d0:.4g} m between surface features of {label} that share no node: "
+                f"the barrier would push the body apart at rest; use dhat < {d0:.3g} m"
+            )
     last = by_name[spec.bodies[-1]]
     return terms.contact_term(spec.name, cb), params, BuiltContact(spec.name, tuple(spec.bodies), surfaces, last.nodes, spec.method)
 
