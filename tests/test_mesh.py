@@ -16,6 +16,7 @@ from tissuejax.mesh import (
     box,
     cylinder,
     layered_slab,
+    sphere_cap,
     thigh,
     validate_tets,
 )
@@ -289,3 +290,41 @@ def test_generator_argument_errors():
         cylinder(-1.0, 1.0)
     with pytest.raises(MeshError, match="bone_radius < outer_radius"):
         thigh(bone_radius=0.1, outer_radius=0.05)
+
+
+def test_sphere_cap_is_a_valid_graded_quarter_cap_facing_either_way():
+    """The quarter cap: positive tets, a closed outward surface, the curved face on the sphere,
+    the far face flat at the height, the node sets; "down" is the mirror image of "up"."""
+    R, rc, H, o = 5e-3, 4e-3, 6e-3, np.array([1e-3, -2e-3, 3e-3])
+    up = sphere_cap(R, rc, H, 1e-3, n_fine=4, growth=1.5, n_theta=3, origin=o)
+    down = sphere_cap(R, rc, H, 1e-3, n_fine=4, growth=1.5, n_theta=3, origin=o, facing="down")
+    for m, sign in ((up, 1.0), (down, -1.0)):
+        assert_valid_volume_mesh(m)
+        assert euler_characteristic(m) == 2
+        X = m.nodes - o
+        cap, base = m.node_sets["cap"], m.node_sets["base"]
+        np.testing.assert_allclose(np.linalg.norm(X[cap] - [0.0, 0.0, -sign * R], axis=1), R, rtol=1e-12)
+        np.testing.assert_allclose(X[base, 2], -sign * H, atol=1e-15)
+        assert np.all(sign * X[:, 2] <= 1e-15) and np.all(sign * X[:, 2] >= -H - 1e-15)
+        (apex,) = m.node_sets["apex"]
+        np.testing.assert_allclose(X[apex], 0.0, atol=1e-15)
+        assert np.all(X[m.node_sets["x0"], 0] == 0.0) and np.all(X[m.node_sets["y0"], 1] == 0.0)
+        np.testing.assert_allclose(np.hypot(X[m.node_sets["outer"], 0], X[m.node_sets["outer"], 1]), rc, rtol=1e-12)
+        np.testing.assert_allclose(X[m.node_sets["axis"], :2], 0.0, atol=1e-15)
+        # graded toward the apex: the first radial cells are the fine ones, the last ends at rc
+        r = np.unique(np.round(np.hypot(X[cap, 0], X[cap, 1]), 12))
+        np.testing.assert_allclose(r[:5], np.linspace(0.0, 1e-3, 5), atol=1e-12)
+        assert r[-1] == pytest.approx(rc)
+    np.testing.assert_allclose(down.nodes - o, (up.nodes - o) * [1.0, 1.0, -1.0], atol=1e-15)
+    # the volume lies below (inscribed polygons, chords in r) but close to the exact quarter cap
+    exact = 0.25 * np.pi * (rc**2 * H - R * rc**2 + 2.0 * (R**3 - (R**2 - rc**2) ** 1.5) / 3.0)
+    fine = sphere_cap(R, rc, H, 1e-3, n_fine=4, growth=1.2, n_theta=12)
+    assert 0.99 * exact < fine.total_volume() < exact
+    with pytest.raises(MeshError, match="cap_radius < radius"):
+        sphere_cap(R, R, H, 1e-3)
+    with pytest.raises(MeshError, match="sag"):
+        sphere_cap(R, rc, 1e-3, 5e-4)
+    with pytest.raises(MeshError, match="facing"):
+        sphere_cap(R, rc, H, 1e-3, facing="left")
+    with pytest.raises(MeshError, match="fine_extent"):
+        sphere_cap(R, rc, H, 5e-3)

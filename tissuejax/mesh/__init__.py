@@ -4,7 +4,7 @@
   :class:`SurfaceMesh`, validation (:func:`validate_tets`), orientation, surface and edge
   extraction, the Kuhn split :data:`KUHN_TETS`; :class:`~tissuejax.errors.MeshError`.
 * :mod:`.generators` — structured meshes: :func:`box`, :func:`beam`, :func:`cylinder`,
-  :func:`layered_slab`, :func:`thigh`, :func:`quarter_cylinder` with :func:`graded_levels`.
+  :func:`layered_slab`, :func:`thigh`, :func:`quarter_cylinder` with :func:`graded_levels`, :func:`sphere_cap`.
 * :mod:`.io` — meshio import and export of volume meshes and surfaces (``read_mesh``,
   ``write_mesh``, ``read_surface``, ``write_surface``; the package's top level exposes it as
   ``io`` too: ``tj.io.read_mesh``).
@@ -35,6 +35,7 @@ from .generators import (
     graded_levels,
     layered_slab,
     quarter_cylinder,
+    sphere_cap,
     thigh,
 )
 
@@ -53,6 +54,7 @@ __all__ = [
     "box",
     "graded_levels",
     "quarter_cylinder",
+    "sphere_cap",
     "beam",
     "BEAM_RESOLUTIONS",
     "cylinder",

@@ -1,5 +1,6 @@
 """Structured mesh generators: box, benchmark beam, cylinder, layered slab, thigh, and the
-graded quarter cylinder of axisymmetric indentations.
+graded quarter cylinder of axisymmetric indentations and the graded quarter sphere cap of
+two-body (Hertz) contacts.
 
 They build structured meshes of hexahedral cells split into six tetrahedra along each cell's
 (0,0,0)-(1,1,1) diagonal (Kuhn/Freudenthal split, :data:`~tissuejax.mesh.core.KUHN_TETS`),
@@ -19,6 +20,7 @@ __all__ = [
     "box",
     "graded_levels",
     "quarter_cylinder",
+    "sphere_cap",
     "beam",
     "BEAM_RESOLUTIONS",
     "cylinder",
@@ -147,6 +149,68 @@ def quarter_cylinder(r_levels: Sequence[float], z_levels: Sequence[float], n_the
         "axis": np.arange(n_ax),
     }
     return Mesh.from_tets(nodes, tets, node_sets=sets)
+
+
+def _levels_to(fine: int, fine_extent: float, growth: float, extent: float) -> np.ndarray:
+    """:func:`graded_levels` ending exactly at ``extent`` (a last cell shorter than half the one
+    before it is merged into that one)."""
+    lv = graded_levels(fine, fine_extent, growth, extent)
+    lv = np.append(lv[lv < extent * (1 - 1e-12)], extent)
+    if lv.size > 3 and lv[-1] - lv[-2] < 0.5 * (lv[-2] - lv[-3]) and lv[-2] > fine_extent * (1 + 1e-12):
+        lv = np.delete(lv, -2)
+    return lv
+
+
+def sphere_cap(
+    radius: float,
+    cap_radius: float,
+    height: float,
+    fine_extent: float,
+    n_fine: int = 10,
+    growth: float = 1.25,
+    n_theta: int = 4,
+    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    facing: str = "up",
+) -> Mesh:
+    """Quarter (0 ≤ θ ≤ π/2) of a spherical cap: the quarter model of a sphere of ``radius`` R [m]
+    touching another body at its apex (two-body Hertz contact).
+
+    The cap's curved face is the sphere z = √(R² − r²) − R for r ≤ ``cap_radius`` (< R), apex at
+    ``origin``; its flat far face (the body's support) lies ``height`` [m] below the apex
+    (``facing = "up"``: the curved face looks along +z) — or the mirror image above it
+    (``facing = "down"``).  The mesh is :func:`quarter_cylinder` on graded levels, ``n_fine``
+    equal cells over ``fine_extent`` [m] (the contact zone) then growing by ``growth`` per cell
+    to ``cap_radius`` in r and to ``height`` through the depth, with ``n_theta`` angular cells,
+    whose flat top is mapped onto the sphere by moving every node in z proportionally through
+    the depth (z → z + (1 − ζ/height) (√(R² − r²) − R), ζ the node's depth).  Node sets:
+    ``cap`` (the curved face), ``base`` (the flat far face), ``outer`` (r = cap_radius), ``x0``
+    and ``y0`` (the symmetry planes), ``axis`` and ``apex`` (its node on the curved face)."""
+    R, rc, H, fe = float(radius), float(cap_radius), float(height), float(fine_extent)
+    if facing not in ("up", "down"):
+        raise MeshError(f'sphere_cap facing must be "up" or "down", got {facing!r}')
+    if not (R > 0 and 0 < rc < R):
+        raise MeshError(f"sphere_cap needs 0 < cap_radius < radius, got cap_radius {rc}, radius {R}")
+    sag = R - np.sqrt(R * R - rc * rc)
+    if not H > sag:
+        raise MeshError(f"sphere_cap height {H} must exceed the cap's sag {sag:.4g} m (R − √(R² − cap_radius²)): the far face would cut the sphere")
+    if not (0 < fe < min(rc, H)):
+        raise MeshError(f"sphere_cap fine_extent must be in (0, min(cap_radius, height)) = (0, {min(rc, H):.4g}), got {fe}")
+    lr = _levels_to(n_fine, fe, growth, rc)
+    lz = _levels_to(n_fine, fe, growth, H)
+    m = quarter_cylinder(lr, lz, n_theta)
+    X = m.nodes.copy()
+    r = np.hypot(X[:, 0], X[:, 1])
+    zeta = -X[:, 2]  # depth below the flat top, 0 … H
+    z = -zeta + (1.0 - zeta / H) * (np.sqrt(np.maximum(R * R - r * r, 0.0)) - R)
+    X[:, 2] = z if facing == "up" else -z
+    X = X + np.asarray(origin, float)
+    tets = orient_tets(X, m.tets)  # the mirror image turns every tet inside out
+    sets = {k: v for k, v in m.node_sets.items() if k not in ("top", "bottom")}
+    sets["cap"] = m.node_sets["top"]
+    sets["base"] = m.node_sets["bottom"]
+    axis = m.node_sets["axis"]
+    sets["apex"] = axis[m.nodes[axis, 2] == 0.0]
+    return Mesh.from_tets(X, tets, node_sets=sets)
 
 
 BEAM_RESOLUTIONS = {"base": (20, 4, 4), "r2": (40, 8, 8), "r4": (80, 16, 16)}

@@ -44,7 +44,13 @@ Scene file reference (SI units throughout: m, s, kg, N, Pa)
     bottom first, required; ``n_xy`` [2], ``origin``), ``thigh`` (``bone_radius``,
     ``outer_radius``, ``length``, ``skin_thickness`` [m], ``n_core``, ``n_tissue``,
     ``n_z``, ``include_bone``), ``cylinder`` (``radius``, ``height`` [m] required, ``n_xy``,
-    ``n_z``, ``origin``).  ``node_sets = {NAME = {min = [3], max = [3]}}`` adds named boxes.
+    ``n_z``, ``origin``), ``sphere_cap`` (the quarter model of a sphere touching at its apex,
+    :func:`tissuejax.mesh.sphere_cap`: ``radius``, ``cap_radius`` (< radius), ``height`` (apex
+    to the flat far face, > the cap's sag), ``fine_extent`` [m] required; ``n_fine`` = 10 equal
+    cells over ``fine_extent`` then ``growth`` = 1.25 per cell, ``n_theta`` = 4, ``origin`` (the
+    apex), ``facing`` = ``"up"`` | ``"down"``; node sets ``cap``, ``base``, ``outer``, ``x0``,
+    ``y0``, ``axis``, ``apex``).  ``node_sets = {NAME = {min = [3], max = [3]}}`` adds named
+    boxes.
 
 Node selectors (``nodes = ...``)
     a node-set name of the mesh (e.g. ``"clamp"``, ``"tip"``, ``"bottom"``, ``"bone"``,

@@ -410,6 +410,24 @@ class CylinderMesh(_Mesh):
     node_sets: NodeSets = {}
 
 
+class SphereCapMesh(_Mesh):
+    """A quarter spherical cap of ``radius`` [m] up to ``cap_radius`` [m], its flat far face
+    ``height`` [m] from the apex at ``origin``, graded toward the apex (``n_fine`` cells over
+    ``fine_extent`` [m], then ``growth``), curved face up or down (``facing``)."""
+
+    generator: Literal["sphere_cap"] = "sphere_cap"
+    radius: Real(_POS)
+    cap_radius: Real(_POS)
+    height: Real(_POS)
+    fine_extent: Real(_POS)
+    n_fine: Integer(1) | None = None
+    growth: Real("(1, inf)") | None = None
+    n_theta: Integer(1) | None = None
+    origin: Vector(3) | None = None
+    facing: Choice(("up", "down")) | None = None
+    node_sets: NodeSets = {}
+
+
 class MeshFile(Table):
     """A mesh file read with meshio (tetrahedra; cell data ``region`` optional)."""
 
@@ -418,7 +436,7 @@ class MeshFile(Table):
     node_sets: NodeSets = {}
 
 
-GENERATORS: dict[str, type[_Mesh]] = {"beam": BeamMesh, "box": BoxMesh, "layered_slab": LayeredSlabMesh, "thigh": ThighMesh, "cylinder": CylinderMesh}
+GENERATORS: dict[str, type[_Mesh]] = {"beam": BeamMesh, "box": BoxMesh, "layered_slab": LayeredSlabMesh, "thigh": ThighMesh, "cylinder": CylinderMesh, "sphere_cap": SphereCapMesh}
 """generator name → its mesh table."""
 GENERATOR_FUNCTIONS: dict[str, Callable[..., tmesh.Mesh]] = {
     "beam": tmesh.beam,
@@ -426,6 +444,7 @@ GENERATOR_FUNCTIONS: dict[str, Callable[..., tmesh.Mesh]] = {
     "layered_slab": tmesh.layered_slab,
     "thigh": tmesh.thigh,
     "cylinder": tmesh.cylinder,
+    "sphere_cap": tmesh.sphere_cap,
 }
 
 
