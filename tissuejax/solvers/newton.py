@@ -444,10 +444,10 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
         tolE = 64 * jnp.finfo(dt).eps * jnp.abs(phi0)
 
         # backtracking from a0: the first pass evaluates a0 itself, so Φ is traced once
-        def ls_cond(c):
+        def ls_cond(c):  # (the floor ω_min is relative to a step bound: a CCD-cut a0 still backtracks)
             a, phi_a, _, k = c
             ok = phi_a <= phi0 + opts.armijo * a * slope + tolE
-            return ((k == 0) | (~ok & (a > opts.omega_min * 1.0000001))) & ~idle
+            return ((k == 0) | (~ok & (a > opts.omega_min * bound * 1.0000001))) & ~idle
 
         def ls_body(c):
             a, _, pa0, k = c
@@ -475,8 +475,10 @@ def _newton(opts: NewtonOptions, system, params, x_fixed, x_start, load, quad, a
             system = sysm.with_prepared(system_full, prepared)
         else:
             prepared = s.prepared
+        bound = jnp.ones((), dt)
         if sysm.has_step_bound(system):  # a barrier: no trial point may cross (CCD step bound)
-            a0 = a0 * _lazy_cond(~idle, lambda: sysm.step_bound(system, params, x, d).astype(dt), jnp.ones((), dt))
+            bound = _lazy_cond(~idle, lambda: sysm.step_bound(system, params, x, d).astype(dt), jnp.ones((), dt))
+            a0 = a0 * bound
         if opts.line_search:
             inf = jnp.asarray(jnp.inf, dt)
             a, phi_a, pa0, _ = jax.lax.while_loop(ls_cond, ls_body, (a0, inf, inf, jnp.asarray(0, jnp.int32)))

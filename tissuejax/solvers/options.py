@@ -30,6 +30,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, ClassVar
 
+import jax.numpy as jnp
+
 from ..linalg import linear, sparse
 
 __all__ = [
@@ -257,6 +259,13 @@ class Direct(LinearSolver):
         return 1000
 
     def solve(self, system, values, matvec, b, amg, plan, rtol, P=None):
+        if isinstance(matvec, sparse.Operator) and matvec.extra:
+            # contact adds couplings outside the assembled pattern (pairs found at each x): the
+            # factorisation of the assembled part preconditions CG on the whole tangent, which
+            # then converges in a few iterations (a direct solve of the pattern alone would drop
+            # the coupling between the bodies and stall Newton)
+            handle = linear.lu_factor(system.pattern, values)
+            return linear.cg(matvec, b, None, linear.lu_preconditioner(handle), rtol=jnp.minimum(rtol, 1e-10), maxiter=self.maxiter)
         return linear.direct(system.pattern, values, b)
 
     def flat(self) -> dict[str, Any]:
