@@ -163,6 +163,7 @@ class ContactBody:
     method: str = dataclasses.field(default="barrier", metadata=dict(static=True))
     names: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     n_nodes: int = dataclasses.field(default=0, metadata=dict(static=True))
+    closest_sign: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     def cache_valid(self) -> jax.Array:
         """False when a buffer of the cache overflowed (or a position was not finite): the
@@ -460,11 +461,26 @@ def _penalty_pair(y: jax.Array, w: jax.Array, k) -> jax.Array:
     return jnp.where(w > 0, 0.5 * k * w * jnp.minimum(delta, 0.0) ** 2, 0.0)
 
 
-def _penalty_select(conn: jax.Array, w: jax.Array, Y: jax.Array, depth, n_nodes: int) -> jax.Array:
+def _penalty_select(conn: jax.Array, w: jax.Array, Y: jax.Array, depth, n_nodes: int, closest_sign: bool = False) -> jax.Array:
     """Weights of the point–triangle pairs kept by the penalty: each point's shallowest exit
-    face among the triangles it is behind (by less than ``depth``) and projects into."""
-    delta, inside = jax.vmap(_plane_depth)(jax.lax.stop_gradient(Y))
+    face among the triangles it is behind (by less than ``depth``) and projects into.
+
+    ``closest_sign`` (mesh tools): only points inside the other surface count, a point being
+    inside when it is behind the plane of its closest candidate triangle (unsigned distance; of
+    triangles equally close, the one it is most in front of decides, which is exact at convex
+    edges).  Without it a point outside a box but beside a side face's plane — e.g. a node just
+    below the bottom face of a punch, beside its side faces — counts as penetrating that face."""
+    Ys = jax.lax.stop_gradient(Y)
+    delta, inside = jax.vmap(_plane_depth)(Ys)
     active = (w > 0) & inside & (delta < 0) & (delta > -depth)
+    if closest_sign:
+        valid = w > 0
+        pid0 = jnp.where(valid, conn[:, 0], n_nodes)
+        d2 = jnp.where(valid, jax.vmap(_pt_d2)(Ys), jnp.inf)
+        dmin = jax.ops.segment_min(d2, pid0, num_segments=n_nodes + 1)
+        tie = valid & (d2 <= dmin[pid0] * (1 + 1e-9) + 1e-30)
+        sign = jax.ops.segment_max(jnp.where(tie, delta, -jnp.inf), pid0, num_segments=n_nodes + 1)
+        active = active & (sign[pid0] < 0)
     pid = jnp.where(active, conn[:, 0], n_nodes)  # inactive rows into a dummy segment
     key = jnp.where(active, delta, -jnp.inf)
     best = jax.ops.segment_max(key, pid, num_segments=n_nodes + 1)
@@ -479,7 +495,7 @@ def _family_terms(fam: PairFamily, k: int, body: ContactBody, x: jax.Array, para
     conn, w, eps, bad = _family_pairs(fam, k, body, x, params)
     Y = _gather(x, conn)
     if body.method == "penalty":
-        w = _penalty_select(conn, w, Y, params["depth"], body.n_nodes)
+        w = _penalty_select(conn, w, Y, params["depth"], body.n_nodes, body.closest_sign)
     return conn, Y, w, eps, bad
 
 

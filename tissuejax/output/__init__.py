@@ -76,6 +76,10 @@ path                           shape / type                unit      meaning
 ``/tools/names``               (n_tools,) str                        tool names (always present, may be empty)
 ``/tools/forces``              (F, n_tools, 3) float64     N         force each tool feels per frame (optional)
 ``/tools/positions``           (F, n_tools, 3) float64     m         tool positions per frame (optional)
+``/tools/torques``             (F, n_tools, 3) float64     N·m       torque each tool feels about its position per frame
+                                                                     (optional; scene runs write it: analytic tools from the
+                                                                     reactions on their candidate nodes, mesh tools from the
+                                                                     contact forces on their vertices)
 ``/tools/contact_facets``      (F, n_tools) int64                    surface facets in each tool's contact zones per frame:
                                                                      a facet with a penetrating (g ≤ 0) contact-candidate
                                                                      vertex (optional; scene runs with tools write it)

@@ -51,6 +51,7 @@ def write_results(
     tool_forces: Any | None = None,
     tool_positions: Any | None = None,
     tool_names: Sequence[str] | None = None,
+    tool_torques: Any | None = None,
     tool_contact_facets: Any | None = None,
     tool_contact_area: Any | None = None,
     tool_contact_zones: Any | None = None,
@@ -67,7 +68,8 @@ def write_results(
     returns the path.
 
     ``times`` (F,) [s]; ``positions`` (F, N, 3) [m]; ``tool_forces`` (F, n_tools, 3) [N];
-    ``tool_positions`` (F, n_tools, 3) [m]; ``tool_names`` n_tools names (default
+    ``tool_positions`` (F, n_tools, 3) [m]; ``tool_torques`` (F, n_tools, 3) [N·m] (optional:
+    the torque on each tool about its position); ``tool_names`` n_tools names (default
     ``tool0``, ``tool1``, ...); ``tool_contact_facets`` (F, n_tools) int: surface facets in
     each tool's contact zones, ``tool_contact_area`` (F, n_tools) [m²]: their area,
     ``tool_contact_zones`` (F, n_tools) int: connected zones (each optional); ``solver_stats`` and ``outputs``: name -> (F, ...) arrays;
@@ -91,7 +93,7 @@ def write_results(
         if pos.ndim != 3 or pos.shape[2] != 3:
             raise ResultsError(f"positions have shape {pos.shape}; expected (F, N, 3) [m]")
     tools: dict[str, np.ndarray] = {}
-    for key, value in (("forces", tool_forces), ("positions", tool_positions)):
+    for key, value in (("forces", tool_forces), ("positions", tool_positions), ("torques", tool_torques)):
         if value is not None:
             a = _per_frame(f"tool_{key}", np.asarray(value, dtype=np.float64), f)
             if a.ndim != 3 or a.shape[2] != 3:
@@ -153,7 +155,7 @@ def read_results(path: PathLike, *, load_positions: bool = True, check_run: bool
 
     Returns a dict with the keyword names of :func:`write_results` (``times``,
     ``positions`` (``None`` if absent or ``load_positions=False``), ``tool_forces``,
-    ``tool_positions``, ``tool_names`` (list), ``tool_contact_facets``,
+    ``tool_positions``, ``tool_torques``, ``tool_names`` (list), ``tool_contact_facets``,
     ``tool_contact_area``, ``tool_contact_zones`` (each ``None`` if absent, e.g. in files
     written before they existed), ``solver_stats``, ``outputs``, ``params``
     (nested dicts), ``scene_text``, ``status``, ``message``) plus ``attrs`` (all root
@@ -237,6 +239,7 @@ def _read_results_file(h: h5py.File, path: Path, load_positions: bool) -> dict[s
             "positions": frames("positions") if load_positions else None,
             "tool_forces": frames("tools/forces", (len(names), 3)),
             "tool_positions": frames("tools/positions", (len(names), 3)),
+            "tool_torques": frames("tools/torques", (len(names), 3)),
             "tool_names": names,
             "tool_contact_facets": frames("tools/contact_facets", (len(names),)),
             "tool_contact_area": frames("tools/contact_area", (len(names),)),

@@ -90,6 +90,29 @@ Ramps (``ramp = ...``, for displacements, gravity and loads)
     [s]}`` | ``{type = "constant", position}`` | ``{type = "keyframes", times [s], positions
     [[3], ...]}``.
 
+``[[tool]]`` with ``shape = "mesh"`` (a rigid tool given as a closed triangle surface:
+:mod:`tissuejax.scene.mesh_tool`)
+    ``name``; ``file`` (OBJ, STL, PLY, OFF; path relative to the scene file), ``scale`` = 1 (file
+    units → m), ``origin`` [3] = [0, 0, 0] (the point of the file, in file units, that follows
+    the trajectory: x = scale · (v − origin) + p(t)); ``trajectory`` as above (translation only;
+    its position is the tool's reference point); ``contact`` = {``method`` = ``"barrier"``
+    (default) | ``"penalty"``, ``dhat`` / ``stiffness`` / ``depth`` / ``capacity`` as in
+    ``[[contact]]``, their defaults from the touched body's mean surface edge and Young's modulus,
+    ``body`` (the body it touches; required when the scene has several)}.  The tool's vertices are
+    kinematic nodes appended after the bodies' (zero mass, every DOF prescribed on the
+    trajectory; in the outputs' positions, never in "all" / "surface" selections); its contact
+    with the body is a contact energy term named after the tool.  The penalty acts on the body's
+    surface nodes inside the tool (one-sided, like the analytic tools); the barrier keeps both
+    surfaces intersection-free (the start must be; static and quasistatic runs carry the touched
+    zone with the tool and bisect a step whose predicted motion would cross; dynamic scenes take
+    the penalty only).  The surface must be closed and manifold (every edge in exactly two
+    triangles, wound consistently): otherwise an error names the offending edges (vertex pairs,
+    0-based); an inside-out surface (negative enclosed volume) is flipped with a warning.
+    Recorded like the analytic tools (after them in the tool arrays): the force on the tool
+    (−Σ contact forces on its vertices) [N], its reference point [m], the torque about it [N·m]
+    (``/tools/torques``, every tool) and its contact zone on the body (facets with a vertex under
+    contact force); ``<name>_depth`` / ``<name>_force`` outputs with a trajectory direction.
+
 ``[[contact]]`` (contact between bodies, or of a body with itself, as an energy term:
 :mod:`tissuejax.collision.contact`)
     ``name`` (default ``"contact<i>"``; its term name), ``bodies`` = ["a", "b"] (two bodies)
@@ -141,7 +164,7 @@ Ramps (``ramp = ...``, for displacements, gravity and loads)
 
 Outputs of :func:`run_scene` in its directory: ``frames.xdmf`` + ``frames.h5`` (ParaView;
 displacement ``u`` and, with tools, ``contact_force`` per node), ``results.h5``
-(:func:`tissuejax.output.write_results` schema: positions, tool forces and positions,
+(:func:`tissuejax.output.write_results` schema: positions, tool forces, positions and torques,
 per-frame solver statistics, probes, parameters, the scene text, the status), ``plot.png``
 (tool force against indentation depth, else the first probe against time or load) and, when
 a run diverges or is interrupted, ``state.h5`` (:func:`tissuejax.output.save_state`).

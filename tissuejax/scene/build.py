@@ -24,6 +24,7 @@ from ..models import fem, springs
 from ..solvers import dynamic, newton, static
 from ..solvers import system as sysm
 from .kinds import kind_of_scene
+from . import mesh_tool
 from .keys import closest as _closest
 from .spec import GENERATORS, BodyContactSpec, BodySpec, LoadSpec, MaterialSpec, MeshSpec, ProbeSpec, Scene, Selector, ToolSpec
 
@@ -71,8 +72,9 @@ class Drive:
 
     x_rest (N,3) [m]; owner (N,3) int32: index of the displacement constraint prescribing a
     DOF (K = none); disp (K+1,3) [m] prescribed displacements (last row 0); trajectories one
-    per tool.  Static: disp_ramps ((kind, T) per displacement), load_ramps ((term, kind, T)),
-    tool_names."""
+    per tool; kinematic ((nodes (V,) int, Trajectory) per mesh tool: nodes whose targets
+    translate rigidly by p(t) − p(0)).  Static: disp_ramps ((kind, T) per displacement),
+    load_ramps ((term, kind, T)), tool_names."""
 
     x_rest: jax.Array
     owner: jax.Array
@@ -81,6 +83,7 @@ class Drive:
     disp_ramps: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     load_ramps: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     tool_names: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    kinematic: tuple = ()
 
     def params_at(self, params: Mapping, t, s) -> dict:
         """Parameters at time t [s] and load factor s: ramped loads, tools on their trajectories."""
@@ -95,12 +98,16 @@ class Drive:
         return out
 
     def targets_at(self, t, s) -> jax.Array:
-        """Dirichlet targets x_fixed (N,3) [m] at time t and load factor s."""
-        if not self.disp_ramps:
-            return self.x_rest
-        f = jnp.stack([jnp.asarray(ramp_factor(k, T, t, s), self.x_rest.dtype) for k, T in self.disp_ramps] + [jnp.zeros((), self.x_rest.dtype)])
-        comp = jnp.arange(3)[None, :]
-        return self.x_rest + self.disp[self.owner, comp] * f[self.owner]
+        """Dirichlet targets x_fixed (N,3) [m] at time t and load factor s (mesh-tool nodes
+        moved rigidly along their trajectories)."""
+        x = self.x_rest
+        if self.disp_ramps:
+            f = jnp.stack([jnp.asarray(ramp_factor(k, T, t, s), self.x_rest.dtype) for k, T in self.disp_ramps] + [jnp.zeros((), self.x_rest.dtype)])
+            comp = jnp.arange(3)[None, :]
+            x = x + self.disp[self.owner, comp] * f[self.owner]
+        for nodes, traj in self.kinematic:
+            x = x.at[nodes].add((traj.position_at(t) - traj.positions[0]).astype(x.dtype))
+        return x
 
 
 def ramp_factor(kind: str, T: float, t, s):
@@ -332,7 +339,8 @@ def _load_forces(ld: LoadSpec, bodies: Sequence[BuiltBody], mesh: Mesh) -> np.nd
     return terms.pressure_forces(mesh.nodes, faces, ld.pressure)
 
 
-def make_tool(spec: ToolSpec, dtype) -> tuple[tools.Tool, tools.Trajectory]:
+def make_trajectory(spec: ToolSpec, dtype) -> tools.Trajectory:
+    """The :class:`~tissuejax.tools.Trajectory` of a tool's ``trajectory`` table."""
     tr = spec.trajectory
     try:
         if tr.type == "indent":
@@ -343,6 +351,15 @@ def make_tool(spec: ToolSpec, dtype) -> tuple[tools.Tool, tools.Trajectory]:
             traj = tools.Trajectory.constant(tr.start)
         else:
             traj = tools.Trajectory(np.asarray(tr.times), np.asarray(tr.positions))
+    except tools.ToolError as err:
+        raise scene_error(spec.path, err) from None
+    return traj.__class__(jnp.asarray(traj.times, dtype), jnp.asarray(traj.positions, dtype))
+
+
+def make_tool(spec: ToolSpec, dtype) -> tuple[tools.Tool, tools.Trajectory]:
+    tr = spec.trajectory
+    traj = make_trajectory(spec, dtype)
+    try:
         p = np.asarray(tr.start, float)
         if spec.shape == "sphere":
             tool = tools.Sphere(p, spec.radius)
@@ -357,7 +374,7 @@ def make_tool(spec: ToolSpec, dtype) -> tuple[tools.Tool, tools.Trajectory]:
             tool = tools.BoxPunch(p, None if spec.axes is None else np.asarray(spec.axes), np.asarray(spec.half_extents))
     except tools.ToolError as err:
         raise scene_error(spec.path, err) from None
-    return tool.astype(dtype), traj.__class__(jnp.asarray(traj.times, dtype), jnp.asarray(traj.positions, dtype))
+    return tool.astype(dtype), traj
 
 
 def _tool_term(spec: ToolSpec, bodies: Sequence[BuiltBody], mesh: Mesh, dtype) -> tuple[terms.Term, dict, BuiltTool]:
@@ -506,6 +523,7 @@ class Built:
     x_rest: jax.Array
     state0: Any
     contacts: tuple = ()
+    mesh_tools: tuple = ()
     solve: Callable | None = None
     step: Callable | None = None
     h_stable: float | None = None
@@ -593,6 +611,9 @@ def build(scene: Scene) -> Built:
         bodies.append(BuiltBody(spec.name, m, offset, spec.model, spec.law))
         offset += m.n_nodes
     mesh = _combine(bodies)
+    # mesh tools: their vertices are kinematic nodes after the bodies' (scene.mesh_tool)
+    mesh_tools, X_tools = mesh_tool.place(scene, bodies, mesh.n_nodes, lambda ts: make_trajectory(ts, dtype))
+    mesh = mesh_tool.with_tool_nodes(mesh, X_tools)
     N = mesh.n_nodes
     term_list, params, mass = [], {}, np.zeros(N)
     for spec, b in zip(scene.bodies, bodies):
@@ -611,6 +632,8 @@ def build(scene: Scene) -> Built:
         load_ramps.append((ld.name, ld.ramp.kind, ld.ramp.time or scene.end_time))
     built_tools = []
     for ts in scene.tools:
+        if ts.shape == "mesh":
+            continue
         term, p, bt = _tool_term(ts, bodies, mesh, dtype)
         term_list.append(term)
         params[ts.name] = p
@@ -621,7 +644,17 @@ def build(scene: Scene) -> Built:
         term_list.append(term)
         params[cs.name] = p
         built_contacts.append(bc)
+    by_name, tool_specs = {b.name: b for b in bodies}, {ts.name: ts for ts in scene.tools}
+    for mt in mesh_tools:
+        spec = tool_specs[mt.name]
+        b = by_name[mt.body]
+        moduli = _body_moduli(next(bs for bs in scene.bodies if bs.name == mt.body))
+        term, p = mesh_tool.tool_term(mt, spec, b.mesh.surface + b.offset, moduli, mesh.nodes, dtype)
+        term_list.append(term)
+        params[mt.name] = p
     fixed, owner, table, disp_ramps = _fixed_and_targets(scene, bodies, mesh.nodes)
+    for mt in mesh_tools:  # kinematic: every DOF prescribed (their targets follow the trajectory)
+        fixed[mt.nodes] = True
     try:
         system = sysm.make_system(term_list, mass, fixed)
     except ValueError as err:
@@ -635,9 +668,22 @@ def build(scene: Scene) -> Built:
         disp_ramps=disp_ramps,
         load_ramps=tuple(load_ramps),
         tool_names=tuple(bt.name for bt in built_tools),
+        kinematic=tuple((jnp.asarray(mt.nodes, jnp.int32), mt.trajectory) for mt in mesh_tools),
     )
     probes = tuple(_make_probe(p, bodies, mesh.nodes) for p in scene.output.probes)
-    common = dict(scene=scene, mesh=mesh, bodies=tuple(bodies), system=system, params=params, drive=drive, tools=tuple(built_tools), probes=probes, x_rest=x_rest, contacts=tuple(built_contacts))
+    common = dict(
+        scene=scene,
+        mesh=mesh,
+        bodies=tuple(bodies),
+        system=system,
+        params=params,
+        drive=drive,
+        tools=tuple(built_tools),
+        probes=probes,
+        x_rest=x_rest,
+        contacts=tuple(built_contacts),
+        mesh_tools=mesh_tools,
+    )
     return _build_solver(scene, common)
 
 
@@ -653,13 +699,14 @@ def grow_contacts(built: Built, x: Any) -> Built:
     recompiles); ``built`` itself when every buffer has room.  The runners call it after each
     accepted step, so a buffer grows before it can overflow (an overflow would make the
     energy NaN and stop the solve, never drop a contact)."""
-    if not built.contacts:
+    names = [bc.name for bc in built.contacts] + [mt.name for mt in built.mesh_tools]
+    if not names:
         return built
     bodies = list(built.system.bodies)
     changed = False
-    for bc in built.contacts:
-        i = built.system.names.index(bc.name)
-        counts = np.asarray(_contact_fill(jnp.asarray(x), bodies[i], built.params[bc.name]))
+    for name in names:
+        i = built.system.names.index(name)
+        counts = np.asarray(_contact_fill(jnp.asarray(x), bodies[i], built.params[name]))
         grown = contact.grow(bodies[i], counts)
         if grown is not bodies[i]:
             bodies[i], changed = grown, True

@@ -25,6 +25,7 @@ from ..solvers.static import SolverError
 from .spec import FILES, RUN_FILES, Scene, SolverSpec
 from .kinds import kind_of_built, kind_of_scene
 from .build import Built, FrameContext, _jit_params_at, build, grow_contacts
+from . import mesh_tool
 
 
 # ========================================================================================
@@ -108,6 +109,11 @@ class Recorder:
         self.tool_contact_facets: list[np.ndarray] = []
         self.tool_contact_area: list[np.ndarray] = []
         self.tool_contact_zones: list[np.ndarray] = []
+        self.tool_torques: list[np.ndarray] = []
+        # mesh tools (scene.mesh_tool): recorded after the analytic tools in every tool array
+        self.mesh_tools = tuple(getattr(built, "mesh_tools", ()))
+        self.mesh_tool_rows: list[tuple] = []
+        self.contact_zones = self.contact_zones or bool(folder is not None if contact_zones is None else contact_zones) and bool(self.mesh_tools)
         self._adj = czone.adjacency(built.mesh.surface, built.mesh.n_nodes) if self.contact_zones else None
         self.probes: dict[str, list[np.ndarray]] = {p.name: [] for p in built.probes}
         # each [[contact]]: the force on its last body and the smallest gap, per frame
@@ -124,12 +130,15 @@ class Recorder:
         p = _jit_params_at(b.drive, b.params, jnp.asarray(t, dt), jnp.asarray(s, dt))
         xj = jnp.asarray(x)
         xn = np.asarray(x, dtype=np.float64)
-        forces, poss, contact, zones = [], [], np.zeros_like(xn), []
+        forces, poss, contact, zones, torques = [], [], np.zeros_like(xn), [], []
         for bt in b.tools:
             tool, tp = p[bt.name]["tool"], p[bt.name]
             forces.append(np.asarray(tools.reaction_force(xj, tool, tp, nodes=bt.nodes, weights=bt.weights), dtype=np.float64))
             poss.append(np.asarray(tool.position, dtype=np.float64))
-            contact += np.asarray(tools.contact_forces(xj, tool, tp, nodes=bt.nodes, weights=bt.weights), dtype=np.float64)
+            cf = np.asarray(tools.contact_forces(xj, tool, tp, nodes=bt.nodes, weights=bt.weights), dtype=np.float64)
+            contact += cf
+            # torque on the tool about its reference point: the reactions −f_i act on the lines of action through the nodes
+            torques.append(np.cross(xn[bt.nodes] - poss[-1], -cf[bt.nodes]).sum(axis=0))
             if self.contact_zones:  # capacity = every facet: the zone can never overflow
                 n, area, nz, over = jax.device_get(_tool_zone(self._adj, tool, xj, bt.nodes, capacity=self._adj.n_facets))
                 if over:  # cannot happen (capacity = every facet); never record a truncated zone
@@ -141,6 +150,10 @@ class Recorder:
             contact += np.asarray(cf, np.float64)
             self.body_contacts[f"{bc.name}_force"].append(np.asarray(f_last, np.float64) + 0.0)  # + 0.0: never "-0 N"
             self.body_contacts[f"{bc.name}_gap"].append(np.asarray(gap, np.float64))
+        if self.mesh_tools:
+            rows, cf = mesh_tool.record(b, p, xj, t, self._adj if self.contact_zones else None)
+            contact += cf
+            self.mesh_tool_rows.append(rows)
         ctx = FrameContext(b, p, xj)
         for pr in b.probes:
             self.probes[pr.name].append(pr.evaluate(xn, self.X, ctx))
@@ -149,6 +162,7 @@ class Recorder:
         self.positions.append(xn)
         self.tool_forces.append(np.asarray(forces).reshape(len(b.tools), 3))
         self.tool_positions.append(np.asarray(poss).reshape(len(b.tools), 3))
+        self.tool_torques.append(np.asarray(torques).reshape(len(b.tools), 3))
         if self.contact_zones:
             self.tool_contact_facets.append(np.array([z[0] for z in zones], np.int64))
             self.tool_contact_area.append(np.array([z[1] for z in zones], np.float64))
@@ -158,7 +172,7 @@ class Recorder:
         self.good(t, s, x, v, step)
         if self.xdmf is not None:  # an OSError here (disk full, a file-size limit) stops the run
             try:
-                self.xdmf.write(t, xn, **({"contact_force": contact} if b.tools or getattr(b, "contacts", ()) else {}))
+                self.xdmf.write(t, xn, **({"contact_force": contact} if b.tools or getattr(b, "contacts", ()) or self.mesh_tools else {}))
             except OSError as err:
                 self.xdmf_error = _blame(err, self.xdmf.h5_path)
                 raise
@@ -186,6 +200,32 @@ class Recorder:
         for i, bt in enumerate(self.built.tools):
             if bt.direction is not None:  # + 0.0: no -0 N where the tool does not touch
                 out[bt.name] = ((P[:, i] - bt.start) @ bt.direction, -(F[:, i] @ bt.direction) + 0.0)
+        if self.mesh_tools and self.n_frames:
+            A = self.tool_arrays()
+            n = len(self.built.tools)
+            for j, mt in enumerate(self.mesh_tools):
+                if mt.direction is not None:
+                    out[mt.name] = ((A["positions"][:, n + j] - mt.start) @ mt.direction, -(A["forces"][:, n + j] @ mt.direction) + 0.0)
+        return out
+
+    def tool_arrays(self) -> dict[str, np.ndarray]:
+        """Every tool's per-frame arrays, the analytic tools first, then the mesh tools: names,
+        forces (F, n, 3) [N] (on the tool), positions (F, n, 3) [m] (reference points), torques
+        (F, n, 3) [N·m] (about them) and, when recorded, contact facets / area [m²] / zones (F, n)."""
+        nt, nm, f = len(self.built.tools), len(self.mesh_tools), self.n_frames
+        M = self.mesh_tool_rows
+        out = {"names": [t.name for t in self.built.tools] + [m.name for m in self.mesh_tools]}
+        for k, (key, own) in enumerate((("forces", self.tool_forces), ("positions", self.tool_positions), ("torques", self.tool_torques))):
+            a = _stack(own, (nt, 3)).reshape(f, nt, 3)
+            m = np.asarray([[r[k] for r in row] for row in M], np.float64).reshape(f, nm, 3) if nm else np.zeros((f, 0, 3))
+            out[key] = np.concatenate([a, m], axis=1)
+        if self.contact_zones:
+            for k, (key, own, dt) in enumerate(
+                (("contact_facets", self.tool_contact_facets, np.int64), ("contact_area", self.tool_contact_area, np.float64), ("contact_zones", self.tool_contact_zones, np.int64))
+            ):
+                a = _stack(own, (nt,)).reshape(f, nt).astype(dt) if nt else np.zeros((f, 0), dt)
+                m = np.asarray([[r[3 + k] for r in row] for row in M], dt).reshape(f, nm) if nm else np.zeros((f, 0), dt)
+                out[key] = np.concatenate([a, m], axis=1)
         return out
 
 
@@ -197,7 +237,8 @@ def _params_tree(params: Mapping[str, Any]) -> dict[str, Any]:
             q = {}
             for k, v in p.items():
                 if isinstance(v, tools.Tool):
-                    q[k] = {"kind": type(v).__name__, **{f.name: np.asarray(getattr(v, f.name)) for f in dataclasses.fields(v)}}
+                    # fields left None (a box punch without its own axes) are not stored
+                    q[k] = {"kind": type(v).__name__, **{f.name: np.asarray(getattr(v, f.name)) for f in dataclasses.fields(v) if getattr(v, f.name) is not None}}
                 else:
                     q[k] = np.asarray(v)
             out[name] = q
@@ -214,6 +255,9 @@ def _run_static(built: Built, rec: Recorder, bar: output.Progress) -> None:
 
     def solve(x: Any, a: tuple, b: tuple) -> tuple[Any, newton.NewtonInfo]:
         x0 = _contact_predictor(built, x, a, b)
+        x0, ok = mesh_tool.predict(built, x, x0, a[0], b[0])
+        if not ok:  # the step would carry a mesh tool through the barrier: refused, so it is bisected
+            return x, mesh_tool.refused_info(built)
         return _host_pair(built.solve(built.params, x0, jnp.asarray(b[0], dt), jnp.asarray(b[1], dt)))
 
     if scene.kind == "static":
@@ -669,7 +713,7 @@ def _write_outputs(
     built: Built, rec: Recorder, folder: output.RunFolder, status: str, message: str, good: Mapping[str, Any] | None, errors: list[tuple[str, OSError]]
 ) -> tuple[dict[str, str], str | None, str, str]:
     o = built.scene.output
-    nt = len(built.tools)
+    A = rec.tool_arrays()
 
     def frames() -> bool:
         if rec.xdmf is None or rec.xdmf.closed:
@@ -690,12 +734,13 @@ def _write_outputs(
     if o.hdf5:
         kw = dict(
             times=np.asarray(rec.times),
-            tool_forces=_stack(rec.tool_forces, (nt, 3)),
-            tool_positions=_stack(rec.tool_positions, (nt, 3)),
-            tool_names=[t.name for t in built.tools],
-            tool_contact_facets=_stack(rec.tool_contact_facets, (nt,)) if rec.contact_zones else None,
-            tool_contact_area=_stack(rec.tool_contact_area, (nt,)) if rec.contact_zones else None,
-            tool_contact_zones=_stack(rec.tool_contact_zones, (nt,)) if rec.contact_zones else None,
+            tool_forces=A["forces"],
+            tool_positions=A["positions"],
+            tool_torques=A["torques"],
+            tool_names=A["names"],
+            tool_contact_facets=A.get("contact_facets"),
+            tool_contact_area=A.get("contact_area"),
+            tool_contact_zones=A.get("contact_zones"),
             solver_stats={k: np.asarray(v) for k, v in rec.stats.items()},
             outputs=outputs,
             params=_params_tree(built.params),
@@ -708,13 +753,14 @@ def _write_outputs(
 
 def _summary(built: Built, rec: Recorder, status: str, message: str, files: dict, state_file: str | None, wall: float) -> dict[str, Any]:
     peak = None
-    if built.tools and rec.n_frames:
+    A = rec.tool_arrays()
+    if A["names"] and rec.n_frames:
         curves = rec.tool_curves()
         if curves:
             peak = float(max(np.max(c[1]) for c in curves.values())) + 0.0  # + 0.0: never "-0 N"
         else:
-            peak = float(np.max(np.linalg.norm(np.asarray(rec.tool_forces), axis=2)))
-    notes = untouched_tools([t.name for t in built.tools], np.asarray(rec.tool_forces), rec.X) if built.tools else []
+            peak = float(np.max(np.linalg.norm(A["forces"], axis=2)))
+    notes = untouched_tools(A["names"], A["forces"], rec.X[: rec.X.shape[0] - sum(len(m.nodes) for m in rec.mesh_tools)]) if A["names"] else []
     return {
         "scene": built.scene.name,
         "status": status,

@@ -67,6 +67,8 @@ __all__ = [
     "Capsule",
     "FlatPunch",
     "BoxPunch",
+    "MeshTool",
+    "MeshToolContact",
     "Static",
     "Implicit",
     "Explicit",
@@ -765,7 +767,40 @@ class BodyContact(Table):
         return self
 
 
-SHAPE_TABLES: dict[str, type[Table]] = {"sphere": SphereShape, "plane": PlaneShape, "capsule": CapsuleShape, "flat_punch": FlatPunchShape, "box_punch": BoxPunchShape}
+class MeshShape(Table):
+    """A rigid tool given as a closed triangle surface ``file`` (OBJ, STL, PLY, OFF; path relative
+    to the scene file), scaled by ``scale``; ``origin`` [file units] is the point of the file that
+    follows the trajectory (the tool's reference point: torques are taken about it)."""
+
+    shape: Literal["mesh"] = "mesh"
+    file: Str
+    scale: Real(_POS) = 1.0
+    origin: Vector(3) = (0.0, 0.0, 0.0)
+
+
+class MeshToolContact(Table):
+    """``tool.contact`` of a mesh tool: contact between its surface and one body's surface as an
+    energy term (:mod:`tissuejax.collision.contact`, the settings and defaults of ``[[contact]]``):
+    ``method`` barrier (``dhat`` [m], ``stiffness`` κ [Pa]) or penalty (``stiffness`` [Pa/m],
+    ``depth`` [m]), ``capacity``; ``body`` the body it touches (required with several bodies)."""
+
+    method: Choice(("barrier", "penalty")) = "barrier"
+    dhat: Real(_POS) | None = None
+    stiffness: Real(_POS) | None = None
+    depth: Real(_POS) | None = None
+    capacity: Integer(1) | None = None
+    body: Name | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "MeshToolContact":
+        if self.method == "barrier" and self.depth is not None:
+            raise refuse(f"{_PATH}.depth is a penalty setting; the barrier uses dhat")
+        if self.method == "penalty" and self.dhat is not None:
+            raise refuse(f"{_PATH}.dhat is a barrier setting; the penalty uses depth")
+        return self
+
+
+SHAPE_TABLES: dict[str, type[Table]] = {"sphere": SphereShape, "plane": PlaneShape, "capsule": CapsuleShape, "flat_punch": FlatPunchShape, "box_punch": BoxPunchShape, "mesh": MeshShape}
 """tool shape → the table of its keys (a tool table combines it with name, contact, trajectory)."""
 
 
@@ -795,7 +830,17 @@ class BoxPunch(_Tool, BoxPunchShape):
     """A box punch."""
 
 
-SHAPES: dict[str, type[_Tool]] = {"sphere": Sphere, "plane": Plane, "capsule": Capsule, "flat_punch": FlatPunch, "box_punch": BoxPunch}
+class MeshTool(MeshShape):
+    """A rigid tool given as a triangle mesh (issue 24 item 4): its vertices are kinematic nodes
+    of the system that follow the trajectory rigidly; it touches one body through a contact
+    energy term (``contact``: :class:`MeshToolContact`)."""
+
+    name: Name | None = None
+    contact: MeshToolContact = MeshToolContact()
+    trajectory: Trajectory
+
+
+SHAPES: dict[str, type[Table]] = {"sphere": Sphere, "plane": Plane, "capsule": Capsule, "flat_punch": FlatPunch, "box_punch": BoxPunch, "mesh": MeshTool}
 Tool = tagged_union("shape", SHAPES)
 
 

@@ -225,6 +225,21 @@ class BodyContactSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class MeshToolContactSpec:
+    """``tool.contact`` of a ``shape = "mesh"`` tool: the contact term between the tool's surface
+    and ``body``'s (``[[contact]]``'s settings: ``method``, barrier ``dhat`` [m] / penalty
+    ``depth`` [m], ``stiffness`` (barrier κ [Pa], penalty [Pa/m]; None: the defaults),
+    ``capacity``)."""
+
+    body: str
+    method: str = "barrier"
+    dhat: float | None = None
+    stiffness: float | None = None
+    depth: float | None = None
+    capacity: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class TrajectorySpec:
     """``tool.trajectory``: type indent | linear | constant | keyframes and its values
     (positions [m], times [s], velocity [m/s])."""
@@ -271,11 +286,12 @@ class TrajectorySpec:
 
 @dataclasses.dataclass(frozen=True)
 class ToolSpec:
-    """``[[tool]]``: shape and sizes [m], contact, trajectory."""
+    """``[[tool]]``: shape and sizes [m], contact (a :class:`MeshToolContactSpec` for ``shape =
+    "mesh"``, whose ``file``, ``scale`` and ``origin`` locate the surface), trajectory."""
 
     name: str
     shape: str
-    contact: ContactSpec
+    contact: "ContactSpec | MeshToolContactSpec"
     trajectory: TrajectorySpec
     radius: float | None = None
     height: float | None = None
@@ -284,6 +300,9 @@ class ToolSpec:
     normal: tuple[float, float, float] | None = None
     half_extents: tuple[float, float, float] | None = None
     axes: tuple[tuple[float, float, float], ...] | None = None
+    file: str | None = None
+    scale: float = 1.0
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     path: str = ""
 
 
@@ -466,9 +485,18 @@ def trajectory_spec(m: Any) -> TrajectorySpec:
     return TrajectorySpec("keyframes", start=positions[0], times=tuple(m.times), positions=positions)
 
 
-def _tool_spec(t: Any, i: int) -> ToolSpec:
+def _tool_spec(t: Any, i: int, bodies: Sequence[str] = ()) -> ToolSpec:
     path = f"tool[{i}]"
     traj = trajectory_spec(t.trajectory)
+    if t.shape == "mesh":
+        c = t.contact
+        body = c.body
+        if body is None:
+            if len(bodies) != 1:
+                raise SceneError(f"{path}.contact.body is required: the scene has {len(bodies)} bodies ({', '.join(bodies)}); name the one the mesh tool touches")
+            body = bodies[0]
+        mc = MeshToolContactSpec(body=body, method=c.method, dhat=c.dhat, stiffness=c.stiffness, depth=c.depth, capacity=c.capacity)
+        return ToolSpec(name=t.name or f"tool{i}", shape="mesh", contact=mc, trajectory=traj, file=t.file, scale=t.scale, origin=tuple(t.origin), path=path)
     kw: dict[str, Any] = {}
     for key in SHAPE_KEYS[t.shape]:
         v = getattr(t, key)
@@ -556,7 +584,17 @@ def _cross_check(scene: Scene) -> None:
     for ld in scene.loads:
         check_body(ld.nodes)
     for tl in scene.tools:
-        check_body(tl.contact.nodes)
+        if tl.shape != "mesh":
+            check_body(tl.contact.nodes)
+            continue
+        if tl.contact.body not in bodies:
+            close = _closest(tl.contact.body, bodies)
+            raise SceneError(f"{tl.path}.contact.body: unknown body {tl.contact.body!r}{f' (did you mean {close!r}?)' if close else ''}; bodies: {', '.join(bodies)}")
+        if scene.kind == "dynamic" and tl.contact.method == "barrier":
+            raise SceneError(
+                f'{tl.path}.contact.method = "barrier": a mesh tool moves by prescribed node positions, which the dynamic solvers apply without a collision check, '
+                'so the barrier cannot keep the tool and the body apart; use method = "penalty" in a dynamic scene (or a quasistatic scene)'
+            )
     for b in scene.bodies:
         for _, sel in b.mesh.node_sets:
             check_body(sel)
@@ -586,7 +624,7 @@ def from_model(m: schema.SceneFile, *, text: str = "", base_dir: str | os.PathLi
     across tables run here: unique names, body references, what the solver can drive)."""
     kind = m.scene.kind
     info = SceneInfo(m.scene.name or default_name, m.scene.description, kind)
-    tools_ = tuple(_tool_spec(t, i) for i, t in enumerate(m.tool))
+    tools_ = tuple(_tool_spec(t, i, [b.name or f"body{j}" for j, b in enumerate(m.body)]) for i, t in enumerate(m.tool))
     solver = _solver_spec(m.solver, kind)
     if kind == "quasistatic" and solver.times is None and solver.duration is None:
         end = max((t.trajectory.end_time for t in tools_), default=0.0)

@@ -51,7 +51,13 @@ from . import system as sysm
 
 __all__ = ["Newton", "NewtonOptions", "FLAT_DEFAULTS", "NewtonInfo", "Quadratic", "minimize", "STATUS"]
 
-STATUS = {0: "converged", 1: "maximum iterations reached", 2: "non-finite residual (NaN/inf): the state diverged", 3: "line search failed: no decrease of the energy along the Newton direction"}
+STATUS = {
+    0: "converged",
+    1: "maximum iterations reached",
+    2: "non-finite residual (NaN/inf): the state diverged",
+    3: "line search failed: no decrease of the energy along the Newton direction",
+    4: "not solved: the predicted start would cross a contact barrier (a mesh tool moves too far in one step)",
+}
 
 
 @dataclasses.dataclass(frozen=True)
