@@ -181,8 +181,8 @@ def test_barrier_mesh_tool_quasistatic_indent_stays_intersection_free(tmp_path):
     with depth."""
     from tissuejax.collision import contact
 
-    write_obj(tmp_path / "cube.obj", (-0.0065, -0.0065, 0.0), (0.0065, 0.0065, 0.005))
-    text = BLOCK.replace('kind = "static"', 'kind = "quasistatic"').replace("max_iter = 40", "max_iter = 60\nn_steps = 4").replace("rtol = 1e-10", "rtol = 1e-6\natol = 1e-6")
+    write_obj(tmp_path / "cube.obj", (-0.005, -0.005, 0.0), (0.005, 0.005, 0.005))
+    text = BLOCK.replace('kind = "static"', 'kind = "quasistatic"').replace("nz = 1", "nz = 2").replace("max_iter = 40", "max_iter = 60\nn_steps = 4")
     tool = 'shape = "mesh"\nfile = "cube.obj"\ncontact = { method = "barrier", stiffness = 1e4, dhat = 1e-4 }'
     sc = scene.parse_scene(tomllib.loads(text % (tool, 0.0, 2e-4)), base_dir=tmp_path)
     with warnings.catch_warnings():

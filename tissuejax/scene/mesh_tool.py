@@ -298,9 +298,23 @@ def predict(built: Any, x: Any, x0: Any, pa: float, pb: float) -> tuple[Any, boo
         xp, alpha = _predicted(jnp.asarray(x, dt), built.system.bodies[i], built.params[mt.name], jnp.asarray(mask), shift)
         moved = np.asarray(jnp.any(xp != jnp.asarray(x, dt), axis=1))
         x0 = jnp.where(jnp.asarray(moved)[:, None], xp, x0)
-        if mt.method == "barrier" and float(alpha) < 1.0:
+        if mt.method == "barrier" and float(alpha) < 1.0 and not _free(built, mt, x0, pb):
             ok = False
     return x0, ok
+
+
+def _free(built: Any, mt: BuiltMeshTool, x0: Any, t: float) -> bool:
+    """Whether the predicted start x0 with the tool at its targets at time t is
+    intersection-free (the exact edge–triangle test): run when the conservative CCD bound of
+    the predicted motion is below 1, which it is whenever a gap shrinks by 80 % (e.g. at a body
+    triangle with one vertex in the carried zone), not only when surfaces cross."""
+    dt = built.x_rest.dtype
+    x = np.array(built.drive.targets_at(jnp.asarray(t, dt), jnp.ones((), dt)), np.float64)
+    free = ~np.asarray(built.system.fixed).all(axis=1)
+    x[free] = np.asarray(x0, np.float64)[free]
+    b = next(b for b in built.bodies if b.name == mt.body)
+    surfaces = [contact.surface_of(mt.body, b.mesh.surface + b.offset, x), contact.surface_of(mt.name, mt.faces, x)]
+    return len(contact.intersections(x, surfaces)) == 0
 
 
 def refused_info(built: Any) -> Any:
