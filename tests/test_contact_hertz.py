@@ -126,9 +126,10 @@ def rigid_plane_forces(mesh, approaches):
 
 @pytest.mark.slow  # minutes on a 2-core machine: run with -m slow
 @pytest.mark.xfail(
-    reason="open: Newton stalls at a residual ~40 % of the contact force (status 1 after 100–200 iterations, "
-    "coarse and fine caps, matching or not): the barrier's Gauss–Newton blocks drop the distance curvature f'(d)∇²d, "
-    "comparable to the elastic tangential stiffness at d ≈ d̂ = 0.2 µm; see the hertz branch report",
+    reason="not yet run to completion: the Newton stall first seen here was the direct linear solver dropping the "
+    "contact couplings outside the assembled pattern (fixed: solvers.options.Direct now runs factor-preconditioned CG "
+    "on the whole tangent; the first load step then converges in 31 iterations), but the four load steps take "
+    "~20 min on 2 cores and the comparison with Hertz has not been measured",
     strict=False,
 )
 def test_two_spheres_force_against_approach_matches_hertz_and_the_rigid_plane_case():

@@ -530,11 +530,6 @@ def energy(x: jax.Array, body: ContactBody, params) -> jax.Array:
     return total
 
 
-def _project_psd(H: jax.Array) -> jax.Array:
-    lam, Q = jnp.linalg.eigh(0.5 * (H + jnp.swapaxes(H, -1, -2)))
-    return jnp.einsum("...ij,...j,...kj->...ik", Q, jnp.maximum(lam, 0.0), Q)
-
-
 def hessian_blocks(x: jax.Array, body: ContactBody, params, project: bool = True) -> tuple[jax.Array, jax.Array]:
     """Gauss–Newton pair Hessians (C, 12, 12) [N/m] over conn (C, 4) at x, every family stacked:
     the dynamic Hessian hook of the contact term.
@@ -548,18 +543,8 @@ def hessian_blocks(x: jax.Array, body: ContactBody, params, project: bool = True
     (:func:`tissuejax.solvers.newton.minimize`)."""
     x = jax.lax.stop_gradient(x)
     blocks, conns = [], []
-    import os
-
-    exact = os.environ.get("TJ_CONTACT_HESSIAN", "gn") == "projected"
     for k, fam in enumerate(body.families):
         conn, Y, w, eps, bad = _family_terms(fam, k, body, x, params)
-        if exact and body.method == "barrier":
-            f = _pair_fn(fam, body, params)
-            H = jax.vmap(jax.hessian(f))(Y, w, eps if eps is not None else jnp.ones_like(w)).reshape(-1, 12, 12)
-            H = _project_psd(jnp.where((w > 0)[:, None, None], H, 0.0))
-            blocks.append(jnp.where(bad, jnp.nan, H))
-            conns.append(conn)
-            continue
         if body.method == "barrier":
             kappa, dhat = params["kappa"], params["dhat"]
             q, gq = jax.vmap(jax.value_and_grad(lambda y, fam=fam: _sq_distance(fam.kind, y)))(Y)
