@@ -54,36 +54,40 @@ _value_and_grad = jax.jit(jax.value_and_grad(contact.energy))
 _blocks = jax.jit(contact.hessian_blocks)
 
 
-def test_energy_gradient_matches_central_differences_and_gauss_newton_blocks_are_psd():
+@pytest.mark.parametrize(
+    "method, gap, params",
+    [
+        ("barrier", 2e-4, {"kappa": 1e4, "dhat": 5e-4}),
+        pytest.param("penalty", -3e-4, {"stiffness": 1e8, "depth": 2e-3}, marks=pytest.mark.slow),  # 8 s; the penalty also runs in tests/test_mesh_tool.py
+    ],
+)
+def test_energy_gradient_matches_central_differences_and_gauss_newton_blocks_are_psd(method, gap, params):
     """Barrier and penalty: ∂E/∂x against central differences on a perturbed configuration
     with several active pairs; the Gauss–Newton pair blocks are symmetric PSD; (barrier) a
     cache of the pairs over a segment gives the same energy as a fresh query at every point."""
     rng = np.random.default_rng(0)
-    for method, gap, params in (
-        ("barrier", 2e-4, {"kappa": jnp.asarray(1e4), "dhat": jnp.asarray(5e-4)}),
-        ("penalty", -3e-4, {"stiffness": jnp.asarray(1e8), "depth": jnp.asarray(2e-3)}),
-    ):
-        A, B, X, sA, sB = _two_boxes(gap)
-        body = contact.make_contact([sA, sB], X, method=method)
-        x = jnp.asarray(X + 2e-5 * rng.standard_normal(X.shape))
-        e0, g = _value_and_grad(x, body, params)
-        assert float(e0) > 0, method
-        g = np.asarray(g)
-        v = rng.standard_normal(X.shape)
-        h = 1e-7
-        fd = (float(_value_and_grad(x + h * v, body, params)[0]) - float(_value_and_grad(x - h * v, body, params)[0])) / (2 * h)
-        assert abs(fd - np.sum(g * v)) <= 1e-5 * np.abs(g).sum() * np.abs(v).max(), method
-        H, conn = _blocks(x, body, params)
-        H = np.asarray(H)
-        active = np.abs(H).reshape(H.shape[0], -1).max(axis=1) > 0
-        assert active.any(), method
-        np.testing.assert_allclose(H, np.swapaxes(H, 1, 2), atol=1e-9 * np.abs(H).max())
-        assert np.linalg.eigvalsh(H[active]).min() >= -1e-9 * np.abs(H).max()
-        if method == "barrier":  # a cache over x → x + dx serves every point of the segment
-            dx = jnp.asarray(1e-4 * rng.standard_normal(X.shape))
-            cached = contact.with_cache(body, jax.jit(contact.prepare)(x, x + dx, body, params))
-            for a in (0.0, 0.5, 1.0):
-                np.testing.assert_allclose(float(_value_and_grad(x + a * dx, cached, params)[0]), float(_value_and_grad(x + a * dx, body, params)[0]), rtol=1e-12)
+    params = {k: jnp.asarray(v) for k, v in params.items()}
+    A, B, X, sA, sB = _two_boxes(gap)
+    body = contact.make_contact([sA, sB], X, method=method)
+    x = jnp.asarray(X + 2e-5 * rng.standard_normal(X.shape))
+    e0, g = _value_and_grad(x, body, params)
+    assert float(e0) > 0, method
+    g = np.asarray(g)
+    v = rng.standard_normal(X.shape)
+    h = 1e-7
+    fd = (float(_value_and_grad(x + h * v, body, params)[0]) - float(_value_and_grad(x - h * v, body, params)[0])) / (2 * h)
+    assert abs(fd - np.sum(g * v)) <= 1e-5 * np.abs(g).sum() * np.abs(v).max(), method
+    H, conn = _blocks(x, body, params)
+    H = np.asarray(H)
+    active = np.abs(H).reshape(H.shape[0], -1).max(axis=1) > 0
+    assert active.any(), method
+    np.testing.assert_allclose(H, np.swapaxes(H, 1, 2), atol=1e-9 * np.abs(H).max())
+    assert np.linalg.eigvalsh(H[active]).min() >= -1e-9 * np.abs(H).max()
+    if method == "barrier":  # a cache over x → x + dx serves every point of the segment
+        dx = jnp.asarray(1e-4 * rng.standard_normal(X.shape))
+        cached = contact.with_cache(body, jax.jit(contact.prepare)(x, x + dx, body, params))
+        for a in (0.0, 0.5, 1.0):
+            np.testing.assert_allclose(float(_value_and_grad(x + a * dx, cached, params)[0]), float(_value_and_grad(x + a * dx, body, params)[0]), rtol=1e-12)
 
 
 def test_an_overflowing_buffer_gives_nan_energy_and_gradient_never_a_silent_sum():
@@ -125,7 +129,7 @@ def test_intersections_are_found_and_the_barrier_step_bound_prevents_them():
     alpha = float(jax.jit(contact.max_step)(jnp.asarray(X), jnp.asarray(dx), body, params))
     assert 0.0 < alpha < 0.2  # the gap is 0.2 of the step
     assert len(contact.intersections(X + alpha * dx, [sA, sB])) == 0
-    d_after = float(contact.min_distance(jnp.asarray(X + alpha * dx), body, params))
+    d_after = float(jax.jit(contact.min_distance)(jnp.asarray(X + alpha * dx), body, params))
     assert d_after > 0.1 * 2e-4  # additive CCD keeps ≥ (1 − 0.8) of the gap
 
 
@@ -184,6 +188,7 @@ def _zz_stress(built, i: int, x: np.ndarray) -> np.ndarray:
     return np.asarray(fem.first_piola("linear", F, built.params[name].mu, built.params[name].lam))[:, 2, 2]
 
 
+@pytest.mark.slow  # 54 s (the first contact solve compiles ~20 s); a contact solve in a scene stays in the default run through tests/test_mesh_tool.py::test_torque_of_an_off_centre_press_is_r_cross_f
 def test_block_on_block_patch_test_transmits_a_uniform_pressure():
     """A block on a block (non-matching meshes, 2 × 2 on 3 × 3 cells), frictionless rollers
     below and on the symmetry planes, 100 Pa on the top face, barrier contact: both blocks are

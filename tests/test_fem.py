@@ -423,6 +423,11 @@ def test_gradient_vs_finite_differences(law, small, deformed):
         assert abs(fd - ad) <= 1e-6 * abs(ad), (law, fd, ad)
 
 
+# corotational: 8 s (compile-bound) for the parameter gradient, in the slow suite; the
+# parameter gradients of the other laws and the corotational energy, forces and Hessian stay
+_LAWS_FAST = [pytest.param(law, marks=pytest.mark.slow) if law == "corotational" else law for law in fem.LAWS]
+
+
 @pytest.mark.parametrize("law", fem.LAWS)
 def test_hessian_vector_product(law, small, deformed):
     """jvp(grad(energy)) vs central differences of the gradient, vs plain autodiff of the
@@ -442,7 +447,7 @@ def test_hessian_vector_product(law, small, deformed):
     assert a == pytest.approx(b, rel=1e-10)
 
 
-@pytest.mark.parametrize("law", fem.LAWS)
+@pytest.mark.parametrize("law", _LAWS_FAST)
 def test_parameter_gradient_vs_finite_differences(law, small, deformed):
     mesh, bodies, params, h = small
     body = bodies[law]

@@ -73,6 +73,7 @@ def test_float32_body_computes_in_float32():
     np.testing.assert_allclose(np.asarray(g), np.asarray(g64), rtol=2e-4, atol=1e-6 * float(np.abs(g64).max()))
 
 
+@pytest.mark.slow  # 7 s; a float32 body computing in float32 stays in test_float32_body_computes_in_float32
 def test_every_law_stays_float32_with_a_float32_body():
     """Regression: a float64 NumPy identity inside the laws (corotational polar rotation,
     linear, StVK) used to promote float32 bodies to float64."""
