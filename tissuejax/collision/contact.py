@@ -585,14 +585,11 @@ def max_step(x: jax.Array, dx: jax.Array, body: ContactBody, params) -> jax.Arra
         return jnp.ones((), x.dtype)
     x = jax.lax.stop_gradient(x)
     dx = jax.lax.stop_gradient(dx)
-    cache = body.cache if body.cache is not None else prepare(x, x + dx, body, params)
+    swept = body if body.cache is not None else with_cache(body, prepare(x, x + dx, body, params))
     alpha = jnp.ones((), x.dtype)
     for k, fam in enumerate(body.families):
-        pairs, bad = cache[k]
-        valid = pairs[:, 0] >= 0
-        ia = jnp.where(valid, pairs[:, 0], 0)
-        ib = jnp.where(valid, pairs[:, 1], 0)
-        conn = jnp.where(valid[:, None], jnp.concatenate([fam.tree_a.primitives[ia], fam.primitives_b[ib]], axis=1), -1)
+        conn, _, _, bad = _family_pairs(fam, k, swept, x, params)
+        valid = conn[:, 0] >= 0
         Y = _gather(x, conn)
         dY = jnp.where(valid[:, None, None], dx[jnp.maximum(conn, 0)], 0.0)
         t = jnp.where(valid, _toi(fam.kind, Y, dY), 1.0)
